@@ -1,0 +1,348 @@
+"""LeRobot v3.0 writer/reader: bit-exact round trip, codec error bound, independent-writer layout."""
+
+from __future__ import annotations
+
+import fractions
+import io
+import json
+from pathlib import Path
+
+import av
+import datasets
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+from PIL import Image
+from spatialvla.train.lerobot_dataset import (
+    LeRobotDataset,
+    LeRobotWriter,
+    synthetic_episode,
+    write_synthetic_dataset,
+)
+
+LENGTHS = (10, 14, 18)
+IMG = "observation.images.image"
+
+# Mean absolute pixel error bound (0-255 scale) for the lossy video round trip. LEROBOT_FORMAT.md measured
+# 2.75/255 for AV1 at 224x224 on real images; our smooth synthetic frames at 64x64 measure ~1.5. A bound of
+# 6 leaves > 2x margin for encoder versions while still failing on any frame/channel mix-up (a frame
+# shifted by one step errs by ~16 here).
+MAX_MEAN_ABS_ERR = 6.0
+
+
+@pytest.fixture(scope="module")
+def written(tmp_path_factory):
+    rng = np.random.default_rng(123)
+    root = tmp_path_factory.mktemp("ours") / "ds"
+    features = {
+        IMG: {"dtype": "video", "shape": [64, 64, 3]},
+        "action": {"dtype": "float32", "shape": [7]},
+        "observation.depth": {"dtype": "uint16", "shape": [64, 64]},
+        "observation.intrinsic": {"dtype": "float32", "shape": [3, 3]},
+        "observation.images.wrist": {"dtype": "image", "shape": [24, 32, 3]},
+    }
+    writer = LeRobotWriter(root, fps=10, features=features, robot_type="test_bot")
+    episodes = []
+    for e, length in enumerate(LENGTHS):
+        fr = synthetic_episode(length, 64, 64, rng)
+        fr.pop("observation.state")
+        fr["action"] = rng.normal(size=(length, 7)).astype(np.float32)  # arbitrary float32 bits
+        fr["observation.depth"] = rng.integers(0, 65535, size=(length, 64, 64), dtype=np.uint16)
+        fr["observation.images.wrist"] = rng.integers(0, 256, size=(length, 24, 32, 3), dtype=np.uint8)
+        episodes.append(fr)
+        writer.add_episode(fr, f"task {e % 2}")
+    writer.finalize()
+    return root, episodes
+
+
+def test_metadata(written):
+    root, _ = written
+    info = json.loads((root / "meta/info.json").read_text())
+    assert info["codebase_version"] == "v3.0"
+    assert info["total_episodes"] == 3 and info["total_frames"] == sum(LENGTHS) and info["total_tasks"] == 2
+    assert info["splits"] == {"train": "0:3"} and info["robot_type"] == "test_bot"
+    for k in ("timestamp", "frame_index", "episode_index", "index", "task_index"):
+        assert k in info["features"]
+    vinfo = info["features"][IMG]["info"]
+    with av.open(str(root / "videos" / IMG / "chunk-000/file-000.mp4")) as c:
+        decoder = c.streams.video[0].codec_context.name
+        assert c.streams.video[0].codec_context.pix_fmt == "yuv420p"
+    with av.open(str(root / "videos" / IMG / "chunk-000/file-000.mp4")) as c:
+        st = c.streams.video[0]
+        key_ts = {
+            round(float(p.pts * st.time_base), 4) for p in c.demux(st) if p.is_keyframe and p.pts is not None
+        }
+    assert {0.0, 1.0, 2.4} <= key_ts  # every episode starts on a key frame
+    assert vinfo["video.codec"] in ("av1", "h264")
+    assert (vinfo["video.codec"] == "av1") == (decoder in ("libdav1d", "av1", "libaom-av1"))
+    ds = LeRobotDataset(root)
+    assert ds.tasks == ["task 0", "task 1"]
+    assert [e["length"] for e in ds.episodes] == list(LENGTHS)
+    assert ds.episodes[1]["dataset_from_index"] == 10 and ds.episodes[1]["dataset_to_index"] == 24
+    assert ds.episodes[2][f"videos/{IMG}/from_timestamp"] == pytest.approx(2.4)
+
+
+def test_parquet_schema(written):
+    root, _ = written
+    schema = pq.read_schema(root / "data/chunk-000/file-000.parquet")
+    assert b"huggingface" in schema.metadata
+    assert pa.types.is_fixed_size_list(schema.field("action").type)
+    feats = datasets.Features.from_arrow_schema(schema)
+    assert isinstance(feats["observation.intrinsic"], datasets.Array2D)
+    assert isinstance(feats["observation.images.wrist"], datasets.Image)
+    assert feats["observation.depth"].dtype == "uint16" and feats["observation.depth"].shape == (64, 64)
+    assert IMG not in schema.names
+    eps = pq.read_table(root / "meta/episodes/chunk-000/file-000.parquet").column_names
+    assert "stats/action/q99" in eps and f"videos/{IMG}/to_timestamp" in eps
+    tasks = pq.read_table(root / "meta/tasks.parquet")
+    assert tasks.column_names == ["task_index", "__index_level_0__"]
+
+
+def test_roundtrip_bit_exact_and_video_error(written):
+    root, episodes = written
+    ds = LeRobotDataset(root)
+    for key in ("action", "observation.depth", "observation.intrinsic"):
+        ref = np.concatenate([e[key] for e in episodes])
+        got = ds.column(key)
+        assert got.dtype == ref.dtype and np.array_equal(got, ref), key
+    wrist = np.stack([ds.get_value("observation.images.wrist", i) for i in range(len(ds))])
+    np.testing.assert_array_equal(wrist, np.concatenate([e["observation.images.wrist"] for e in episodes]))
+    chunk = ds.get_chunk(8, ["observation.images.wrist"], 3)["observation.images.wrist"]
+    np.testing.assert_array_equal(chunk, episodes[0]["observation.images.wrist"][[8, 9, 9]])
+    frame = ds.get_frame(12)
+    assert frame["task"] == "task 1" and int(frame["frame_index"]) == 2
+    assert np.array_equal(frame["observation.depth"], episodes[1]["observation.depth"][2])
+    ref = np.concatenate([e[IMG] for e in episodes]).astype(np.int16)
+    decoded = np.stack([ds.get_frame(i, [IMG])[IMG] for i in range(len(ds))]).astype(np.int16)
+    err = np.abs(decoded - ref).mean(axis=(1, 2, 3))
+    assert err.max() < MAX_MEAN_ABS_ERR, err
+    # A wrong frame (off by one) would be far outside the bound: the check is discriminative.
+    assert np.abs(decoded[1:10] - ref[0:9]).mean() > 2 * MAX_MEAN_ABS_ERR
+
+
+def test_random_access_equals_sequential(written):
+    root, _ = written
+    ds = LeRobotDataset(root, cache_episodes=1)
+    whole = ds.decode_video(IMG, 2)
+    for k in (17, 0, 9):
+        assert np.array_equal(ds.decode_video(IMG, 2, k, k + 1)[0], whole[k])
+    frame_mode = LeRobotDataset(root, cache_episodes=0)  # single-frame seeks, no cache
+    chunk = frame_mode.get_chunk(38, [IMG], 4)[IMG]
+    np.testing.assert_array_equal(chunk, whole[[14, 15, 16, 17]])
+    np.testing.assert_array_equal(frame_mode.get_chunk(40, [IMG], 4)[IMG], whole[[16, 17, 17, 17]])
+    rng = np.random.default_rng(0)
+    for i in rng.permutation(len(ds))[:12]:
+        assert np.array_equal(frame_mode.get_value(IMG, int(i)), ds.get_value(IMG, int(i)))
+        e = ds.episode_of(int(i))
+        k = int(i) - ds.episode_bounds(e)[0]
+        assert np.array_equal(ds.get_value(IMG, int(i)), ds.decode_video(IMG, e)[k])
+
+
+def test_stats_json_matches_numpy(written):
+    root, episodes = written
+    stats = json.loads((root / "meta/stats.json").read_text())
+    a = np.concatenate([e["action"] for e in episodes]).astype(np.float64)
+    np.testing.assert_allclose(stats["action"]["mean"], a.mean(0), rtol=1e-9)
+    np.testing.assert_allclose(stats["action"]["q99"], np.quantile(a, 0.99, axis=0), rtol=1e-9)
+    assert np.asarray(stats[IMG]["mean"]).shape == (3, 1, 1)
+    assert 0.0 <= np.min(stats[IMG]["min"]) and np.max(stats[IMG]["max"]) <= 1.0
+
+
+def test_get_chunk_pads_past_episode_end(written):
+    root, episodes = written
+    ds = LeRobotDataset(root)
+    last = LENGTHS[0] - 1  # final frame of episode 0
+    chunk = ds.get_chunk(last - 1, ["action", IMG], horizon=4)
+    assert chunk["is_pad"].tolist() == [False, False, True, True]
+    np.testing.assert_array_equal(chunk["action"][:2], episodes[0]["action"][-2:])
+    np.testing.assert_array_equal(chunk["action"][2:], np.repeat(episodes[0]["action"][-1:], 2, 0))
+    assert chunk[IMG].shape == (4, 64, 64, 3)
+
+
+# ------------------------------------------------------------------------- independent writer (no ours)
+def _png(img: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(img).save(buf, format="PNG")
+    return buf.getvalue()
+
+
+def _independent_dataset(root: Path, lengths=(6, 9, 7), fps=15, hw=(48, 64)):
+    """Lay out a v3.0 dataset by hand: H.264 video with a 1/90000 s time base, two data files."""
+    rng = np.random.default_rng(7)
+    h, w = hw
+    feats = datasets.Features(
+        {
+            "action": datasets.List(datasets.Value("float32"), length=7),
+            "observation.intrinsic": datasets.Array2D((3, 3), "float32"),
+            "observation.images.top": datasets.Image(),
+            "timestamp": datasets.Value("float32"),
+            "frame_index": datasets.Value("int64"),
+            "episode_index": datasets.Value("int64"),
+            "index": datasets.Value("int64"),
+            "task_index": datasets.Value("int64"),
+        }
+    )
+    video = root / "videos/cam/chunk-000/file-000.mp4"
+    video.parent.mkdir(parents=True)
+    container = av.open(str(video), "w")
+    stream = container.add_stream("libx264", rate=fps)
+    stream.width, stream.height, stream.pix_fmt = w, h, "yuv420p"
+    stream.time_base = stream.codec_context.time_base = fractions.Fraction(1, 90000)
+    frames, actions, rows, episodes = [], [], [], []
+    gidx, t0 = 0, 0.0
+    for e, n in enumerate(lengths):
+        file_index = 0 if e < 2 else 1
+        for k in range(n):
+            img = np.zeros((h, w, 3), np.uint8)
+            img[..., 0] = 20 + 10 * k
+            img[..., 1] = 40 * e + 30
+            img[: h // 2, : w // 2, 2] = 200
+            vf = av.VideoFrame.from_ndarray(img, format="rgb24")
+            vf.pts = int(round((t0 + k / fps) * 90000))
+            for p in stream.encode(vf):
+                container.mux(p)
+            a = rng.normal(size=7).astype(np.float32)
+            frames.append(img)
+            actions.append(a)
+            rows.append(
+                {
+                    "file": file_index,
+                    "action": a,
+                    "observation.intrinsic": np.eye(3, dtype=np.float32) * (e + 1),
+                    "observation.images.top": {"bytes": _png(img[::2, ::2]), "path": None},
+                    "timestamp": np.float32(k / fps),
+                    "frame_index": k,
+                    "episode_index": e,
+                    "index": gidx + k,
+                    "task_index": e % 2,
+                }
+            )
+        episodes.append(
+            {
+                "episode_index": e,
+                "tasks": [["stack cups", "wipe table"][e % 2]],
+                "length": n,
+                "data/chunk_index": 0,
+                "data/file_index": file_index,
+                "dataset_from_index": gidx,
+                "dataset_to_index": gidx + n,
+                "videos/cam/chunk_index": 0,
+                "videos/cam/file_index": 0,
+                "videos/cam/from_timestamp": t0,
+                "videos/cam/to_timestamp": t0 + n / fps,
+                "meta/episodes/chunk_index": 0,
+                "meta/episodes/file_index": 0,
+            }
+        )
+        gidx += n
+        t0 += n / fps
+    for p in stream.encode():
+        container.mux(p)
+    container.close()
+    for f in (0, 1):
+        sel = [{k: v for k, v in r.items() if k != "file"} for r in rows if r["file"] == f]
+        table = datasets.Dataset.from_list(sel, features=feats).data.table
+        path = root / f"data/chunk-000/file-{f:03d}.parquet"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        pq.write_table(table, path)
+    (root / "meta/episodes/chunk-000").mkdir(parents=True)
+    pq.write_table(pa.Table.from_pylist(episodes), root / "meta/episodes/chunk-000/file-000.parquet")
+    pq.write_table(
+        pa.table({"task_index": [0, 1], "__index_level_0__": ["stack cups", "wipe table"]}),
+        root / "meta/tasks.parquet",
+    )
+    scalar = {"dtype": "int64", "shape": [1], "names": None}
+    info = {
+        "codebase_version": "v3.0",
+        "robot_type": "hand",
+        "total_episodes": len(lengths),
+        "total_frames": gidx,
+        "total_tasks": 2,
+        "chunks_size": 1000,
+        "data_files_size_in_mb": 100,
+        "video_files_size_in_mb": 200,
+        "fps": fps,
+        "splits": {"train": f"0:{len(lengths)}"},
+        "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+        "video_path": "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4",
+        "features": {
+            "cam": {
+                "dtype": "video",
+                "shape": [h, w, 3],
+                "names": ["height", "width", "channels"],
+                "info": {"video.codec": "h264", "video.pix_fmt": "yuv420p", "video.fps": fps},
+            },
+            "action": {"dtype": "float32", "shape": [7], "names": None},
+            "observation.intrinsic": {"dtype": "float32", "shape": [3, 3], "names": None},
+            "observation.images.top": {"dtype": "image", "shape": [h // 2, w // 2, 3], "names": None},
+            "timestamp": {"dtype": "float32", "shape": [1], "names": None},
+            "frame_index": scalar,
+            "episode_index": scalar,
+            "index": scalar,
+            "task_index": scalar,
+        },
+    }
+    (root / "meta/info.json").write_text(json.dumps(info))
+    (root / "meta/stats.json").write_text(json.dumps({"action": {"mean": [0.0] * 7}}))
+    return np.stack(frames), np.stack(actions)
+
+
+def test_reads_independently_written_dataset(tmp_path):
+    root = tmp_path / "hand"
+    frames, actions = _independent_dataset(root)
+    ds = LeRobotDataset(root)
+    assert len(ds) == 22 and ds.num_episodes == 3 and ds.fps == 15
+    np.testing.assert_array_equal(ds.column("action"), actions)
+    assert ds.column("observation.intrinsic")[20][0, 0] == 3.0
+    assert ds.get_frame(6)["task"] == "wipe table"
+    decoded = np.stack([ds.get_value("cam", i) for i in range(len(ds))]).astype(np.int16)
+    err = np.abs(decoded - frames.astype(np.int16)).mean(axis=(1, 2, 3))
+    assert err.max() < MAX_MEAN_ABS_ERR, err
+    top = np.stack([ds.get_value("observation.images.top", i) for i in range(len(ds))])
+    np.testing.assert_array_equal(top, frames[:, ::2, ::2])  # PNG: lossless
+    chunk = ds.get_chunk(20, ["action"], 4)
+    assert chunk["is_pad"].tolist() == [False, False, True, True]
+
+
+def test_file_rollover(tmp_path):
+    rng = np.random.default_rng(3)
+    features = {IMG: {"dtype": "video", "shape": [64, 64, 3]}, "action": {"dtype": "float32", "shape": [7]}}
+    w = LeRobotWriter(
+        tmp_path / "roll", 10, features, data_files_size_in_mb=1e-4, video_files_size_in_mb=1e-4
+    )
+    eps = [synthetic_episode(n, 64, 64, rng) for n in (40, 41, 42)]  # > the encoder's lookahead
+    for e in eps:
+        w.add_episode({IMG: e[IMG], "action": e["action"]}, "t")
+    root = w.finalize()
+    assert sorted(p.name for p in (root / "data/chunk-000").iterdir()) == [
+        f"file-00{i}.parquet" for i in range(3)
+    ]
+    # Video size counts muxed packets, which lag the encoder's lookahead: at least one roll-over here.
+    n_videos = len(list((root / "videos" / IMG / "chunk-000").iterdir()))
+    ds = LeRobotDataset(root)
+    vfiles = [int(e[f"videos/{IMG}/file_index"]) for e in ds.episodes]
+    assert n_videos >= 2 and vfiles == sorted(vfiles) and vfiles[-1] == n_videos - 1
+    for prev, e in zip(ds.episodes, ds.episodes[1:]):
+        new_file = e[f"videos/{IMG}/file_index"] != prev[f"videos/{IMG}/file_index"]
+        expect = 0.0 if new_file else prev[f"videos/{IMG}/to_timestamp"]
+        assert e[f"videos/{IMG}/from_timestamp"] == pytest.approx(expect)
+    np.testing.assert_array_equal(ds.column("action"), np.concatenate([e["action"] for e in eps]))
+    decoded = np.stack([ds.get_value(IMG, i) for i in range(len(ds))]).astype(np.int16)
+    ref = np.concatenate([e[IMG] for e in eps]).astype(np.int16)
+    assert np.abs(decoded - ref).mean(axis=(1, 2, 3)).max() < MAX_MEAN_ABS_ERR
+
+
+def test_writer_rejects_bad_shapes(tmp_path):
+    w = LeRobotWriter(tmp_path / "bad", 10, {"action": {"dtype": "float32", "shape": [7]}})
+    with pytest.raises(ValueError):
+        w.add_episode({"action": np.zeros((5, 6), np.float32)}, "t")
+    with pytest.raises(KeyError):
+        w.add_episode({}, "t")
+
+
+def test_synthetic_helper(tmp_path):
+    root = write_synthetic_dataset(tmp_path / "syn", lengths=(5, 7), height=32, width=48)
+    ds = LeRobotDataset(root)
+    assert len(ds) == 12 and ds.get_frame(11)[IMG].shape == (32, 48, 3)
+    assert ds.column("observation.depth").dtype == np.uint16

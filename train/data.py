@@ -1,0 +1,412 @@
+"""Per-frame SpatialVLA training samples over LeRobot v3 datasets: action chunks, mixture, augmentation.
+
+Sample dict (numpy; the default collate turns arrays into tensors and strings into lists):
+
+- ``image`` (H, W, 3) uint8 primary camera (native dataset resolution; the processor resizes to 224).
+- ``depth_m`` (H, W) float32 metres (0 = invalid), when a depth feature is configured.
+- ``intrinsic`` (3, 3) float32 in the pixels of ``image`` (after any crop), when K is known.
+- ``instruction`` str, ``dataset_key`` str, ``intrinsics_key`` str, ``index`` int.
+- ``actions`` (T, 7) float32 raw, ``actions_norm`` (T, 7) float32 (SPEC 4, see ``stats.normalize_actions``),
+  ``action_mask`` (T,) bool.
+
+Chunk padding rule: steps past the episode end repeat the episode's last action (LeRobot's index
+clamping) and are masked (``action_mask`` False) so they never enter the loss; unmasked steps are the true
+future actions. There is never any neutral-action substitution.
+
+Determinism: every random draw of a sample comes from ``np.random.default_rng((seed, epoch, index))``
+(mixture: ``(seed, position)``), so results do not depend on worker count, order or process.
+
+Mixture resume: ``MixtureDataset`` is map-style; position ``p`` (an integer stream position) is mapped
+deterministically to (dataset, frame) by ``(seed, p // block)`` blocks. ``MixtureSampler`` yields the
+positions ``epoch * len + consumed ..`` in order (sharded by rank for DDP); ``load_state_dict({"epoch": e,
+"consumed": n})`` with the number of samples already trained on continues the exact data order.
+
+Workers: the DataLoader may fork (``num_workers > 0``): columns are converted to numpy in the parent,
+videos are opened per decode call (no decoder threads cross a fork) and frames are converted with
+``threads=1``. ``set_epoch`` must be called before the iterator is created (not with persistent workers).
+Random (shuffled / mixture) access to long episodes is fastest with ``LeRobotDataset(root,
+cache_episodes=0)`` (single-frame seeks; see ``bench/bench_data.py``). The default collate needs the same
+image size and the same optional keys (depth_m, intrinsic) across mixed datasets; otherwise use a collate
+that keeps images as lists (the processor resizes them).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from PIL import Image
+
+from ..ego3d import random_resized_crop_intrinsics, scale_intrinsics
+from .lerobot_dataset import LeRobotDataset
+from .stats import compute_statistics, normalize_actions
+
+
+# ---------------------------------------------------------------------------------------------- intrinsics
+def crop_resize_intrinsics(
+    K: np.ndarray, box_xywh: tuple[int, int, int, int], out_hw: tuple[int, int]
+) -> np.ndarray:
+    """K (3,3) of an image cropped to ``box_xywh`` = (x0, y0, w, h) pixels and resized to ``out_hw``.
+
+    Delegates to ``ego3d.random_resized_crop_intrinsics`` (continuous pixel convention: a crop shifts the
+    principal point, a resize scales rows 0 and 1), which matches PIL's box resampling used here.
+    """
+    x0, y0, w, h = box_xywh
+    K = np.asarray(K, dtype=np.float32)
+    return np.asarray(random_resized_crop_intrinsics(K, (y0, x0, h, w), out_hw), dtype=np.float32)
+
+
+def fixed_intrinsic(spec: Any, image_hw: tuple[int, int], key: str | None = None) -> np.ndarray:
+    """(3,3) float32 K in ``image_hw`` pixels from a 3x3 array (already in those pixels), an
+    ``intrinsics.json`` entry {"intrinsic": 3x3, "height", "width"} (rescaled to ``image_hw``) or a whole
+    ``intrinsics.json`` table {key: entry} (entry ``key``, else ``"default"``)."""
+    if isinstance(spec, Mapping) and "intrinsic" not in spec:
+        if key in spec:
+            spec = spec[key]
+        elif "default" in spec:
+            spec = spec["default"]
+        else:
+            raise KeyError(f"intrinsics table has no entry {key!r} and no 'default'; keys: {sorted(spec)}")
+    if isinstance(spec, Mapping):
+        K = np.asarray(spec["intrinsic"], dtype=np.float32)
+        sh, sw = float(spec["height"]), float(spec["width"])
+        h, w = image_hw
+        if (sh, sw) != (h, w):
+            K = np.asarray(scale_intrinsics(K, (sh, sw), (h, w)), dtype=np.float32)
+        return K
+    K = np.asarray(spec, dtype=np.float32)
+    if K.shape != (3, 3):
+        raise ValueError(f"intrinsic must be 3x3, got {K.shape}")
+    return K
+
+
+# ---------------------------------------------------------------------------------------------- augmentation
+@dataclass(frozen=True)
+class AugmentConfig:
+    """Training augmentation (SPEC 9): random-resized crop + colour jitter (dlimp/TF semantics).
+
+    crop_scale: crop area fraction; crop_ratio: crop aspect w/h relative to the image's (1 keeps the
+    image's aspect, so cropping at native resolution and then squashing to 224x224 in the processor equals
+    the released order: squash to 224x224, then a square crop); brightness:
+    additive delta bound on [0,1] pixels; contrast/saturation: multiplicative ranges; hue: shift bound
+    in fractions of the hue circle.
+    """
+
+    crop_scale: float = 0.9
+    crop_ratio: float = 1.0
+    brightness: float = 0.2
+    contrast: tuple[float, float] = (0.8, 1.2)
+    saturation: tuple[float, float] = (0.8, 1.2)
+    hue: float = 0.05
+    crop: bool = True
+    color: bool = True
+
+
+def sample_crop_box(
+    rng: np.random.Generator, image_hw: tuple[int, int], scale: float, ratio: float
+) -> tuple[int, int, int, int]:
+    """Random crop (x0, y0, w, h) pixels with area ``scale * H * W`` and aspect ``ratio`` (x the image's)."""
+    h_img, w_img = image_hw
+    area = scale * h_img * w_img
+    aspect = ratio * w_img / h_img
+    w = min(w_img, max(1, int(round(math.sqrt(area * aspect)))))
+    h = min(h_img, max(1, int(round(math.sqrt(area / aspect)))))
+    x0 = int(rng.integers(0, w_img - w + 1))
+    y0 = int(rng.integers(0, h_img - h + 1))
+    return x0, y0, w, h
+
+
+def resized_crop(array: np.ndarray, box_xywh: tuple[int, int, int, int], nearest: bool = False) -> np.ndarray:
+    """Crop ``box_xywh`` of an (H,W,3) uint8 image (bilinear) or an (H,W) float32 map (nearest, so depth
+    edges are not blended) and resize back to (H, W)."""
+    x0, y0, w, h = box_xywh
+    h_img, w_img = array.shape[:2]
+    if array.ndim == 2:
+        img = Image.fromarray(np.ascontiguousarray(array, dtype=np.float32), mode="F")
+    else:
+        img = Image.fromarray(np.ascontiguousarray(array))
+    resample = Image.Resampling.NEAREST if nearest else Image.Resampling.BILINEAR
+    out = img.resize((w_img, h_img), resample=resample, box=(x0, y0, x0 + w, y0 + h))
+    return np.array(out, dtype=array.dtype)
+
+
+def _frac(x: np.ndarray) -> np.ndarray:
+    """x mod 1 (``np.floor`` is much faster than float ``%``)."""
+    return x - np.floor(x)
+
+
+def rgb_to_hsv(rgb: np.ndarray) -> np.ndarray:
+    """Channel-first (3, ...) float RGB in [0,1] -> (3, ...) HSV in [0,1] (hue as a fraction of the circle)."""
+    r, g, b = rgb[0], rgb[1], rgb[2]
+    one = rgb.dtype.type(1)
+    maxc = np.maximum(np.maximum(r, g), b)
+    minc = np.minimum(np.minimum(r, g), b)
+    delta = maxc - minc
+    inv_d = one / np.maximum(delta, rgb.dtype.type(1e-12))
+    h = np.where(maxc == r, (g - b) * inv_d, np.where(maxc == g, (b - r) * inv_d + 2, (r - g) * inv_d + 4))
+    h = _frac(h / 6) * (delta > 0)
+    s = delta / np.maximum(maxc, rgb.dtype.type(1e-12))
+    return np.stack([h, s, maxc])
+
+
+def hsv_to_rgb(hsv: np.ndarray) -> np.ndarray:
+    """Inverse of ``rgb_to_hsv`` (channel-first): c_n = v - v s clip(min(k, 4 - k), 0, 1), k = (n + 6h) mod 6."""
+    h6, s, v = hsv[0] * 6, hsv[1], hsv[2]
+    vs = v * s
+    out = []
+    for n in (5, 3, 1):
+        k = h6 + n
+        k = k - 6 * np.floor(k / 6)
+        out.append(v - vs * np.clip(np.minimum(k, 4 - k), 0, 1))
+    return np.stack(out)
+
+
+def color_jitter(image: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig) -> np.ndarray:
+    """Brightness (additive), contrast (around the per-channel mean), saturation and hue (HSV), in this
+    order, each clipped to [0, 1] (TF / dlimp semantics); (H,W,3) uint8 -> (H,W,3) uint8."""
+    x = np.ascontiguousarray(image.transpose(2, 0, 1), dtype=np.float32) / np.float32(255)  # (3,H,W)
+    x = np.clip(x + np.float32(rng.uniform(-cfg.brightness, cfg.brightness)), 0, 1)
+    mean = x.mean(axis=(1, 2), keepdims=True)
+    x = np.clip((x - mean) * np.float32(rng.uniform(*cfg.contrast)) + mean, 0, 1)
+    hsv = rgb_to_hsv(x)
+    hsv[1] = np.clip(hsv[1] * np.float32(rng.uniform(*cfg.saturation)), 0, 1)
+    hsv[0] = _frac(hsv[0] + np.float32(rng.uniform(-cfg.hue, cfg.hue)))
+    x = np.clip(hsv_to_rgb(hsv), 0, 1)
+    return np.round(x * 255).astype(np.uint8).transpose(1, 2, 0).copy()
+
+
+def augment_sample(sample: dict[str, Any], rng: np.random.Generator, cfg: AugmentConfig) -> dict[str, Any]:
+    """Apply crop (image, depth_m, intrinsic consistently) and colour jitter (image) in place."""
+    image = sample["image"]
+    if cfg.crop:
+        box = sample_crop_box(rng, image.shape[:2], cfg.crop_scale, cfg.crop_ratio)
+        sample["image"] = resized_crop(image, box)
+        if "depth_m" in sample:
+            sample["depth_m"] = resized_crop(sample["depth_m"], box, nearest=True)
+        if "intrinsic" in sample:
+            sample["intrinsic"] = crop_resize_intrinsics(sample["intrinsic"], box, image.shape[:2])
+        sample["crop_box"] = np.asarray(box, dtype=np.int64)
+    if cfg.color:
+        sample["image"] = color_jitter(sample["image"], rng, cfg)
+    return sample
+
+
+# ---------------------------------------------------------------------------------------------- frame dataset
+class SpatialVLAFrameDataset(torch.utils.data.Dataset):
+    """Per-frame samples with T-step action chunks over one LeRobot dataset.
+
+    Args:
+        dataset: a ``LeRobotDataset`` or its root.
+        statistics: released-format statistics of this dataset, or a {dataset_key: statistics} mapping
+            (computed from the dataset when None).
+        dataset_key: name of the dataset (statistics / un-normalisation key).
+        image_key: video/image feature of the primary camera (default: the first video feature).
+        depth_key: optional 2-D depth feature: uint16 millimetres (0 invalid) or float metres.
+        intrinsic_feature: optional per-frame (3,3) float32 feature with K in image pixels.
+        intrinsic: fixed K: (3,3) in image pixels, an ``intrinsics.json`` entry (rescaled to the image) or
+            the whole ``intrinsics.json`` table (entry ``intrinsics_key``, else "default").
+        intrinsics_key: key of this dataset in the intrinsics table (default ``dataset_key``); also
+            returned per sample for the processor.
+        action_key: the (7,) action feature. horizon: chunk length T.
+        train: apply ``augment`` (default ``AugmentConfig()``) when True. seed: augmentation seed.
+    """
+
+    def __init__(
+        self,
+        dataset: LeRobotDataset | str | os.PathLike,
+        statistics: Mapping[str, Any] | None = None,
+        dataset_key: str | None = None,
+        image_key: str | None = None,
+        depth_key: str | None = None,
+        intrinsic_feature: str | None = None,
+        intrinsic: Any = None,
+        intrinsics_key: str | None = None,
+        action_key: str = "action",
+        horizon: int = 4,
+        train: bool = False,
+        augment: AugmentConfig | None = None,
+        seed: int = 0,
+    ) -> None:
+        self.ds = dataset if isinstance(dataset, LeRobotDataset) else LeRobotDataset(dataset)
+        self.dataset_key = dataset_key or self.ds.root.name
+        self.intrinsics_key = intrinsics_key or self.dataset_key
+        visual = [k for k, f in self.ds.features.items() if f["dtype"] in ("video", "image")]
+        self.image_key = image_key or (visual[0] if visual else None)
+        if self.image_key is None:
+            raise ValueError("dataset has no video/image feature")
+        self.depth_key = depth_key
+        self.intrinsic_feature = intrinsic_feature
+        self.action_key = action_key
+        self.horizon = int(horizon)
+        self.train = train
+        self.augment = augment or AugmentConfig()
+        self.seed = int(seed)
+        self.epoch = 0
+        if statistics is not None and "action" not in statistics:  # a {key: statistics} file
+            statistics = statistics[self.dataset_key]
+        self.statistics = (
+            dict(statistics) if statistics is not None else compute_statistics(self.ds, action_key)
+        )
+        image_hw = tuple(self.ds.features[self.image_key]["shape"][:2])
+        self.fixed_K = (
+            None if intrinsic is None else fixed_intrinsic(intrinsic, image_hw, self.intrinsics_key)
+        )
+        # Convert the needed columns now (main process) so fork workers never call into pyarrow.
+        self.actions = self.ds.column(action_key).astype(np.float32).reshape(len(self.ds), -1)
+        self.actions_norm = normalize_actions(self.actions, self.statistics["action"])
+        for key in (depth_key, intrinsic_feature, "task_index", "episode_index"):
+            if key is not None:
+                self.ds.column(key)
+
+    def __len__(self) -> int:
+        return len(self.ds)
+
+    def set_epoch(self, epoch: int) -> None:
+        """Epoch of the augmentation seed (set before the DataLoader iterator forks its workers)."""
+        self.epoch = int(epoch)
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        return self.sample(int(index), (self.seed, self.epoch, int(index)))
+
+    def sample(self, index: int, rng_key: Sequence[int]) -> dict[str, Any]:
+        """Sample of global frame ``index``; augmentation draws from ``default_rng(rng_key)``."""
+        idx, mask = self.ds.chunk_indices(index, self.horizon)
+        out: dict[str, Any] = {
+            "image": np.array(self.ds.get_value(self.image_key, index), dtype=np.uint8),
+            "instruction": self.ds.task_of(index),
+            "actions": self.actions[idx],
+            "actions_norm": self.actions_norm[idx],
+            "action_mask": mask,
+            "dataset_key": self.dataset_key,
+            "intrinsics_key": self.intrinsics_key,
+            "index": index,
+        }
+        if self.depth_key is not None:
+            depth = self.ds.column(self.depth_key)[index]
+            scale = 1e-3 if np.issubdtype(depth.dtype, np.integer) else 1.0
+            out["depth_m"] = depth.astype(np.float32) * np.float32(scale)
+        if self.intrinsic_feature is not None:
+            out["intrinsic"] = np.array(self.ds.column(self.intrinsic_feature)[index], dtype=np.float32)
+        elif self.fixed_K is not None:
+            out["intrinsic"] = self.fixed_K.copy()
+        if self.train:
+            augment_sample(out, np.random.default_rng(list(rng_key)), self.augment)
+        return out
+
+
+# ---------------------------------------------------------------------------------------------- mixture
+def load_mixture_weights(
+    spec: Mapping[str, Any] | Sequence[Any], name: str | None = None
+) -> dict[str, float]:
+    """Weights {key: w} from ``pretrain_mixture.json``-style content ({name: [[key, w], ...]}) or pairs."""
+    if isinstance(spec, Mapping):
+        if name is None and all(isinstance(v, (int, float)) for v in spec.values()):
+            return {str(k): float(v) for k, v in spec.items()}
+        spec = spec[name if name is not None else next(iter(spec))]
+    return {str(k): float(w) for k, w in spec}
+
+
+class MixtureDataset(torch.utils.data.Dataset):
+    """Weighted mixture of ``SpatialVLAFrameDataset`` s, each with its own statistics / intrinsics.
+
+    Position ``p`` (any int >= 0) -> (dataset, frame) is a pure function of (seed, p): dataset chosen with
+    probability proportional to its weight (times its size when ``balance_by_size``), frame uniform.
+    ``len`` is the epoch size (default: total frames); positions of epoch ``e`` are ``e*len ..``.
+    """
+
+    def __init__(
+        self,
+        datasets: Mapping[str, SpatialVLAFrameDataset],
+        weights: Mapping[str, float],
+        seed: int = 0,
+        samples_per_epoch: int | None = None,
+        balance_by_size: bool = False,
+        block_size: int = 4096,
+    ) -> None:
+        self.keys = [k for k in weights if k in datasets and weights[k] > 0]
+        missing = set(weights) - set(datasets)
+        if missing or not self.keys:
+            raise KeyError(f"weights name datasets that were not given: {sorted(missing)}")
+        self.datasets = [datasets[k] for k in self.keys]
+        w = np.array([weights[k] for k in self.keys], dtype=np.float64)
+        if balance_by_size:
+            w = w * np.array([len(d) for d in self.datasets], dtype=np.float64)
+        self.probs = w / w.sum()
+        self.sizes = np.array([len(d) for d in self.datasets], dtype=np.int64)
+        self.seed = int(seed)
+        self.samples_per_epoch = int(samples_per_epoch or self.sizes.sum())
+        self.block_size = int(block_size)
+        self._block: tuple[int, np.ndarray, np.ndarray] | None = None
+
+    def __len__(self) -> int:
+        return self.samples_per_epoch
+
+    def _draw_block(self, block: int) -> tuple[np.ndarray, np.ndarray]:
+        if self._block is None or self._block[0] != block:
+            rng = np.random.default_rng([self.seed, block])
+            which = rng.choice(len(self.keys), size=self.block_size, p=self.probs)
+            frame = np.floor(rng.random(self.block_size) * self.sizes[which]).astype(np.int64)
+            self._block = (block, which, frame)
+        return self._block[1], self._block[2]
+
+    def locate(self, position: int) -> tuple[int, int]:
+        """(dataset number, frame index) of stream ``position``."""
+        which, frame = self._draw_block(position // self.block_size)
+        j = position % self.block_size
+        return int(which[j]), int(frame[j])
+
+    def locate_many(self, positions: np.ndarray) -> np.ndarray:
+        """(n,) positions -> (n,) dataset numbers (vectorised per block)."""
+        positions = np.asarray(positions, dtype=np.int64)
+        out = np.empty(len(positions), dtype=np.int64)
+        for b in np.unique(positions // self.block_size):
+            sel = positions // self.block_size == b
+            out[sel] = self._draw_block(int(b))[0][positions[sel] % self.block_size]
+        return out
+
+    def __getitem__(self, position: int) -> dict[str, Any]:
+        d, frame = self.locate(int(position))
+        sample = self.datasets[d].sample(frame, (self.seed, int(position)))
+        sample["position"] = int(position)
+        return sample
+
+
+class MixtureSampler(torch.utils.data.Sampler[int]):
+    """Ordered, resumable, DDP-sharded stream of mixture positions.
+
+    Yields ``epoch * len(mixture) + consumed + k * world_size + rank`` for k = 0, 1, ... within the
+    epoch. ``consumed`` counts global samples (all ranks) already used; ``state_dict()`` reports the
+    positions handed out so far, ``load_state_dict`` (or ``set_epoch``) restarts the stream there.
+    """
+
+    def __init__(self, mixture: MixtureDataset, rank: int = 0, world_size: int = 1) -> None:
+        self.n = len(mixture)
+        self.rank, self.world_size = int(rank), int(world_size)
+        self.epoch = 0
+        self.consumed = 0
+        self._handed_out = 0
+
+    def __len__(self) -> int:
+        return max(0, (self.n - self.consumed - self.rank + self.world_size - 1) // self.world_size)
+
+    def __iter__(self) -> Iterator[int]:
+        base = self.epoch * self.n
+        self._handed_out = self.consumed
+        for p in range(self.consumed + self.rank, self.n, self.world_size):
+            self._handed_out = p - self.rank + self.world_size
+            yield base + p
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch, self.consumed = int(epoch), 0
+
+    def state_dict(self) -> dict[str, int]:
+        return {"epoch": self.epoch, "consumed": min(self._handed_out, self.n)}
+
+    def load_state_dict(self, state: Mapping[str, int]) -> None:
+        self.epoch, self.consumed = int(state["epoch"]), int(state["consumed"])
+        self._handed_out = self.consumed

@@ -1,0 +1,176 @@
+"""Dataset statistics (released format, SPEC 7), action normalisation and grid Gaussians (SPEC 4).
+
+CLI::
+
+    spatialvla-stats DATASET --out DIR [--key NAME] [--action-key action] [--proprio-key KEY]
+
+writes ``DIR/statistics.json`` ({key: statistics}), ``DIR/gaussians.json`` (x,y,z,theta,phi,r,roll,pitch,
+yaw -> {mu, sigma}, fitted on the normalised actions by ``SpatialActionTokenizer.fit_gaussians``) and
+``DIR/action_distributions.png`` (histograms of the normalised actions with the fitted Gaussians).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .lerobot_dataset import LeRobotDataset
+
+ACTION_DIM_NAMES = ("x", "y", "z", "roll", "pitch", "yaw", "gripper")
+STAT_NAMES = ("mean", "std", "min", "max", "q01", "q99")
+
+
+def default_action_mask(action_dim: int) -> list[bool]:
+    """Normalisation mask: every dim but the last (the gripper) is normalised."""
+    return [True] * (action_dim - 1) + [False]
+
+
+def array_statistics(values: np.ndarray) -> dict[str, list[float]]:
+    """{mean, std, min, max, q01, q99} over axis 0 of (N, D) ``values`` (float64 math, lists out)."""
+    x = np.asarray(values, dtype=np.float64).reshape(len(values), -1)
+    q01, q99 = np.quantile(x, [0.01, 0.99], axis=0)
+    return {
+        "mean": x.mean(0).tolist(),
+        "std": x.std(0).tolist(),
+        "min": x.min(0).tolist(),
+        "max": x.max(0).tolist(),
+        "q01": q01.tolist(),
+        "q99": q99.tolist(),
+    }
+
+
+def compute_statistics(
+    dataset: LeRobotDataset | Any | str | os.PathLike,
+    action_key: str = "action",
+    proprio_key: str | None = "observation.state",
+    mask: Sequence[bool] | None = None,
+) -> dict[str, Any]:
+    """Released-format statistics of one LeRobot dataset.
+
+    Returns:
+        {"action": {mean,std,min,max,q01,q99: [D], "mask": [D bools]}, "proprio": {...} (only when
+        ``proprio_key`` exists), "num_transitions": frames, "num_trajectories": episodes}.
+    """
+    ds = getattr(dataset, "ds", dataset)  # a SpatialVLAFrameDataset holds its LeRobotDataset as .ds
+    ds = ds if isinstance(ds, LeRobotDataset) else LeRobotDataset(ds)
+    actions = ds.column(action_key).reshape(ds.num_frames, -1)
+    mask = default_action_mask(actions.shape[1]) if mask is None else [bool(m) for m in mask]
+    if len(mask) != actions.shape[1]:
+        raise ValueError(f"mask has {len(mask)} entries for {actions.shape[1]} action dims")
+    out: dict[str, Any] = {"action": array_statistics(actions) | {"mask": mask}}
+    if proprio_key is not None and proprio_key in ds.features:
+        out["proprio"] = array_statistics(ds.column(proprio_key).reshape(ds.num_frames, -1))
+    out["num_transitions"] = int(ds.num_frames)
+    out["num_trajectories"] = int(ds.num_episodes)
+    return out
+
+
+def normalize_actions(actions: np.ndarray, action_stats: Mapping[str, Any]) -> np.ndarray:
+    """SPEC 4 normalisation of raw actions (..., D) -> float32 (..., D).
+
+    Masked dims: a_n = 2 (a - q01) / (q99 - q01) - 1 clipped to [-1, 1] (a zero range maps to 0).
+    Unmasked dims (gripper): not normalised, binarised (>= 0.5 -> 1 else 0).
+    """
+    a = np.asarray(actions, dtype=np.float64)
+    q01 = np.asarray(action_stats["q01"], dtype=np.float64)
+    q99 = np.asarray(action_stats["q99"], dtype=np.float64)
+    mask = np.asarray(action_stats.get("mask", default_action_mask(a.shape[-1])), dtype=bool)
+    span = q99 - q01
+    safe = np.where(span > 0, span, 1.0)
+    norm = np.where(span > 0, 2.0 * (a - q01) / safe - 1.0, 0.0)
+    norm = np.clip(norm, -1.0, 1.0)
+    grip = (a >= 0.5).astype(np.float64)
+    return np.where(mask, norm, grip).astype(np.float32)
+
+
+def fit_grid_gaussians(actions_raw: np.ndarray, stats: Mapping[str, Any]) -> dict[str, dict[str, float]]:
+    """Normalise raw actions (N, 7) with ``stats`` (released format or its "action" entry) and fit the
+    grid Gaussians with ``SpatialActionTokenizer.fit_gaussians`` (polar conversion happens there)."""
+    from ..action_tokenizer import SpatialActionTokenizer
+
+    action_stats = stats["action"] if "action" in stats else stats
+    actions_raw = np.asarray(actions_raw)
+    if actions_raw.shape[-1] != 7:
+        raise ValueError(f"grid Gaussians need 7-D actions (xyz, rpy, gripper), got {actions_raw.shape}")
+    actions_norm = normalize_actions(actions_raw.reshape(-1, 7), action_stats)
+    gs = SpatialActionTokenizer.fit_gaussians(actions_norm)
+    return {k: {"mu": float(v["mu"]), "sigma": float(v["sigma"])} for k, v in gs.items()}
+
+
+def plot_action_distributions(
+    actions_norm: np.ndarray,
+    gaussians: Mapping[str, Mapping[str, float]],
+    path: str | os.PathLike,
+    title: str = "",
+) -> None:
+    """Histograms of normalised actions (x..gripper) and polar theta/phi/r with fitted N(mu, sigma)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ..action_tokenizer import xyz_to_polar
+
+    polar = np.stack([np.asarray(v) for v in xyz_to_polar(actions_norm[:, :3].astype(np.float64))], 1)
+    panels = [(n, actions_norm[:, i]) for i, n in enumerate(ACTION_DIM_NAMES)]
+    panels += [(n, polar[:, i]) for i, n in enumerate(("theta", "phi", "r"))]
+    fig, axes = plt.subplots(2, 5, figsize=(18, 6.5))
+    for ax, (name, v) in zip(axes.ravel(), panels):
+        ax.hist(v, bins=60, density=True, color="#7aa6c2", alpha=0.85)
+        g = gaussians.get(name)
+        if g is not None and g["sigma"] > 0:
+            lo, hi = float(v.min()), float(v.max())
+            pad = 0.1 * (hi - lo + 1e-6)
+            xs = np.linspace(lo - pad, hi + pad, 300)
+            pdf = np.exp(-0.5 * ((xs - g["mu"]) / g["sigma"]) ** 2) / (g["sigma"] * np.sqrt(2 * np.pi))
+            ax.plot(xs, pdf, "r-", lw=1.5, label=f"N({g['mu']:.2f}, {g['sigma']:.2f})")
+            ax.legend(fontsize=8)
+        ax.set_title(name)
+    fig.suptitle(f"normalised action distributions {title}".strip())
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``spatialvla-stats DATASET --out DIR [--key NAME]``."""
+    p = argparse.ArgumentParser(prog="spatialvla-stats", description=__doc__.splitlines()[0])
+    p.add_argument("dataset", help="LeRobot v3.0 dataset root")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--key", default=None, help="dataset key in statistics.json (default: folder name)")
+    p.add_argument("--action-key", default="action")
+    p.add_argument("--proprio-key", default="observation.state")
+    args = p.parse_args(argv)
+
+    from tqdm.auto import tqdm
+
+    steps = tqdm(total=4, desc="spatialvla-stats", disable=None)
+    ds = LeRobotDataset(args.dataset)
+    key = args.key or Path(args.dataset).resolve().name
+    stats = compute_statistics(ds, action_key=args.action_key, proprio_key=args.proprio_key)
+    steps.update()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "statistics.json").write_text(json.dumps({key: stats}, indent=2))
+    actions = ds.column(args.action_key).reshape(ds.num_frames, -1)
+    gs = fit_grid_gaussians(actions, stats)
+    steps.update()
+    (out / "gaussians.json").write_text(json.dumps(gs, indent=4))
+    steps.update()
+    plot_action_distributions(
+        normalize_actions(actions, stats["action"]), gs, out / "action_distributions.png", key
+    )
+    steps.update()
+    steps.close()
+    print(json.dumps({"key": key, "out": str(out), "num_transitions": stats["num_transitions"]}))
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())
