@@ -1,0 +1,160 @@
+"""Benchmark Ego3D: back-projection + frequency encoding + MLP, and ZoeDepth per image (tiny config).
+
+Run ``python bench/bench_ego3d.py``; prints one JSON object. ZoeDepth uses the fixture's
+``vision_zoe_config`` when ``$SPATIALVLA_SHARED/fixtures/official_a`` exists, else the same tiny
+two-head config written out here (random weights: timing only).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import torch
+from spatialvla.ego3d import Ego3DPositionEncoding, ZoeDepthEstimator, backproject_patches, estimate_depth
+
+TINY_ZOE_CONFIG = {
+    "backbone_config": {
+        "model_type": "beit",
+        "hidden_size": 32,
+        "num_hidden_layers": 4,
+        "num_attention_heads": 2,
+        "intermediate_size": 64,
+        "image_size": 384,
+        "patch_size": 16,
+        "out_features": ["stage1", "stage2", "stage3", "stage4"],
+        "out_indices": [1, 2, 3, 4],
+        "use_relative_position_bias": True,
+        "use_absolute_position_embeddings": False,
+        "layer_scale_init_value": 0.1,
+        "reshape_hidden_states": False,
+        "hidden_act": "gelu",
+        "layer_norm_eps": 1e-12,
+    },
+    "backbone_hidden_size": 32,
+    "bin_configurations": [
+        {"max_depth": 10.0, "min_depth": 0.001, "n_bins": 64, "name": "nyu"},
+        {"max_depth": 80.0, "min_depth": 0.001, "n_bins": 64, "name": "kitti"},
+    ],
+    "bin_embedding_dim": 16,
+    "bottleneck_features": 16,
+    "fusion_hidden_size": 16,
+    "neck_hidden_sizes": [8, 16, 32, 32],
+    "num_attractors": [16, 8, 4, 1],
+    "num_patch_transformer_layers": 4,
+    "num_relative_features": 8,
+    "patch_transformer_hidden_size": 128,
+    "patch_transformer_intermediate_size": 128,
+    "patch_transformer_num_attention_heads": 4,
+    "readout_type": "project",
+    "reassemble_factors": [4, 2, 1, 0.5],
+}
+
+
+def _zoe_config_dict() -> tuple[dict, str]:
+    shared = Path(os.environ.get("SPATIALVLA_SHARED", Path(__file__).resolve().parents[1].parent / "shared"))
+    cfg_path = shared / "fixtures" / "official_a" / "checkpoint" / "config.json"
+    if cfg_path.exists():
+        return json.loads(cfg_path.read_text())["vision_zoe_config"], "fixture official_a vision_zoe_config"
+    return TINY_ZOE_CONFIG, "built-in tiny two-head config"
+
+
+def _time(fn, repeats: int, warmup: int = 1) -> list[float]:
+    for _ in range(warmup):
+        fn()
+    out = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t0)
+    return out
+
+
+def bench_encoding(batch: int, hidden: int, repeats: int, dtype: torch.dtype) -> dict:
+    gen = torch.Generator().manual_seed(0)
+    depth_m = torch.rand(batch, 1, 224, 224, generator=gen) * 3 + 0.3
+    K_224 = torch.tensor([[218.26, 0.0, 111.83], [0.0, 291.01, 111.79], [0.0, 0.0, 1.0]])
+    module = Ego3DPositionEncoding(reso=2, hidden_size=hidden, n_freqs=8).to(dtype)
+
+    def backproject():
+        return backproject_patches(depth_m, K_224)
+
+    points_cam = backproject()
+
+    def encode():
+        return module.frequency_encoding(points_cam)
+
+    feats = encode()
+
+    def mlp():
+        return module.position_embedding_head(feats.to(dtype))
+
+    def total():
+        return module(backproject_patches(depth_m, K_224))
+
+    with torch.no_grad():
+        parts = {
+            name: statistics.median(_time(fn, repeats))
+            for name, fn in [
+                ("backproject", backproject),
+                ("encoding", encode),
+                ("mlp", mlp),
+                ("total", total),
+            ]
+        }
+    return {
+        "batch": batch,
+        "image_hw": [224, 224],
+        "hidden_size": hidden,
+        "mlp_in_features": module.in_features,
+        "dtype": str(dtype).replace("torch.", ""),
+        "median_ms": {k: round(v * 1e3, 3) for k, v in parts.items()},
+        "total_ms_per_image": round(parts["total"] * 1e3 / batch, 4),
+    }
+
+
+def bench_zoedepth(batch: int, repeats: int) -> dict:
+    cfg, source = _zoe_config_dict()
+    torch.manual_seed(0)
+    estimator = ZoeDepthEstimator.from_config_dict(cfg)
+    pixels = torch.rand(batch, 3, 224, 224, generator=torch.Generator().manual_seed(1))
+    out = {"config": source, "params": sum(p.numel() for p in estimator.parameters())}
+    for b in sorted({1, batch}):
+        times = _time(lambda b=b: estimate_depth(estimator.vision_zoe_model, pixels[:b]), repeats)
+        out[f"batch_{b}_ms_per_image"] = round(statistics.median(times) * 1e3 / b, 2)
+    return out
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--batch", type=int, default=32)
+    parser.add_argument("--hidden", type=int, default=1152, help="released Ego3D MLP width")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--zoe-batch", type=int, default=4)
+    parser.add_argument("--zoe-repeats", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=None)
+    args = parser.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    result = {
+        "bench": "ego3d",
+        "device": "cpu",
+        "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+        "cpu_count": os.cpu_count(),
+        "machine": platform.machine(),
+        "load_average_1min_at_start": round(os.getloadavg()[0], 2),
+        "ego3d_float32": bench_encoding(args.batch, args.hidden, args.repeats, torch.float32),
+        "ego3d_bfloat16_mlp": bench_encoding(args.batch, args.hidden, args.repeats, torch.bfloat16),
+        "zoedepth_tiny": bench_zoedepth(args.zoe_batch, args.zoe_repeats),
+    }
+    print(json.dumps(result, indent=1))
+
+
+if __name__ == "__main__":
+    main()
