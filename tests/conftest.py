@@ -1,0 +1,98 @@
+"""Shared test fixtures: the path to ``shared/`` (fixtures), and tiny random SpatialVLA configs/models.
+
+``SPATIALVLA_SHARED`` overrides the location of the shared folder (default: ``<repo>/../shared``); tests
+that need ``shared/fixtures/official_a`` skip with a clear reason when it is absent.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+SHARED_DIR = Path(os.environ.get("SPATIALVLA_SHARED", Path(__file__).resolve().parents[1].parent / "shared"))
+FIXTURE_DIR = SHARED_DIR / "fixtures" / "official_a"
+FIXTURE_CHECKPOINT = FIXTURE_DIR / "checkpoint"
+
+requires_fixture = pytest.mark.skipif(
+    not (FIXTURE_CHECKPOINT / "model.safetensors").exists(),
+    reason=f"fixture {FIXTURE_DIR} not found (set SPATIALVLA_SHARED to the folder holding fixtures/official_a)",
+)
+
+
+@pytest.fixture(scope="session")
+def shared_dir() -> Path:
+    return SHARED_DIR
+
+
+@pytest.fixture(scope="session")
+def fixture_dir() -> Path:
+    if not FIXTURE_CHECKPOINT.exists():
+        pytest.skip(f"fixture {FIXTURE_DIR} not found (set SPATIALVLA_SHARED)")
+    return FIXTURE_DIR
+
+
+def make_tiny_config(**kwargs):
+    """A tiny random SpatialVLA config (the fixture's layout: vocab 1369, 130 action tokens 64/64/2).
+
+    ``use_vision_zoe`` defaults to False here (fast); pass ``use_vision_zoe=True`` for the two-head
+    ZoeDepth layout.
+    """
+    from spatialvla.configuration_spatialvla import SpatialVLAConfig
+
+    kwargs.setdefault("use_vision_zoe", False)
+    return SpatialVLAConfig.tiny(**kwargs)
+
+
+def make_tiny_model(seed: int = 0, **kwargs):
+    """A tiny random-init SpatialVLA model in eval mode (deterministic for a given ``seed``)."""
+    from spatialvla.modeling_spatialvla import SpatialVLAForConditionalGeneration
+
+    torch.manual_seed(seed)
+    model = SpatialVLAForConditionalGeneration(make_tiny_config(**kwargs)).eval()
+    # random weights are tiny by default; widen the LM head so greedy decoding has clear margins
+    with torch.no_grad():
+        model.language_model.lm_head.weight.normal_(0.0, 0.5)
+    return model
+
+
+def make_prompt_batch(config, lengths, seed: int = 0, with_image: bool = True):
+    """Left-padded prompts ``[256 x <image>][<bos>][words...][\\n]`` of the given text lengths.
+
+    Returns a dict of ``input_ids``, ``attention_mask`` (B, L), ``pixel_values`` (B,3,224,224) in [0,1],
+    ``intrinsic`` (B,3,3) and ``depth`` (B,1,224,224) metres.
+    """
+    rng = np.random.default_rng(seed)
+    n_img = 256 if with_image else 0
+    seqs = []
+    for n in lengths:
+        words = rng.integers(5, min(config.image_token_index, 80), size=n).tolist()
+        seqs.append([config.image_token_index] * n_img + [config.bos_token_id] + words + [4])
+    width = max(len(s) for s in seqs)
+    ids = np.full((len(seqs), width), config.pad_token_id, dtype=np.int64)
+    mask = np.zeros_like(ids)
+    for i, s in enumerate(seqs):
+        ids[i, width - len(s) :] = s
+        mask[i, width - len(s) :] = 1
+    b = len(lengths)
+    k = torch.tensor([[200.0, 0.0, 112.0], [0.0, 210.0, 111.0], [0.0, 0.0, 1.0]]).expand(b, 3, 3).clone()
+    return {
+        "input_ids": torch.from_numpy(ids),
+        "attention_mask": torch.from_numpy(mask),
+        "pixel_values": torch.from_numpy(rng.random((b, 3, 224, 224), dtype=np.float32)),
+        "intrinsic": k,
+        "depth": torch.from_numpy(rng.uniform(0.5, 3.0, size=(b, 1, 224, 224)).astype(np.float32)),
+    }
+
+
+@pytest.fixture
+def tiny_config_factory():
+    return make_tiny_config
+
+
+@pytest.fixture
+def tiny_model_factory():
+    return make_tiny_model
