@@ -25,6 +25,9 @@ _EXPORTS = {
     "SpatialVLAForConditionalGeneration": "modeling_spatialvla",
     "SpatialVLAProcessor": "processing_spatialvla",
     "build_tiny_tokenizer": "tiny_tokenizer",
+    "build_tiny_processor": "tiny_tokenizer",
+    "save_hub_folder": "hub",
+    "render_model_card": "hub",
 }
 
 __all__ = sorted(_EXPORTS)

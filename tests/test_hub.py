@@ -1,0 +1,65 @@
+"""Hub packaging: the model card's metadata and usage snippet, and the README demo."""
+
+from __future__ import annotations
+
+import json
+import re
+
+import numpy as np
+import pytest
+from huggingface_hub import ModelCard
+
+from spatialvla.examples import demo
+
+
+@pytest.fixture(scope="module")
+def hub_folder(tmp_path_factory):
+    return demo.build_and_save(tmp_path_factory.mktemp("hub") / "tiny")
+
+
+def test_card_metadata(hub_folder):
+    card = ModelCard.load(hub_folder / "README.md")
+    meta = card.data.to_dict()
+    assert meta["library_name"] == "transformers"
+    assert meta["pipeline_tag"] == "robotics"
+    assert {"robotics", "vision-language-action", "spatialvla"} <= set(meta["tags"])
+    assert "130 (translation 64 / rotation 64 / gripper 2)" in card.text
+    assert "`demo_robot`" in card.text
+
+
+def test_saved_folder_is_self_contained(hub_folder):
+    names = {p.name for p in hub_folder.iterdir()}
+    assert {"configuration_spatialvla.py", "modeling_spatialvla.py", "processing_spatialvla.py"} <= names
+    assert {"ego3d.py", "action_tokenizer.py"} <= names  # relative imports are copied too
+    config = json.loads((hub_folder / "config.json").read_text())
+    processor_config = json.loads((hub_folder / "processor_config.json").read_text())
+    assert config["auto_map"] == {
+        "AutoConfig": "configuration_spatialvla.SpatialVLAConfig",
+        "AutoModel": "modeling_spatialvla.SpatialVLAForConditionalGeneration",
+    }
+    assert processor_config["auto_map"]["AutoProcessor"] == "processing_spatialvla.SpatialVLAProcessor"
+
+
+def test_card_usage_snippet_runs_as_written(hub_folder):
+    text = (hub_folder / "README.md").read_text()
+    snippet = re.search(r"```python\n(.*?)```", text, re.S).group(1)
+    # the snippet names a user's image file: point it at the shipped example, nothing else changes
+    snippet = snippet.replace('"scene.png"', repr(str(demo.EXAMPLE_IMAGE)))
+    namespace: dict = {}
+    exec(compile(snippet, "model_card_snippet", "exec"), namespace)
+    actions = np.asarray(namespace["actions"])
+    assert actions.shape == (1, 4, 7)
+    assert np.isfinite(actions).all()
+    assert set(np.unique(actions[..., 6])) <= {0.0, 1.0}
+
+
+def test_demo_main_prints_a_chunk(tmp_path, capsys):
+    assert demo.main(["--out", str(tmp_path / "demo")]) == 0
+    out = capsys.readouterr().out
+    report = json.loads(out[out.index("{") :])
+    actions = np.asarray(report["actions"])
+    assert actions.shape == (4, 7) and np.isfinite(actions).all()
+    assert report["model_class"].endswith("modeling_spatialvla.SpatialVLAForConditionalGeneration")
+    assert report["model_class"].startswith("transformers_modules")  # loaded as remote code, not our package
+    ids = np.asarray(report["action_token_ids"])
+    assert ids.shape == (1, 12)
