@@ -17,6 +17,7 @@ import time
 
 import numpy as np
 import torch
+
 from spatialvla.train.data import SpatialVLAFrameDataset
 from spatialvla.train.lerobot_dataset import LeRobotDataset, pick_video_codec, write_synthetic_dataset
 

@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 import torch
+
 from spatialvla.ego3d import Ego3DPositionEncoding, ZoeDepthEstimator, backproject_patches, estimate_depth
 
 TINY_ZOE_CONFIG = {

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+
 from spatialvla.train.data import (
     AugmentConfig,
     MixtureDataset,

@@ -14,6 +14,7 @@ import torch
 import torch.nn.functional as F
 from hypothesis import given, settings
 from hypothesis import strategies as st
+
 from spatialvla import ego3d
 from spatialvla.ego3d import (
     ZOEDEPTH_KEY_MAPPING,

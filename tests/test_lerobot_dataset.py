@@ -14,6 +14,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from PIL import Image
+
 from spatialvla.train.lerobot_dataset import (
     LeRobotDataset,
     LeRobotWriter,

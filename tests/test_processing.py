@@ -17,6 +17,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from PIL import Image
+
 from spatialvla.action_tokenizer import SpatialActionTokenizer
 from spatialvla.processing_spatialvla import SpatialVLAProcessor, _place_rows, resize_depth, resize_depths
 from spatialvla.tiny_tokenizer import build_tiny_processor

@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+
 from spatialvla.train.lerobot_dataset import LeRobotDataset, write_synthetic_dataset
 from spatialvla.train.stats import compute_statistics, fit_grid_gaussians, main, normalize_actions
 

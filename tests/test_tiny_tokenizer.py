@@ -9,13 +9,14 @@ from pathlib import Path
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from transformers import AutoTokenizer
+
 from spatialvla.tiny_tokenizer import (
     DEFAULT_WORDS,
     action_token,
     build_tiny_tokenizer,
     normalise_words,
 )
-from transformers import AutoTokenizer
 
 SHARED = Path(os.environ.get("SPATIALVLA_SHARED", Path(__file__).resolve().parents[1].parent / "shared"))
 FIXTURE = SHARED / "fixtures" / "official_a"

@@ -1,0 +1,272 @@
+"""Shared pieces of the training scripts: arguments, datasets, processor/model construction, Trainer."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from transformers import TrainingArguments
+from transformers.trainer_utils import get_last_checkpoint
+
+from ..action_tokenizer import SpatialActionTokenizer
+from ..configuration_spatialvla import SpatialVLAConfig
+from ..modeling_spatialvla import SpatialVLAForConditionalGeneration
+from ..processing_spatialvla import SpatialVLAProcessor
+from ..tiny_tokenizer import build_tiny_processor
+from .collator import SpatialVLACollator
+from .data import MixtureDataset, SpatialVLAFrameDataset, load_mixture_weights
+from .lerobot_dataset import LeRobotDataset
+from .trainer import SpatialVLATrainer
+
+__all__ = [
+    "DataArguments",
+    "ModelArguments",
+    "build_frame_datasets",
+    "dataset_camera",
+    "register_datasets",
+    "build_train_dataset",
+    "fit_grids",
+    "tiny_model_and_processor",
+    "make_trainer",
+    "finalize_training_args",
+    "resolve_resume",
+]
+
+
+@dataclass
+class DataArguments:
+    """Where the training data is and how samples are made."""
+
+    dataset: list[str] = field(
+        default_factory=list,
+        metadata={
+            "help": "LeRobot v3 dataset roots after one --dataset, space separated, each optionally `KEY=ROOT` "
+            "(KEY names its statistics); two or more make a weighted mixture (--mixture, else uniform)"
+        },
+    )
+    mixture: str | None = field(
+        default=None,
+        metadata={
+            "help": "JSON of weights: {KEY: w} or pretrain_mixture.json layout {NAME: [[KEY, w], ...]}."
+        },
+    )
+    mixture_name: str | None = field(default=None, metadata={"help": "entry of a multi-mixture JSON"})
+    image_key: str | None = field(default=None, metadata={"help": "camera feature (default: first video)"})
+    depth_key: str | None = field(default=None, metadata={"help": "2-D depth feature (uint16 mm or metres)"})
+    intrinsic_feature: str | None = field(default=None, metadata={"help": "per-frame (3,3) K feature"})
+    intrinsics_json: str | None = field(
+        default=None,
+        metadata={"help": "intrinsics.json ({KEY: {intrinsic, height, width}}) for fixed cameras"},
+    )
+    action_key: str = field(default="action")
+    augment: bool = field(default=True, metadata={"help": "random-resized crop + colour jitter"})
+    samples_per_epoch: int | None = field(default=None)
+
+
+@dataclass
+class ModelArguments:
+    """Which model to start from."""
+
+    model: str | None = field(
+        default=None, metadata={"help": "SpatialVLA checkpoint folder to start from (omit with --tiny)"}
+    )
+    tiny: bool = field(default=False, metadata={"help": "start from a tiny random config (tests, demos)"})
+    tiny_depth_model: bool = field(default=False, metadata={"help": "tiny config with the ZoeDepth part"})
+    min_sigma: float = field(default=0.5, metadata={"help": "Gaussian sigma floor of the fitted grids"})
+    refit_grids: bool = field(
+        default=False,
+        metadata={
+            "help": "with --model: re-fit the grids on the data and re-grid both action-token tables "
+            "(default: keep the checkpoint's bin_policy; its action tokens are trained on those grids)"
+        },
+    )
+    attention_mode: str = field(default="causal", metadata={"help": "causal | prefix"})
+
+
+def parse_dataset_spec(spec: str) -> tuple[str, Path]:
+    """`KEY=ROOT` or `ROOT` -> (key, root); the key defaults to the folder name."""
+    key, sep, root = spec.partition("=")
+    if not sep:
+        key, root = Path(spec).name, spec
+    return key, Path(root)
+
+
+def build_frame_datasets(args: DataArguments, horizon: int, seed: int, train: bool = True):
+    """{key: SpatialVLAFrameDataset} for every ``--dataset`` (statistics computed per dataset)."""
+    if not args.dataset:
+        raise ValueError("give at least one --dataset ROOT (or KEY=ROOT)")
+    cameras = json.loads(Path(args.intrinsics_json).read_text()) if args.intrinsics_json else {}
+    out = {}
+    for spec in args.dataset:
+        key, root = parse_dataset_spec(spec)
+        out[key] = SpatialVLAFrameDataset(
+            LeRobotDataset(root),
+            dataset_key=key,
+            image_key=args.image_key,
+            depth_key=args.depth_key,
+            intrinsic_feature=args.intrinsic_feature,
+            intrinsic=cameras.get(key, cameras.get("default")),
+            action_key=args.action_key,
+            horizon=horizon,
+            train=train and args.augment,
+            seed=seed,
+        )
+    return out
+
+
+def build_train_dataset(frames: dict[str, SpatialVLAFrameDataset], args: DataArguments, seed: int):
+    """The one dataset, or the weighted mixture (weights from ``--mixture``, else uniform)."""
+    if len(frames) == 1 and args.mixture is None:
+        return next(iter(frames.values()))
+    if args.mixture:
+        weights = load_mixture_weights(json.loads(Path(args.mixture).read_text()), args.mixture_name)
+        weights = {k: w for k, w in weights.items() if k in frames}
+    else:
+        weights = dict.fromkeys(frames, 1.0)
+    return MixtureDataset(frames, weights, seed=seed, samples_per_epoch=args.samples_per_epoch)
+
+
+def pooled_actions_norm(frames: dict[str, SpatialVLAFrameDataset]) -> np.ndarray:
+    """(N, 7) normalised actions of all datasets (each with its own statistics)."""
+    return np.concatenate([d.actions_norm for d in frames.values()], axis=0)
+
+
+def fit_grids(actions_norm: np.ndarray, num_bins: dict | None, min_sigma: float) -> SpatialActionTokenizer:
+    """Adaptive grids from Gaussians fitted on the normalised (polar-converted inside) actions."""
+    gaussians = SpatialActionTokenizer.fit_gaussians(actions_norm)
+    return SpatialActionTokenizer.from_gaussians(gaussians, num_bins=num_bins, min_sigma=min_sigma)
+
+
+TINY_NUM_BINS = {
+    "translation": {"theta_bins": 4, "phi_bins": 8, "r_bins": 2},
+    "rotation": {"roll_bins": 4, "pitch_bins": 4, "yaw_bins": 4},
+    "gripper": 2,
+}
+
+
+def set_processor_grids(processor, action_tokenizer: SpatialActionTokenizer, min_sigma: float) -> None:
+    """Give ``processor`` new action grids: its tokenizer, saved ``bin_policy``, ``num_bins``, ``min_sigma``.
+
+    The number of action tokens must stay the same (the tokenizer's action tokens are fixed).
+    """
+    old = processor.action_tokenizer
+    if old is not None and old.vocab_size != action_tokenizer.vocab_size:
+        raise ValueError(
+            f"new grids have {action_tokenizer.vocab_size} action tokens, the processor's tokenizer "
+            f"{old.vocab_size}: re-gridding keeps the vocabulary, change num_bins only with a new tokenizer"
+        )
+    processor.action_tokenizer = action_tokenizer
+    processor.bin_policy = action_tokenizer.bin_policy
+    processor.action_config = {**processor.action_config, "num_bins": dict(action_tokenizer.num_bins)}
+    processor.min_sigma = float(min_sigma)
+
+
+def dataset_camera(frames: SpatialVLAFrameDataset) -> dict | None:
+    """The camera of a dataset as a processor ``intrinsic_config`` entry ({intrinsic, height, width}).
+
+    From the fixed K (``--intrinsics_json``), else the first frame's per-frame K feature; None when the
+    dataset has neither (the processor then keeps its own entry / "default").
+    """
+    h, w = (int(v) for v in frames.ds.features[frames.image_key]["shape"][:2])
+    if frames.fixed_K is not None:
+        k = np.asarray(frames.fixed_K, np.float64)
+    elif frames.intrinsic_feature is not None:
+        k = np.asarray(frames.ds.column(frames.intrinsic_feature)[0], np.float64).reshape(3, 3)
+    else:
+        return None
+    return {"intrinsic": k.tolist(), "height": h, "width": w}
+
+
+def register_datasets(processor, frames: dict[str, SpatialVLAFrameDataset]) -> None:
+    """Add every dataset's statistics and camera to ``processor`` under its key (saved in checkpoints)."""
+    for key, d in frames.items():
+        processor.add_statistics(key, d.statistics, intrinsic=dataset_camera(d))
+
+
+def instruction_words(frames: dict[str, SpatialVLAFrameDataset]) -> list[str]:
+    """Sorted lower-case words of every task string (the tiny tokenizer's vocabulary)."""
+    words: set[str] = set()
+    for d in frames.values():
+        for task in d.ds.tasks:
+            words.update(re.findall(r"\S+", str(task).lower()))
+    return sorted(words)
+
+
+def tiny_model_and_processor(
+    frames: dict[str, SpatialVLAFrameDataset],
+    action_tokenizer: SpatialActionTokenizer,
+    use_vision_zoe: bool = False,
+    attention_mode: str = "causal",
+    chunk: int = 4,
+):
+    """A tiny random SpatialVLA + processor whose tokenizer knows the datasets' words."""
+    statistics = {k: d.statistics for k, d in frames.items()}
+    processor = build_tiny_processor(
+        action_tokenizer, statistics, words=instruction_words(frames), action_chunk_size=chunk
+    )
+    n_action = action_tokenizer.vocab_size
+    config = SpatialVLAConfig.tiny(
+        use_vision_zoe=use_vision_zoe,
+        base_vocab_size=len(processor.tokenizer) - n_action,
+        action_slot_sizes=tuple(stop - start for start, stop in action_tokenizer.slot_ranges),
+        attention_mode=attention_mode,
+        action_chunk_size=chunk,
+    )
+    register_datasets(processor, frames)
+    model = SpatialVLAForConditionalGeneration(config)
+    return model, processor
+
+
+def load_model_and_processor(path: str | os.PathLike, dtype: torch.dtype | None = None):
+    """A SpatialVLA checkpoint folder (ours or the released layout) -> (model, processor)."""
+    model = SpatialVLAForConditionalGeneration.from_pretrained(path, dtype=dtype or torch.float32)
+    processor = SpatialVLAProcessor.from_pretrained(path)
+    return model, processor
+
+
+def finalize_training_args(args: TrainingArguments) -> TrainingArguments:
+    """Settings every SpatialVLA run needs: our collator's keys, loss-only evaluation."""
+    args.remove_unused_columns = False
+    args.prediction_loss_only = True
+    if args.label_names is None:
+        args.label_names = ["labels"]
+    return args
+
+
+def make_trainer(
+    model, processor, train_dataset, training_args: TrainingArguments, **kwargs
+) -> SpatialVLATrainer:
+    """``SpatialVLATrainer`` with our collator; the processor is saved into every checkpoint."""
+    record = bool(kwargs.pop("record_sample_index", False))
+    return SpatialVLATrainer(
+        model=model,
+        args=finalize_training_args(training_args),
+        data_collator=SpatialVLACollator(processor, keep_index=True),
+        train_dataset=train_dataset,
+        processing_class=processor,
+        record_sample_index=record,
+        **kwargs,
+    )
+
+
+def write_json(path: str | os.PathLike, obj: Any) -> None:
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(json.dumps(obj, indent=2, sort_keys=True))
+
+
+def resolve_resume(training_args: TrainingArguments) -> str | None:
+    """``--resume_from_checkpoint last`` -> the newest ``checkpoint-N`` in the output dir (None if none yet).
+
+    So one command line both starts a run and, re-run after a crash or SIGKILL, resumes it.
+    """
+    resume = training_args.resume_from_checkpoint
+    if resume in ("last", "latest", "True", "true"):
+        out = Path(training_args.output_dir)
+        return get_last_checkpoint(str(out)) if out.is_dir() else None
+    return resume

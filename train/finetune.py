@@ -1,0 +1,138 @@
+"""Post-training on a new robot: LoRA (default) or full fine-tuning, with spatial embedding adaptation.
+
+    python -m spatialvla.train.finetune --model runs/tiny --dataset myrobot=/data/myrobot \
+        --adapt_grids --output_dir runs/myrobot-lora --max_steps 200 --learning_rate 5e-4
+
+LoRA (peft, r=32, alpha=32 by default) goes on every ``nn.Linear`` of the SigLIP tower, the projector,
+the Gemma2 decoder and the Ego3D MLP, never on the frozen depth model nor the output head; the
+action-token table ``spatial_embed_tokens`` is trained in full (``modules_to_save``). ``--adapt_grids``
+re-fits the grids on the new data (``min_sigma`` 0 by default) and re-initialises the input *and* output
+action-token rows by trilinear interpolation from the old grids (SPEC 5); the new statistics are added
+to the processor under the dataset key. ``train/merge_lora.py`` writes a standalone checkpoint (it redoes
+the deterministic output-head re-gridding on the base model, so the adapter stays small).
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import torch
+from transformers import HfArgumentParser, TrainingArguments, set_seed
+
+from .common import (
+    DataArguments,
+    build_frame_datasets,
+    build_train_dataset,
+    fit_grids,
+    load_model_and_processor,
+    make_trainer,
+    pooled_actions_norm,
+    register_datasets,
+    resolve_resume,
+    set_processor_grids,
+)
+
+# Regex over module names: every Linear of these parts (peft matches it against the full name).
+LORA_TARGET_REGEX = (
+    r"^(vision_tower\..*\.(q_proj|k_proj|v_proj|out_proj|fc1|fc2)"
+    r"|multi_modal_projector\.linear"
+    r"|language_model\.model\..*\.(q_proj|k_proj|v_proj|o_proj|gate_proj|up_proj|down_proj)"
+    r"|position_embedding_3d\.position_embedding_head\.(0|3))$"
+)
+
+
+@dataclass
+class FinetuneArguments:
+    model: str = field(metadata={"help": "SpatialVLA checkpoint folder to fine-tune"})
+    full: bool = field(default=False, metadata={"help": "full fine-tuning instead of LoRA"})
+    lora_r: int = field(default=32)
+    lora_alpha: int = field(default=32)
+    lora_dropout: float = field(default=0.0)
+    adapt_grids: bool = field(default=False, metadata={"help": "spatial embedding adaptation (SPEC 5)"})
+    min_sigma: float = field(default=0.0, metadata={"help": "sigma floor of the re-fitted grids"})
+
+
+def regrid_action_rows(model, old, new, action_token_begin_idx: int) -> None:
+    """Re-initialise both action-token tables of ``model`` (in place) from grids ``old`` to ``new``.
+
+    Input rows (``spatial_embed_tokens``) and the output-head rows of the action tokens are trilinearly
+    interpolated with ``old.adapt_embeddings`` (SPEC 5). Deterministic, so ``merge_lora`` can redo it on
+    the base model instead of storing the whole output head in the adapter.
+    """
+    with torch.no_grad():
+        table = model.spatial_embed_tokens.weight
+        table.copy_(old.adapt_embeddings(new, table))
+        head = model.language_model.lm_head.weight
+        rows = slice(action_token_begin_idx, action_token_begin_idx + old.vocab_size)
+        head[rows] = old.adapt_embeddings(new, head[rows])
+
+
+def adapt_action_grids(model, processor, actions_norm, min_sigma: float = 0.0):
+    """Re-fit the grids on ``actions_norm`` (N,7), re-grid both action-token tables, update the processor.
+
+    Returns the new tokenizer.
+    """
+    old = processor.action_tokenizer
+    new = fit_grids(actions_norm, old.num_bins, min_sigma)
+    regrid_action_rows(model, old, new, processor.action_token_begin_idx)
+    set_processor_grids(processor, new, min_sigma)
+    return new
+
+
+def apply_lora(model, args: FinetuneArguments):
+    """Wrap ``model`` in a peft LoRA model (see module docstring for the targets)."""
+    from peft import LoraConfig, get_peft_model
+
+    config = LoraConfig(
+        r=args.lora_r,
+        lora_alpha=args.lora_alpha,
+        lora_dropout=args.lora_dropout,
+        target_modules=LORA_TARGET_REGEX,
+        modules_to_save=["spatial_embed_tokens"],
+        bias="none",
+    )
+    return get_peft_model(model, config)
+
+
+def count_parameters(model) -> dict[str, int]:
+    trainable = sum(p.numel() for p in model.parameters() if p.requires_grad)
+    total = sum(p.numel() for p in model.parameters())
+    return {"trainable": int(trainable), "total": int(total)}
+
+
+def build(ft_args: FinetuneArguments, data_args: DataArguments, training_args: TrainingArguments):
+    model, processor = load_model_and_processor(ft_args.model)
+    chunk = processor.action_chunk_size
+    frames = build_frame_datasets(data_args, horizon=chunk, seed=training_args.seed)
+    register_datasets(processor, frames)
+    if ft_args.adapt_grids:
+        adapt_action_grids(model, processor, pooled_actions_norm(frames), ft_args.min_sigma)
+    model.freeze_text_embeddings()
+    model.freeze_depth_model()
+    if not ft_args.full:
+        set_seed(training_args.seed)  # LoRA A matrices are random-initialised
+        model = apply_lora(model, ft_args)
+    trainer = make_trainer(
+        model, processor, build_train_dataset(frames, data_args, training_args.seed), training_args
+    )
+    return trainer, processor
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = HfArgumentParser((FinetuneArguments, DataArguments, TrainingArguments))
+    ft_args, data_args, training_args = parser.parse_args_into_dataclasses(
+        args=list(argv) if argv is not None else None
+    )
+    trainer, processor = build(ft_args, data_args, training_args)
+    print({"parameters": count_parameters(trainer.model)}, flush=True)
+    trainer.train(resume_from_checkpoint=resolve_resume(training_args))
+    trainer.save_model(training_args.output_dir)
+    if trainer.is_world_process_zero():
+        processor.save_pretrained(training_args.output_dir)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,73 @@
+"""Merge a LoRA fine-tuning run into a standalone SpatialVLA checkpoint.
+
+    python -m spatialvla.train.merge_lora --adapter runs/myrobot-lora --out runs/myrobot-merged
+
+The adapter folder is a ``train/finetune.py`` output (peft adapter + processor); its base model path is
+read from ``adapter_config.json`` (override with ``--base``). The result loads with
+``AutoModel.from_pretrained(out, trust_remote_code=True)`` and needs no peft.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import torch
+
+from ..hub import save_hub_folder
+from ..modeling_spatialvla import SpatialVLAForConditionalGeneration
+from ..processing_spatialvla import SpatialVLAProcessor
+from .finetune import regrid_action_rows
+
+
+def load_lora_model(adapter_dir: str | Path, base_dir: str | Path | None = None):
+    """(peft model, processor) of a ``finetune.py`` LoRA run, ready for inference or merging.
+
+    When the run re-fitted the grids (its processor's ``bin_policy`` differs from the base's), the base
+    output-head action rows are re-gridded first, exactly as ``finetune.py`` did before training.
+    """
+    from peft import PeftModel
+
+    adapter_dir = Path(adapter_dir)
+    if base_dir is None:
+        base_dir = json.loads((adapter_dir / "adapter_config.json").read_text())["base_model_name_or_path"]
+    base = SpatialVLAForConditionalGeneration.from_pretrained(base_dir, dtype=torch.float32)
+    base_processor = SpatialVLAProcessor.from_pretrained(base_dir)
+    processor = SpatialVLAProcessor.from_pretrained(adapter_dir)
+    if base_processor.bin_policy != processor.bin_policy:
+        regrid_action_rows(
+            base,
+            base_processor.action_tokenizer,
+            processor.action_tokenizer,
+            processor.action_token_begin_idx,
+        )
+    return PeftModel.from_pretrained(base, adapter_dir), processor
+
+
+def merge(adapter_dir: str | Path, base_dir: str | Path | None = None):
+    """(merged model, processor): base weights + LoRA deltas + the adapter's action-token table."""
+    peft_model, processor = load_lora_model(adapter_dir, base_dir)
+    return peft_model.merge_and_unload(), processor
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "--adapter", required=True, help="finetune.py output folder (LoRA adapter + processor)"
+    )
+    parser.add_argument("--base", default=None, help="base checkpoint (default: from adapter_config.json)")
+    parser.add_argument("--out", required=True, help="folder of the standalone checkpoint")
+    args = parser.parse_args(argv)
+    model, processor = merge(args.adapter, args.base)
+    save_hub_folder(model, processor, args.out, title="SpatialVLA (LoRA merged)")
+    print(json.dumps({"merged": str(args.out)}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

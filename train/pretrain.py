@@ -1,0 +1,84 @@
+"""Pre-training (or training from scratch) with the HF Trainer on LeRobot v3 datasets.
+
+    python -m spatialvla.train.pretrain --tiny --dataset bridge=/data/bridge_lerobot \
+        --output_dir runs/tiny --max_steps 300 --per_device_train_batch_size 8 --learning_rate 1e-3
+
+Recipe (SPEC 9 / paper): frozen text embeddings and depth model, grids from Gaussians fitted on the
+normalised data with ``min_sigma`` 0.5, the dataset mixture, AdamW, linear schedule. Every checkpoint
+folder holds the model *and* the processor (statistics, bin policy, intrinsics), loads through
+``AutoModel`` / ``AutoProcessor`` with ``trust_remote_code=True`` and resumes with
+``--resume_from_checkpoint`` (``last`` = the newest in ``--output_dir``). Scale out with ``torchrun`` or
+``accelerate launch`` (see ``train/configs``).
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Sequence
+
+from transformers import HfArgumentParser, TrainingArguments, set_seed
+
+from .common import (
+    TINY_NUM_BINS,
+    DataArguments,
+    ModelArguments,
+    build_frame_datasets,
+    build_train_dataset,
+    fit_grids,
+    load_model_and_processor,
+    make_trainer,
+    pooled_actions_norm,
+    register_datasets,
+    resolve_resume,
+    tiny_model_and_processor,
+)
+
+
+def build(model_args: ModelArguments, data_args: DataArguments, training_args: TrainingArguments):
+    """(trainer, processor) for a pre-training run."""
+    chunk = 4
+    if model_args.tiny and not model_args.tiny_depth_model and data_args.depth_key is None:
+        raise ValueError(
+            "--tiny has no depth model: give --depth_key (sensor depth) or add --tiny_depth_model (tiny ZoeDepth)"
+        )
+    set_seed(training_args.seed)  # the tiny model's random init is part of the run's seed
+    frames = build_frame_datasets(data_args, horizon=chunk, seed=training_args.seed)
+    actions_norm = pooled_actions_norm(frames)
+    if model_args.tiny:
+        grids = fit_grids(actions_norm, TINY_NUM_BINS, model_args.min_sigma)
+        model, processor = tiny_model_and_processor(
+            frames, grids, model_args.tiny_depth_model, model_args.attention_mode, chunk
+        )
+    elif model_args.model:
+        model, processor = load_model_and_processor(model_args.model)
+        if model_args.refit_grids:  # new grids: re-grid the trained action rows too (SPEC 5)
+            from .finetune import adapt_action_grids
+
+            adapt_action_grids(model, processor, actions_norm, model_args.min_sigma)
+        register_datasets(processor, frames)
+    else:
+        raise ValueError("give --model CHECKPOINT_DIR or --tiny")
+    model.freeze_text_embeddings()
+    model.freeze_depth_model()
+    trainer = make_trainer(
+        model, processor, build_train_dataset(frames, data_args, training_args.seed), training_args
+    )
+    return trainer, processor
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = HfArgumentParser((ModelArguments, DataArguments, TrainingArguments))
+    model_args, data_args, training_args = parser.parse_args_into_dataclasses(
+        args=list(argv) if argv is not None else None
+    )
+    trainer, processor = build(model_args, data_args, training_args)
+    print(trainer.model.trainable_parameter_summary(), flush=True)
+    trainer.train(resume_from_checkpoint=resolve_resume(training_args))
+    trainer.save_model(training_args.output_dir)
+    if trainer.is_world_process_zero():
+        processor.save_pretrained(training_args.output_dir)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

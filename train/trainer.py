@@ -1,0 +1,119 @@
+"""``SpatialVLATrainer``: the HF ``Trainer`` plus action-token metrics accumulated on the device.
+
+Accuracy and L1 are summed into device tensors every step and read back (one host sync, reduced across
+processes) only when the Trainer logs, so the training loop never waits on ``.item()``.
+"""
+
+from __future__ import annotations
+
+import torch
+from transformers import Trainer
+
+__all__ = ["SpatialVLATrainer", "action_token_metrics"]
+
+IGNORE_INDEX = -100
+
+
+def action_token_metrics(
+    logits_sup: torch.Tensor, labels: torch.Tensor, action_tokenizer, action_token_begin_idx: int
+) -> torch.Tensor:
+    """Sums for the action-token metrics of one batch, on the logits' device.
+
+    Args:
+        logits_sup: (N, V) logits at the supervised positions (batch-major, as the model returns them
+            with ``labels``), i.e. rows predicting ``labels[:, 1:][labels[:, 1:] != -100]``.
+        labels: (B, L) int64 with -100 off the supervised positions.
+        action_tokenizer: grid tokenizer (``slot_ranges``, ``vocab_size``, torch ``decode``).
+        action_token_begin_idx: absolute id of action offset 0.
+
+    Returns:
+        (4,) float32 ``[correct_tokens, action_tokens, l1_sum, l1_count]``: greedy prediction within each
+        target's slot (as constrained decoding would pick), and the L1 distance in normalised action space
+        between the decoded predicted and target steps (all 7 dims).
+    """
+    targets = labels[:, 1:][labels[:, 1:] != IGNORE_INDEX].to(logits_sup.device)
+    begin, vocab = action_token_begin_idx, action_tokenizer.vocab_size
+    offsets = targets - begin
+    is_action = (offsets >= 0) & (offsets < vocab)
+    action_logits = logits_sup[is_action, begin : begin + vocab].float()
+    target_off = offsets[is_action]
+    starts = torch.as_tensor([s for s, _ in action_tokenizer.slot_ranges], device=target_off.device)
+    stops = torch.as_tensor([e for _, e in action_tokenizer.slot_ranges], device=target_off.device)
+    slot = torch.bucketize(target_off, stops, right=True)  # index of the slot holding each target
+    cols = torch.arange(vocab, device=target_off.device)
+    in_slot = (cols >= starts[slot, None]) & (cols < stops[slot, None])
+    pred_off = action_logits.masked_fill(~in_slot, float("-inf")).argmax(dim=-1)
+    correct = (pred_off == target_off).sum()
+    n_tok = target_off.numel()
+    per_step = action_tokenizer.tokens_per_step
+    sums = torch.zeros(4, device=logits_sup.device)
+    sums[0], sums[1] = correct.float(), float(n_tok)
+    if n_tok and n_tok % per_step == 0:
+        pred_actions = action_tokenizer.decode(pred_off.view(-1, per_step))
+        target_actions = action_tokenizer.decode(target_off.view(-1, per_step))
+        diff = (pred_actions.float() - target_actions.float()).abs()
+        sums[2], sums[3] = diff.sum(), float(diff.numel())
+    return sums
+
+
+class SpatialVLATrainer(Trainer):
+    """Trainer that reports ``action_accuracy`` and ``action_l1`` (train and eval).
+
+    ``processing_class`` must be a ``SpatialVLAProcessor`` (it holds the grid tokenizer). A collator key
+    ``sample_index`` is removed before the forward pass (``record_sample_index`` keeps the list seen,
+    in order, for data-order checks).
+    """
+
+    def __init__(self, *args, record_sample_index: bool = False, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.record_sample_index = record_sample_index
+        self.seen_sample_index: list[int] = []
+        self._metric_sums = {"train": None, "eval": None}
+
+    def _get_train_sampler(self, train_dataset=None):
+        """A ``MixtureDataset`` is read in stream order: epoch ``e`` yields positions ``e*len .. (e+1)*len``.
+
+        Mixture positions are already i.i.d. weighted draws, so no shuffle is needed, and offsetting by the
+        epoch gives every epoch fresh draws and fresh augmentation (the Trainer's ``RandomSampler`` would
+        replay positions ``0..len`` every epoch). The sampler's resumable state is *not* used: on resume the
+        Trainer skips the already-trained batches of the epoch itself (``set_epoch`` restarts the
+        sampler at the epoch start), and under DDP accelerate shards the batches across ranks.
+        """
+        from .data import MixtureDataset, MixtureSampler
+
+        dataset = self.train_dataset if train_dataset is None else train_dataset
+        if isinstance(dataset, MixtureDataset):
+            return MixtureSampler(dataset, rank=0, world_size=1)
+        return super()._get_train_sampler(dataset)
+
+    def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
+        sample_index = inputs.pop("sample_index", None)
+        if self.record_sample_index and sample_index is not None and model.training:
+            self.seen_sample_index.extend(sample_index.tolist())
+        loss, outputs = super().compute_loss(
+            model, inputs, return_outputs=True, num_items_in_batch=num_items_in_batch
+        )
+        labels = inputs.get("labels")
+        if labels is not None and outputs.get("logits") is not None:
+            with torch.no_grad():
+                proc = self.processing_class
+                sums = action_token_metrics(
+                    outputs["logits"].detach(), labels, proc.action_tokenizer, proc.action_token_begin_idx
+                )
+            phase = "train" if model.training else "eval"
+            acc = self._metric_sums[phase]
+            self._metric_sums[phase] = sums if acc is None else acc + sums
+        return (loss, outputs) if return_outputs else loss
+
+    def log(self, logs: dict[str, float], start_time: float | None = None) -> None:
+        phase = "eval" if any(k.startswith("eval_") for k in logs) else "train"
+        sums = self._metric_sums[phase]
+        if sums is not None and ("loss" in logs or phase == "eval"):
+            total = self.accelerator.reduce(sums, reduction="sum").tolist()
+            prefix = "eval_" if phase == "eval" else ""
+            if total[1] > 0:
+                logs[f"{prefix}action_accuracy"] = total[0] / total[1]
+            if total[3] > 0:
+                logs[f"{prefix}action_l1"] = total[2] / total[3]
+            self._metric_sums[phase] = None
+        super().log(logs, start_time)
