@@ -41,7 +41,6 @@ from typing import Any
 
 import numpy as np
 import torch
-from scipy.stats import norm
 
 __all__ = [
     "DEFAULT_NUM_BINS",
@@ -149,6 +148,10 @@ def gaussian_edges(mu: float, sigma: float, lo: float, hi: float, num_bins: int)
             stacklevel=3,
         )
         return _uniform_edges(lo, hi, num_bins)
+    try:  # scipy is needed to fit grids, not to load them: remote-code checkpoints must not require it
+        from scipy.stats import norm
+    except ImportError as err:
+        raise ImportError("Gaussian grids need scipy: pip install scipy") from err
     dist = norm(loc=mu, scale=sigma)
     edges = np.clip(dist.ppf(np.linspace(dist.cdf(lo), dist.cdf(hi), num_bins + 1)), lo, hi)
     if _is_strictly_increasing(edges):

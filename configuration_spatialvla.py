@@ -15,6 +15,7 @@ This is a ``trust_remote_code`` Hub file: it imports only transformers and (rela
 from __future__ import annotations
 
 import copy
+import warnings
 from typing import Any, ClassVar
 
 from transformers import Gemma2Config, PretrainedConfig, SiglipVisionConfig, ZoeDepthConfig
@@ -182,6 +183,13 @@ class SpatialVLAConfig(PretrainedConfig):
             return tuple(int(s) for s in self.action_slot_sizes)
         n_g = 2
         n_t = (self.spatial_token_num - n_g) // 2
+        warnings.warn(
+            f"config has no action_slot_sizes: assuming the released split {n_t}/{self.spatial_token_num - n_g - n_t}"
+            f"/{n_g} (translation/rotation/gripper) of {self.spatial_token_num} action tokens; pass "
+            "processor= or action_tokenizer= to predict_action to use the checkpoint's bin_policy instead",
+            UserWarning,
+            stacklevel=2,
+        )
         return (n_t, self.spatial_token_num - n_g - n_t, n_g)
 
     def get_slot_ranges(self) -> tuple[tuple[int, int], ...]:

@@ -584,8 +584,11 @@ def plot_depth_and_points(
     back-projection (sub-sampled to ``max_points``) plus the model's sub-patch points (black dots) when
     H, W are multiples of ``patch_size``. Returns the path.
     """
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure  # no pyplot: no global backend / figure state
+    try:  # optional: a checkpoint loaded as remote code must not require matplotlib
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure  # no pyplot: no global backend / figure state
+    except ImportError as err:
+        raise ImportError("plot_depth_and_points needs matplotlib: pip install matplotlib") from err
 
     img = _to_numpy64(image)
     if img.ndim == 3 and img.shape[0] == 3 and img.shape[-1] != 3:

@@ -115,6 +115,7 @@ def save_hub_folder(
     """
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
+    _sync_slot_sizes(model.config, processor.action_tokenizer)
     model.save_pretrained(folder)
     processor.save_pretrained(folder)
     tokenizer = processor.action_tokenizer
@@ -133,6 +134,20 @@ def save_hub_folder(
     (folder / "README.md").write_text(card)
     _check_auto_maps(folder)
     return folder
+
+
+def _sync_slot_sizes(config, action_tokenizer) -> None:
+    """Write the processor's slot sizes into the model config (so ``predict_action`` needs no processor);
+    raise when the two disagree."""
+    sizes = [stop - start for start, stop in action_tokenizer.slot_ranges]
+    if sum(sizes) != config.spatial_token_num:
+        raise ValueError(
+            f"processor grids have {sum(sizes)} action tokens, the model {config.spatial_token_num}"
+        )
+    current = getattr(config, "action_slot_sizes", None)
+    if current is not None and [int(s) for s in current] != sizes:
+        raise ValueError(f"model action_slot_sizes {list(current)} differ from the processor grids {sizes}")
+    config.action_slot_sizes = sizes
 
 
 def _check_auto_maps(folder: Path) -> None:

@@ -63,3 +63,34 @@ def test_demo_main_prints_a_chunk(tmp_path, capsys):
     assert report["model_class"].startswith("transformers_modules")  # loaded as remote code, not our package
     ids = np.asarray(report["action_token_ids"])
     assert ids.shape == (1, 12)
+
+
+def _tiny_pair(slot_sizes):
+    from spatialvla import SpatialActionTokenizer, SpatialVLAConfig, SpatialVLAForConditionalGeneration
+    from spatialvla.tiny_tokenizer import build_tiny_processor
+
+    grids = SpatialActionTokenizer.from_gaussians(demo.DEMO_GAUSSIANS, num_bins=demo.DEMO_NUM_BINS)
+    processor = build_tiny_processor(grids, demo.DEMO_STATISTICS, words=demo.DEMO_WORDS)
+    config = SpatialVLAConfig.tiny(
+        use_vision_zoe=False,
+        base_vocab_size=len(processor.tokenizer) - grids.vocab_size,
+        action_slot_sizes=slot_sizes,
+    )
+    return SpatialVLAForConditionalGeneration(config), processor
+
+
+def test_save_writes_the_processor_slot_sizes_into_the_config(tmp_path):
+    from spatialvla.hub import save_hub_folder
+
+    model, processor = _tiny_pair((64, 64, 2))
+    model.config.action_slot_sizes = None  # as in a released config.json
+    save_hub_folder(model, processor, tmp_path / "m")
+    assert json.loads((tmp_path / "m" / "config.json").read_text())["action_slot_sizes"] == [64, 64, 2]
+
+
+def test_save_rejects_slot_sizes_that_disagree_with_the_grids(tmp_path):
+    from spatialvla.hub import save_hub_folder
+
+    model, processor = _tiny_pair((66, 62, 2))
+    with pytest.raises(ValueError, match="differ from the processor grids"):
+        save_hub_folder(model, processor, tmp_path / "m")
