@@ -76,6 +76,17 @@ class ModelArguments:
     model: str | None = field(
         default=None, metadata={"help": "SpatialVLA checkpoint folder to start from (omit with --tiny)"}
     )
+    base_vlm: str | None = field(
+        default=None,
+        metadata={
+            "help": "local PaliGemma2 folder (transformers 5 PaliGemmaForConditionalGeneration + tokenizer) to "
+            "start pre-training from: SigLIP, projector and Gemma2 copied, action tokens appended (train/base_vlm.py)"
+        },
+    )
+    depth_model: str | None = field(
+        default=None,
+        metadata={"help": "with --base_vlm: local ZoeDepthForDepthEstimation folder (zoedepth-nyu-kitti)"},
+    )
     tiny: bool = field(default=False, metadata={"help": "start from a tiny random config (tests, demos)"})
     tiny_depth_model: bool = field(default=False, metadata={"help": "tiny config with the ZoeDepth part"})
     min_sigma: float = field(default=0.5, metadata={"help": "Gaussian sigma floor of the fitted grids"})

@@ -9,6 +9,9 @@ folder holds the model *and* the processor (statistics, bin policy, intrinsics),
 ``AutoModel`` / ``AutoProcessor`` with ``trust_remote_code=True`` and resumes with
 ``--resume_from_checkpoint`` (``last`` = the newest in ``--output_dir``). Scale out with ``torchrun`` or
 ``accelerate launch`` (see ``train/configs``).
+
+The paper's start: ``--base_vlm paligemma2-3b-pt-224/ --depth_model zoedepth-nyu-kitti/`` (local folders)
+builds SpatialVLA from PaliGemma2 + ZoeDepth with the 8194 action tokens appended (``train/base_vlm.py``).
 """
 
 from __future__ import annotations
@@ -49,6 +52,26 @@ def build(model_args: ModelArguments, data_args: DataArguments, training_args: T
         model, processor = tiny_model_and_processor(
             frames, grids, model_args.tiny_depth_model, model_args.attention_mode, chunk
         )
+    elif model_args.base_vlm:
+        from .base_vlm import spatialvla_from_paligemma
+
+        if model_args.model:
+            raise ValueError("give one of --model CHECKPOINT_DIR and --base_vlm PALIGEMMA_DIR")
+        if model_args.depth_model is None and data_args.depth_key is None:
+            raise ValueError(
+                "--base_vlm without --depth_model (ZoeDepth folder) needs --depth_key (sensor depth)"
+            )
+        grids = fit_grids(actions_norm, None, model_args.min_sigma)  # the released 8194-token layout
+        model, processor = spatialvla_from_paligemma(
+            model_args.base_vlm,
+            grids,
+            zoedepth_dir=model_args.depth_model,
+            action_chunk_size=chunk,
+            attention_mode=model_args.attention_mode,
+            min_sigma=model_args.min_sigma,
+            seed=training_args.seed,
+        )
+        register_datasets(processor, frames)
     elif model_args.model:
         model, processor = load_model_and_processor(model_args.model)
         if model_args.refit_grids:  # new grids: re-grid the trained action rows too (SPEC 5)
@@ -57,7 +80,7 @@ def build(model_args: ModelArguments, data_args: DataArguments, training_args: T
             adapt_action_grids(model, processor, actions_norm, model_args.min_sigma)
         register_datasets(processor, frames)
     else:
-        raise ValueError("give --model CHECKPOINT_DIR or --tiny")
+        raise ValueError("give --model CHECKPOINT_DIR, --base_vlm PALIGEMMA_DIR or --tiny")
     model.freeze_text_embeddings()
     model.freeze_depth_model()
     trainer = make_trainer(
