@@ -36,6 +36,7 @@ __all__ = [
     "make_trainer",
     "finalize_training_args",
     "resolve_resume",
+    "train_and_save",
 ]
 
 
@@ -281,3 +282,11 @@ def resolve_resume(training_args: TrainingArguments) -> str | None:
         out = Path(training_args.output_dir)
         return get_last_checkpoint(str(out)) if out.is_dir() else None
     return resume
+
+
+def train_and_save(trainer, processor, training_args: TrainingArguments) -> None:
+    """Train (resuming per ``--resume_from_checkpoint``), then write the final model + processor folder."""
+    trainer.train(resume_from_checkpoint=resolve_resume(training_args))
+    trainer.save_model(training_args.output_dir)
+    if trainer.is_world_process_zero():
+        processor.save_pretrained(training_args.output_dir)

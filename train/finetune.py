@@ -30,8 +30,8 @@ from .common import (
     make_trainer,
     pooled_actions_norm,
     register_datasets,
-    resolve_resume,
     set_processor_grids,
+    train_and_save,
 )
 
 # Regex over module names: every Linear of these parts (peft matches it against the full name).
@@ -127,10 +127,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     trainer, processor = build(ft_args, data_args, training_args)
     print({"parameters": count_parameters(trainer.model)}, flush=True)
-    trainer.train(resume_from_checkpoint=resolve_resume(training_args))
-    trainer.save_model(training_args.output_dir)
-    if trainer.is_world_process_zero():
-        processor.save_pretrained(training_args.output_dir)
+    train_and_save(trainer, processor, training_args)
     return 0
 
 

@@ -32,8 +32,8 @@ from .common import (
     make_trainer,
     pooled_actions_norm,
     register_datasets,
-    resolve_resume,
     tiny_model_and_processor,
+    train_and_save,
 )
 
 
@@ -96,10 +96,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     trainer, processor = build(model_args, data_args, training_args)
     print(trainer.model.trainable_parameter_summary(), flush=True)
-    trainer.train(resume_from_checkpoint=resolve_resume(training_args))
-    trainer.save_model(training_args.output_dir)
-    if trainer.is_world_process_zero():
-        processor.save_pretrained(training_args.output_dir)
+    train_and_save(trainer, processor, training_args)
     return 0
 
 
