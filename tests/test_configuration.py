@@ -157,8 +157,10 @@ def test_fixture_config_resolves_to_447_values(config, resolved):
 def test_fixture_slot_sizes_fallback(config):
     # the fixture file has no action_slot_sizes: even split of spatial_token_num - 2, gripper 2
     assert config.action_slot_sizes is None
-    assert config.get_action_slot_sizes() == (64, 64, 2)
-    assert config.get_slot_ranges() == ((1239, 1303), (1303, 1367), (1367, 1369))
+    with pytest.warns(UserWarning, match="no action_slot_sizes"):  # a guess is never silent
+        assert config.get_action_slot_sizes() == (64, 64, 2)
+    with pytest.warns(UserWarning, match="no action_slot_sizes"):
+        assert config.get_slot_ranges() == ((1239, 1303), (1303, 1367), (1367, 1369))
 
 
 @pytest.mark.parametrize("mode", ATTENTION_MODES)
