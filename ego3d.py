@@ -451,10 +451,14 @@ def zoedepth_postprocess(predicted_depth: torch.Tensor, out_hw: Sequence[int] = 
     return d[..., ZOE_PAD_PX : ZOE_PAD_PX + h, ZOE_PAD_PX : ZOE_PAD_PX + w]
 
 
-def _zoedepth_features(zoe_model, x: torch.Tensor):
-    """Backbone + neck + relative head of ``zoe_model`` for the batch (the library's forward, public modules)."""
-    feature_maps = zoe_model.backbone(pixel_values=x).feature_maps
-    patch_h, patch_w = x.shape[-2] // zoe_model.patch_size, x.shape[-1] // zoe_model.patch_size
+def _zoedepth_feature_maps(zoe_model, x: torch.Tensor) -> list[torch.Tensor]:
+    """BEiT backbone feature maps for the batch (batch-size invariant on CPU: measured bit-identical)."""
+    return list(zoe_model.backbone(pixel_values=x).feature_maps)
+
+
+def _zoedepth_head_inputs(zoe_model, feature_maps: list[torch.Tensor], hw: tuple[int, int]) -> dict:
+    """Neck + relative head (the library's forward through its public modules) -> metric-head inputs."""
+    patch_h, patch_w = hw[0] // zoe_model.patch_size, hw[1] // zoe_model.patch_size
     hidden_states, features = zoe_model.neck(feature_maps, patch_h, patch_w)
     relative_depth, outconv = zoe_model.relative_head(hidden_states)
     return {
@@ -481,17 +485,12 @@ def zoedepth_domain_logits(zoe_model, head_inputs: dict) -> torch.Tensor:
     return head.mlp_classifier(head.patch_transformer(bottleneck)[:, 0, :])
 
 
-def _predict_per_image_heads(zoe_model, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """Predicted depth ``(B, 384, 384)`` with each image's own head, and its domain logits.
-
-    The backbone and neck run once for the batch; the multi-head metric module runs once per group of
-    images with the same own choice (at most one group per head). Within a group the library's summed vote
-    equals every member's own vote, so each image gets exactly the head it would get alone. (A group whose
-    summed vote still disagrees, possible only for margins of a few float ulps, is run image by image.)
-    """
+def _metric_depth_grouped(zoe_model, head_inputs: dict) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Metric head for a batch with every image on its own head: one run per group of images whose own
+    vote agrees (the library's summed vote then equals each member's). A group whose summed vote still
+    disagrees (margins of a few ulps) runs image by image."""
     if len(getattr(zoe_model.config, "bin_configurations", [])) <= 1:
-        return zoe_model(pixel_values=x).predicted_depth, None
-    head_inputs = _zoedepth_features(zoe_model, x)
+        return zoe_model.metric_head(**head_inputs)[0], None
     logits = zoedepth_domain_logits(zoe_model, head_inputs)
     own_choice = torch.argmax(torch.softmax(logits, dim=-1), dim=-1)
     depth = None
@@ -501,35 +500,70 @@ def _predict_per_image_heads(zoe_model, x: torch.Tensor) -> tuple[torch.Tensor, 
         for group in groups:
             group_depth, _ = zoe_model.metric_head(**_head_inputs_subset(head_inputs, group))
             if depth is None:
-                depth = group_depth.new_empty((x.shape[0], *group_depth.shape[1:]))
+                depth = group_depth.new_empty((own_choice.shape[0], *group_depth.shape[1:]))
             depth[group] = group_depth
-    return depth[:, 0], logits
+    return depth, logits
+
+
+def _predict_per_image_heads(
+    zoe_model, x: torch.Tensor, batch_invariant: bool = True
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Predicted depth ``(B, 384, 384)`` with each image's own head, and its domain logits.
+
+    The backbone (about 60% of the released model's time) always runs once for the batch.
+    ``batch_invariant=True`` (default) then runs the neck and heads image by image: torch's CPU
+    convolutions in the neck round differently for different batch sizes (~5e-6 relative), so this is
+    what makes an image's depth bit-identical alone or in any batch. ``False`` runs them batched, with
+    the metric head once per head group (faster on GPUs; equal up to that rounding).
+    """
+    feature_maps = _zoedepth_feature_maps(zoe_model, x)
+    hw = tuple(x.shape[-2:])
+    if not batch_invariant:
+        depth, logits = _metric_depth_grouped(zoe_model, _zoedepth_head_inputs(zoe_model, feature_maps, hw))
+        return depth[:, 0], logits
+    per_image = [
+        _metric_depth_grouped(
+            zoe_model, _zoedepth_head_inputs(zoe_model, [f[i : i + 1] for f in feature_maps], hw)
+        )
+        for i in range(x.shape[0])
+    ]
+    depth = torch.cat([d for d, _ in per_image])[:, 0]
+    logits = None if per_image[0][1] is None else torch.cat([lg for _, lg in per_image])
+    return depth, logits
 
 
 @torch.no_grad()
-def estimate_depth(zoe_model, pixel_values_01: torch.Tensor, return_domain_logits: bool = False):
+def estimate_depth(
+    zoe_model, pixel_values_01: torch.Tensor, return_domain_logits: bool = False, batch_invariant: bool = True
+):
     """Metric depth from a frozen ``ZoeDepthForDepthEstimation``, every image independent of the others.
 
     Args:
         zoe_model: transformers ``ZoeDepthForDepthEstimation`` (any dtype/device).
         pixel_values_01: ``(B, 3, H, W)`` RGB in [0, 1] (the model input, not mean/std normalised).
+        batch_invariant: bit-identical per-image results whatever the batch (see
+            ``_predict_per_image_heads``); the NYU/KITTI head is chosen per image either way.
 
     Returns:
         ``depth_m`` float32 ``(B, 1, H, W)`` metres (and the ``(B, 2)`` domain logits, or None for a
         single-head model, when ``return_domain_logits``). The raw 384 x 384 prediction is
         :func:`predict_zoedepth_raw`.
     """
-    raw, logits = predict_zoedepth_raw(zoe_model, pixel_values_01, return_domain_logits=True)
+    raw, logits = predict_zoedepth_raw(
+        zoe_model, pixel_values_01, return_domain_logits=True, batch_invariant=batch_invariant
+    )
     depth_m = zoedepth_postprocess(raw, pixel_values_01.shape[-2:])
     return (depth_m, logits) if return_domain_logits else depth_m
 
 
 @torch.no_grad()
-def predict_zoedepth_raw(zoe_model, pixel_values_01: torch.Tensor, return_domain_logits: bool = False):
+def predict_zoedepth_raw(
+    zoe_model, pixel_values_01: torch.Tensor, return_domain_logits: bool = False, batch_invariant: bool = True
+):
     """ZoeDepth's float32 ``(B, 384, 384)`` prediction (metres) on the released preprocessing, per-image heads."""
     param = next(zoe_model.parameters())
     x = zoedepth_preprocess(pixel_values_01.to(param.device)).to(param.dtype)
-    raw, logits = _predict_per_image_heads(zoe_model, x)
+    raw, logits = _predict_per_image_heads(zoe_model, x, batch_invariant=batch_invariant)
     raw = raw.to(torch.float32)
     return (raw, logits) if return_domain_logits else raw
 

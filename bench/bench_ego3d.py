@@ -125,9 +125,13 @@ def bench_zoedepth(batch: int, repeats: int) -> dict:
     estimator = ZoeDepthEstimator.from_config_dict(cfg)
     pixels = torch.rand(batch, 3, 224, 224, generator=torch.Generator().manual_seed(1))
     out = {"config": source, "params": sum(p.numel() for p in estimator.parameters())}
+    model = estimator.vision_zoe_model
     for b in sorted({1, batch}):
-        times = _time(lambda b=b: estimate_depth(estimator.vision_zoe_model, pixels[:b]), repeats)
+        times = _time(lambda b=b: estimate_depth(model, pixels[:b]), repeats)
         out[f"batch_{b}_ms_per_image"] = round(statistics.median(times) * 1e3 / b, 2)
+    # batched neck/heads (not bit-exact across batch sizes): the throughput the exact default gives up
+    times = _time(lambda: estimate_depth(model, pixels, batch_invariant=False), repeats)
+    out[f"batch_{batch}_batched_heads_ms_per_image"] = round(statistics.median(times) * 1e3 / batch, 2)
     return out
 
 

@@ -444,13 +444,13 @@ def test_zoedepth_batch_independent_heads(expected, zoe_model, zoe_images, zoe_a
     depth_batch, logits = estimate_depth(zoe_model, torch.cat(zoe_images), return_domain_logits=True)
     own = logits.argmax(-1)
     assert own.tolist() == [0, 1, 0, 1]  # nyu, kitti, nyu, kitti: both heads in one batch
+    depth_fast = estimate_depth(zoe_model, torch.cat(zoe_images), batch_invariant=False)
     for i, (raw_alone, logits_alone) in enumerate(zoe_alone):
         assert int(logits_alone.argmax()) == int(own[i])
-        # Equal up to torch CPU's batch-size-dependent conv rounding in the neck (~5e-6 relative; the
-        # library's own batched forward has it too), far below any head effect (metres).
-        torch.testing.assert_close(
-            depth_batch[i : i + 1], zoedepth_postprocess(raw_alone), rtol=1e-5, atol=1e-6
-        )
+        alone = zoedepth_postprocess(raw_alone)
+        torch.testing.assert_close(depth_batch[i : i + 1], alone, rtol=0, atol=1e-6)  # default: exact
+        # batched neck/heads: equal up to torch CPU's batch-size-dependent conv rounding (~5e-6 relative)
+        torch.testing.assert_close(depth_fast[i : i + 1], alone, rtol=1e-5, atol=1e-6)
     for k in CALLS:  # end to end against the released single-image numbers
         torch.testing.assert_close(
             depth_batch[k : k + 1], _get(expected, k, "vision/depth"), rtol=1e-4, atol=0
