@@ -665,3 +665,16 @@ def test_saved_folder_loads_through_automodel_in_clean_subprocess(tiny, tmp_path
         input_ids=ids, pixel_values=pixel_values, intrinsic=k, depth=torch.full((1, 1, 224, 224), 1.5)
     )
     assert proc.stdout.strip().splitlines()[-1] == str(ref.action_token_ids.tolist())
+
+
+def test_image_features_and_zoedepth_are_batch_invariant():
+    """An image's ZoeDepth depth and image features are the same alone or in a batch of 4 (SPEC 11)."""
+    model = make_tiny_model(use_vision_zoe=True)
+    pixels = torch.rand(4, 3, 224, 224, generator=torch.Generator().manual_seed(3))
+    K = torch.tensor([[200.0, 0.0, 112.0], [0.0, 180.0, 100.0], [0.0, 0.0, 1.0]]).expand(4, 3, 3)
+    with torch.no_grad():
+        feats_batch, depth_batch = model.get_image_features(pixels, K)
+        for i in range(4):
+            feats, depth = model.get_image_features(pixels[i : i + 1], K[i : i + 1])
+            torch.testing.assert_close(depth, depth_batch[i : i + 1], atol=1e-6, rtol=0)
+            torch.testing.assert_close(feats, feats_batch[i : i + 1], atol=1e-6, rtol=0)
