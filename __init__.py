@@ -27,6 +27,8 @@ _EXPORTS = {
     "build_tiny_tokenizer": "tiny_tokenizer",
     "build_tiny_processor": "tiny_tokenizer",
     "save_hub_folder": "hub",
+    "SpatialVLAPolicy": "policy",
+    "ensemble_actions": "policy",
     "render_model_card": "hub",
 }
 

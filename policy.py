@@ -1,0 +1,99 @@
+"""Closed-loop control on top of the model: ``select_action`` with a chunk queue or temporal ensembling.
+
+``SpatialVLAPolicy(model, processor, unnorm_key)`` is what a simulator or robot loop calls once per
+control step (LeRobot-style ``reset`` / ``select_action``):
+
+- ``ensemble_decay=None`` (default): predict a chunk of T actions, execute them one by one, predict again
+  when the queue is empty (one model call per T steps).
+- ``ensemble_decay=a``: predict a chunk every step and execute the weighted mean of every chunk's action
+  for the current step, a prediction made k steps ago weighing ``exp(-a * k)`` (SPEC 10: the SimplerEnv
+  evaluation used such an ensemble with a = 0.8, i.e. the newest chunk weighs most). The gripper of the
+  mean is binarised again (>= 0.5 -> 1).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+import torch
+
+__all__ = ["SpatialVLAPolicy", "ensemble_actions"]
+
+
+def ensemble_actions(predictions: list[np.ndarray], decay: float, gripper_dim: int | None = 6) -> np.ndarray:
+    """Weighted mean of the current step's predictions.
+
+    Args:
+        predictions: actions (7,) for the current step, oldest first: ``predictions[-1]`` is from the chunk
+            predicted now (age 0), ``predictions[-1 - k]`` from the chunk predicted k steps ago.
+        decay: a >= 0; weight of age k is ``exp(-a k)``, normalised.
+        gripper_dim: index of the 0/1 gripper, binarised after averaging (None: no binarisation).
+
+    Returns:
+        (7,) float64 action.
+    """
+    if decay < 0:
+        raise ValueError(f"ensemble decay must be >= 0 (newest chunk weighs most), got {decay}")
+    stacked = np.stack([np.asarray(p, np.float64) for p in predictions])  # (K, 7), oldest first
+    ages = np.arange(len(predictions) - 1, -1, -1, dtype=np.float64)
+    weights = np.exp(-decay * ages)
+    action = (weights[:, None] * stacked).sum(0) / weights.sum()
+    if gripper_dim is not None:
+        action[gripper_dim] = float(action[gripper_dim] >= 0.5)
+    return action
+
+
+class SpatialVLAPolicy:
+    """Stateful policy for one episode at a time (call ``reset()`` between episodes).
+
+    Args:
+        model: a ``SpatialVLAForConditionalGeneration`` (e.g. from ``AutoModel`` with trust_remote_code).
+        processor: its ``SpatialVLAProcessor``.
+        unnorm_key: statistics key used to un-normalise (None when the processor has a single key).
+        ensemble_decay: None for the chunk queue, else the temporal-ensembling decay a (see module doc).
+    """
+
+    def __init__(self, model, processor, unnorm_key: str | None = None, ensemble_decay: float | None = None):
+        if ensemble_decay is not None and ensemble_decay < 0:
+            raise ValueError(f"ensemble_decay must be None or >= 0, got {ensemble_decay}")
+        self.model = model
+        self.processor = processor
+        self.unnorm_key = unnorm_key
+        self.ensemble_decay = ensemble_decay
+        self.chunk_size = int(processor.action_chunk_size)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget queued actions and past chunks (start of an episode)."""
+        self._queue: deque[np.ndarray] = deque()
+        self._chunks: deque[np.ndarray] = deque(maxlen=self.chunk_size)
+
+    @torch.no_grad()
+    def predict_chunk(self, image, instruction: str, depth=None, intrinsic=None) -> np.ndarray:
+        """One model call: (T, 7) un-normalised actions for ``image`` (PIL or HxWx3 uint8) and
+        ``instruction``; ``depth`` (H,W) metres and ``intrinsic`` (3,3) at the image size are optional."""
+        inputs = self.processor(
+            images=[image],
+            text=[instruction],
+            unnorm_key=self.unnorm_key,
+            depth=None if depth is None else [depth],
+            intrinsic=None if intrinsic is None else np.asarray(intrinsic, np.float32)[None],
+        )
+        device = next(self.model.parameters()).device
+        inputs = {k: v.to(device) for k, v in inputs.items()}
+        ids = self.model.predict_action(**inputs, processor=self.processor).action_token_ids
+        actions = self.processor.decode_actions(ids.cpu().numpy(), unnorm_key=self.unnorm_key)["actions"]
+        return np.asarray(actions[0], np.float64)
+
+    def select_action(self, image, instruction: str, depth=None, intrinsic=None) -> np.ndarray:
+        """The (7,) action to execute now."""
+        if self.ensemble_decay is None:
+            if not self._queue:
+                self._queue.extend(self.predict_chunk(image, instruction, depth, intrinsic))
+            return self._queue.popleft()
+        self._chunks.append(self.predict_chunk(image, instruction, depth, intrinsic))
+        # the chunk predicted k steps ago contributes its k-th action; oldest first
+        n = len(self._chunks)
+        current = [chunk[n - 1 - i] for i, chunk in enumerate(self._chunks)]
+        return ensemble_actions(current, self.ensemble_decay)
