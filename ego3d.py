@@ -135,19 +135,26 @@ def validate_intrinsics(K, height: int | None = None, width: int | None = None):
     return K
 
 
-def scale_intrinsics(K, from_hw: Sequence[float], to_hw: Sequence[float]):
+def scale_intrinsics(K, from_hw: Sequence, to_hw: Sequence):
     """Intrinsics after resizing an image from ``from_hw = (H, W)`` to ``to_hw``.
 
     Row 0 (fx, skew, cx) is scaled by ``W_to / W_from`` and row 1 (fy, cy) by ``H_to / H_from``: the
     released processor's rule, exact for the continuous pixel convention of this module.
-    K: ``(..., 3, 3)`` numpy or torch; returns a new array of the same kind.
+    K: ``(..., 3, 3)`` numpy or torch; each size is a number or a ``(B,)`` array (one size per image of a
+    ``(B, 3, 3)`` batch). The factors are rounded to K's dtype before the product (float32 K: the
+    released processor's float32 values bit for bit). Returns a new array of the same kind.
     """
     (h0, w0), (h1, w1) = from_hw, to_hw
-    if min(h0, w0, h1, w1) <= 0:
-        raise ValueError(f"image sizes must be positive; got from_hw={tuple(from_hw)}, to_hw={tuple(to_hw)}")
+    sizes = [np.asarray(v, dtype=np.float64) for v in (h0, w0, h1, w1)]
+    if min(float(v.min()) for v in sizes) <= 0:
+        raise ValueError(f"image sizes must be positive; got from_hw={from_hw}, to_hw={to_hw}")
     K_out = _float_copy(K)
-    K_out[..., 0, :] *= w1 / w0
-    K_out[..., 1, :] *= h1 / h0
+    for row, factor in ((0, sizes[3] / sizes[1]), (1, sizes[2] / sizes[0])):
+        if _is_torch(K_out):
+            factor = torch.as_tensor(factor, dtype=K_out.dtype, device=K_out.device)
+        else:
+            factor = factor.astype(K_out.dtype)
+        K_out[..., row, :] *= factor[..., None]
     return K_out
 
 

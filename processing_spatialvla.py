@@ -51,6 +51,7 @@ from transformers import BatchFeature, PreTrainedTokenizerFast
 from transformers.processing_utils import ProcessorMixin
 
 from .action_tokenizer import SpatialActionTokenizer
+from .ego3d import scale_intrinsics
 
 IMAGE_TOKEN = "<image>"
 ACTION_TOKEN_FORMAT = "<ACTION{:05d}>"
@@ -78,27 +79,6 @@ def _jsonable(x):
     if isinstance(x, (np.ndarray, torch.Tensor, np.generic)):
         return _to_numpy(x).tolist()
     return x
-
-
-def scale_intrinsics_to(k: np.ndarray, width: np.ndarray, height: np.ndarray, size: int = 224) -> np.ndarray:
-    """Scale camera intrinsics from an image of ``width x height`` pixels to ``size x size``.
-
-    Args:
-        k: (B,3,3) intrinsics at the original resolution.
-        width, height: (B,) original image sizes in pixels.
-        size: model input size.
-
-    Returns:
-        (B,3,3) float32: row 0 (fx, s, cx) times ``size/width``, row 1 (fy, cy) times ``size/height``.
-        The product is taken in float32 with float32 factors, which reproduces the released
-        processor's values bit for bit.
-    """
-    k = np.asarray(k, dtype=np.float32)
-    b = k.shape[0]
-    factors = np.ones((b, 3), dtype=np.float64)
-    factors[:, 0] = size / np.asarray(width, np.float64)
-    factors[:, 1] = size / np.asarray(height, np.float64)
-    return k * factors.astype(np.float32)[:, :, None]
 
 
 def _depth_planes(depth_m) -> np.ndarray:
@@ -393,8 +373,8 @@ class SpatialVLAProcessor(ProcessorMixin):
     def intrinsic_for(self, unnorm_key: str | None = None) -> np.ndarray:
         """The (3,3) float32 intrinsics of a dataset key scaled to the model input size."""
         cam = self._camera_for(unnorm_key)
-        k = np.asarray(cam["intrinsic"], dtype=np.float64)[None]
-        return scale_intrinsics_to(k, [cam["width"]], [cam["height"]], self.image_size)[0]
+        k = np.asarray(cam["intrinsic"], dtype=np.float32)  # float32 product: the released values
+        return scale_intrinsics(k, (cam["height"], cam["width"]), (self.image_size, self.image_size))
 
     def _intrinsics(self, intrinsic, sizes: np.ndarray, keys: list) -> np.ndarray:
         """(B,3,3) float32 intrinsics at the model input size.
@@ -417,7 +397,8 @@ class SpatialVLAProcessor(ProcessorMixin):
             raise ValueError(f"intrinsic must be (3, 3) or ({b}, 3, 3), got {k.shape}")
         if not np.isfinite(k).all():
             raise ValueError("intrinsic contains NaN or inf")
-        return scale_intrinsics_to(k, sizes[:, 0], sizes[:, 1], self.image_size)
+        size = (self.image_size, self.image_size)
+        return scale_intrinsics(k.astype(np.float32), (sizes[:, 1], sizes[:, 0]), size)
 
     # ---------------------------------------------------------------- encoding
     def build_prompt(self, instruction: str, lowercase: bool = True) -> str:

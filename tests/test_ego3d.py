@@ -498,3 +498,17 @@ def test_plot_depth_and_points(tmp_path):
     path = plot_depth_and_points(image, depth, make_K(), tmp_path / "ego3d.png")
     data = Path(path).read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
+
+
+def test_scale_intrinsics_per_image_sizes_equal_one_call_per_image():
+    K = np.stack([np.array([[600.0, 0.0, 320.0], [0.0, 590.0, 240.0], [0.0, 0.0, 1.0]], np.float32)] * 3)
+    heights, widths = np.array([480, 240, 224]), np.array([640, 320, 300])
+    batched = scale_intrinsics(K, (heights, widths), (224, 224))
+    for i in range(3):
+        np.testing.assert_array_equal(batched[i], scale_intrinsics(K[i], (heights[i], widths[i]), (224, 224)))
+    assert batched.dtype == np.float32
+    torch.testing.assert_close(
+        scale_intrinsics(torch.from_numpy(K), (heights, widths), (224, 224)), torch.from_numpy(batched)
+    )
+    with pytest.raises(ValueError, match="positive"):
+        scale_intrinsics(K, (heights, widths - 300), (224, 224))
