@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from .lerobot_dataset import LeRobotDataset
+from .lerobot_dataset import LeRobotDataset, array_stats
 
 ACTION_DIM_NAMES = ("x", "y", "z", "roll", "pitch", "yaw", "gripper")
 STAT_NAMES = ("mean", "std", "min", "max", "q01", "q99")
@@ -32,17 +32,9 @@ def default_action_mask(action_dim: int) -> list[bool]:
 
 
 def array_statistics(values: np.ndarray) -> dict[str, list[float]]:
-    """{mean, std, min, max, q01, q99} over axis 0 of (N, D) ``values`` (float64 math, lists out)."""
-    x = np.asarray(values, dtype=np.float64).reshape(len(values), -1)
-    q01, q99 = np.quantile(x, [0.01, 0.99], axis=0)
-    return {
-        "mean": x.mean(0).tolist(),
-        "std": x.std(0).tolist(),
-        "min": x.min(0).tolist(),
-        "max": x.max(0).tolist(),
-        "q01": q01.tolist(),
-        "q99": q99.tolist(),
-    }
+    """Released-format {mean, std, min, max, q01, q99} over axis 0 of (N, D) ``values`` (float64, lists)."""
+    stats = array_stats(np.asarray(values).reshape(len(values), -1))
+    return {k: stats[k].tolist() for k in ("mean", "std", "min", "max", "q01", "q99")}
 
 
 def compute_statistics(
