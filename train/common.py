@@ -7,7 +7,6 @@ import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
@@ -265,11 +264,6 @@ def make_trainer(
         record_sample_index=record,
         **kwargs,
     )
-
-
-def write_json(path: str | os.PathLike, obj: Any) -> None:
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    Path(path).write_text(json.dumps(obj, indent=2, sort_keys=True))
 
 
 def resolve_resume(training_args: TrainingArguments) -> str | None:
