@@ -13,6 +13,8 @@ __version__ = "0.1.0"
 _EXPORTS = {
     "SpatialActionTokenizer": "action_tokenizer",
     "LinearActionTokenizer": "action_tokenizer",
+    "ActionTokenLayout": "action_tokenizer",
+    "ActionSlotLogitsProcessor": "modeling_spatialvla",
     "backproject_patches": "ego3d",
     "Ego3DPositionEncoding": "ego3d",
     "ZoeDepthEstimator": "ego3d",

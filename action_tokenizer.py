@@ -35,7 +35,8 @@ from __future__ import annotations
 import json
 import math
 import warnings
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from functools import partial
 from typing import Any
 
@@ -44,9 +45,13 @@ import torch
 
 __all__ = [
     "DEFAULT_NUM_BINS",
+    "GRID_SLOT_NAMES",
+    "LINEAR_SLOT_NAMES",
     "VARIABLE_RANGES",
+    "ActionTokenLayout",
     "LinearActionTokenizer",
     "SpatialActionTokenizer",
+    "build_action_tokenizer",
     "gaussian_edges",
     "load_tokenizer",
     "polar_to_xyz",
@@ -78,6 +83,10 @@ DEFAULT_NUM_BINS: dict[str, Any] = {
     "gripper": 2,
     "total": 8194,
 }
+
+#: slot names of the adaptive grids (3 tokens per step) and of the linear baseline (7 tokens per step)
+GRID_SLOT_NAMES = ("translation", "rotation", "gripper")
+LINEAR_SLOT_NAMES = ("x", "y", "z", "roll", "pitch", "yaw", "gripper")
 
 #: a Gaussian whose effective sigma is below this fraction of the range width is degenerate
 DEGENERATE_SIGMA_FRACTION = 1e-6
@@ -498,6 +507,7 @@ class SpatialActionTokenizer:
     """
 
     tokens_per_step = 3
+    slot_names = GRID_SLOT_NAMES
 
     def __init__(self, edges: Mapping[str, Any], use_spherical: bool = True):
         self.use_spherical = bool(use_spherical)
@@ -650,6 +660,15 @@ class SpatialActionTokenizer:
         """Half-open offset range of each slot: translation, rotation, gripper."""
         nt, nr = self.num_translation, self.num_rotation
         return ((0, nt), (nt, nt + nr), (nt + nr, nt + nr + 2))
+
+    @property
+    def action_config(self) -> dict[str, Any]:
+        """The processor's ``action_config`` dict for these grids (``processor_config.json``)."""
+        return {"num_bins": self.num_bins, "distribution": "gaussian", "use_spherical": self.use_spherical}
+
+    def token_layout(self, action_token_begin_idx: int) -> ActionTokenLayout:
+        """The :class:`ActionTokenLayout` of these grids with offset 0 at ``action_token_begin_idx``."""
+        return ActionTokenLayout.from_offsets(self.slot_ranges, action_token_begin_idx, self.slot_names)
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -885,6 +904,7 @@ class LinearActionTokenizer:
     """
 
     tokens_per_step = 7
+    slot_names = LINEAR_SLOT_NAMES
 
     def __init__(self, num_bins: int = 256):
         if int(num_bins) < 2:
@@ -910,6 +930,15 @@ class LinearActionTokenizer:
     @property
     def slot_ranges(self) -> tuple[tuple[int, int], ...]:
         return tuple((0, self._num_bins) for _ in range(7))
+
+    @property
+    def action_config(self) -> dict[str, Any]:
+        """The processor's ``action_config`` dict for this tokenizer (``processor_config.json``)."""
+        return {"num_bins": self._num_bins, "distribution": "linear"}
+
+    def token_layout(self, action_token_begin_idx: int) -> ActionTokenLayout:
+        """The :class:`ActionTokenLayout`: 7 slots sharing the ids ``[begin, begin + num_bins)``."""
+        return ActionTokenLayout.from_offsets(self.slot_ranges, action_token_begin_idx, self.slot_names)
 
     def to_dict(self) -> dict[str, Any]:
         return {"type": "linear", "num_bins": self._num_bins}
@@ -963,3 +992,217 @@ def load_tokenizer(data: Mapping[str, Any]) -> SpatialActionTokenizer | LinearAc
     if kind == "linear":
         return LinearActionTokenizer.from_dict(data)
     return SpatialActionTokenizer.from_dict(data)
+
+
+def build_action_tokenizer(
+    bin_policy: Mapping[str, Any], action_config: Mapping[str, Any] | None = None
+) -> SpatialActionTokenizer | LinearActionTokenizer:
+    """The tokenizer a processor's saved ``bin_policy`` / ``action_config`` describe (never recomputed).
+
+    ``bin_policy = {"linear": {"num_bins": M, "low": -1, "high": 1}}`` -> :class:`LinearActionTokenizer`;
+    the released edge-list dict (``translation`` / ``rotation``) -> :class:`SpatialActionTokenizer`, which
+    needs ``action_config["num_bins"]`` (and reads ``use_spherical``, default True).
+    """
+    action_config = dict(action_config or {})
+    if "linear" in bin_policy:
+        spec = bin_policy["linear"]
+        low, high = float(spec.get("low", -1.0)), float(spec.get("high", 1.0))
+        if (low, high) != (-1.0, 1.0):
+            raise ValueError(f"bin_policy['linear'] must span [-1, 1]; got low={low}, high={high}")
+        return LinearActionTokenizer(num_bins=int(spec["num_bins"]))
+    num_bins = action_config.get("num_bins")
+    if num_bins is None:
+        raise ValueError("action_config['num_bins'] is required together with bin_policy")
+    use_spherical = bool(action_config.get("use_spherical", True))
+    return SpatialActionTokenizer.from_bin_policy(bin_policy, num_bins=num_bins, use_spherical=use_spherical)
+
+
+# ----------------------------------------------------------------------------------------------
+# the action-token layout: the one description of which ids each position of a step may emit
+# ----------------------------------------------------------------------------------------------
+def _as_range(pair: Any, where: str) -> tuple[int, int]:
+    """``(lo, hi)`` -> a validated half-open int range ``0 <= lo < hi``."""
+    try:
+        lo, hi = (int(v) for v in pair)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{where} must be a (lo, hi) pair of ints, got {pair!r}") from err
+    if not 0 <= lo < hi:
+        raise ValueError(f"{where} must satisfy 0 <= lo < hi, got ({lo}, {hi})")
+    return lo, hi
+
+
+@dataclass(frozen=True, eq=False)
+class ActionTokenLayout:
+    """Which absolute token ids each position of an action step may emit.
+
+    A step is ``k = tokens_per_step`` tokens; token ``j`` of a chunk belongs to slot ``j % k`` and must lie
+    in that slot's half-open id range ``slot_ranges[j % k] = (lo, hi)``. Two slots' ranges are either
+    identical (the linear baseline: 7 slots share the same 256 ids) or disjoint (the adaptive grids:
+    translation / rotation / gripper). The action tokenizer owns it (``tokenizer.token_layout(begin)``),
+    the processor exposes it (``processor.action_token_layout``), the config stores it
+    (``config.action_token_layout``, a dict) and the model, trainer and Hub export read it from there.
+
+    Args:
+        slot_names: ``(k,)`` unique names, e.g. ``("translation", "rotation", "gripper")``.
+        slot_ranges: ``(k,)`` absolute ``(lo, hi)`` id ranges.
+    """
+
+    slot_names: tuple[str, ...]
+    slot_ranges: tuple[tuple[int, int], ...]
+
+    def __post_init__(self) -> None:
+        names = tuple(str(n) for n in self.slot_names)
+        ranges = tuple(_as_range(r, f"slot_ranges[{i}]") for i, r in enumerate(self.slot_ranges))
+        if not ranges:
+            raise ValueError("an action-token layout needs at least one slot")
+        if len(names) != len(ranges):
+            raise ValueError(f"got {len(names)} slot_names {list(names)} for {len(ranges)} slot_ranges")
+        if len(set(names)) != len(names) or not all(names):
+            raise ValueError(f"slot_names must be unique and non-empty, got {list(names)}")
+        for i, a in enumerate(ranges):
+            for j, b in enumerate(ranges[:i]):
+                if a != b and a[0] < b[1] and b[0] < a[1]:
+                    raise ValueError(
+                        f"slots {names[j]!r} {b} and {names[i]!r} {a} overlap partially; two slots must "
+                        "share the same ids or none"
+                    )
+        object.__setattr__(self, "slot_names", names)
+        object.__setattr__(self, "slot_ranges", ranges)
+
+    def __eq__(self, other: object) -> bool:
+        """Equal content (also across copies of this module, e.g. a checkpoint's remote-code files)."""
+        if not all(hasattr(other, a) for a in ("slot_names", "slot_ranges")):
+            return NotImplemented
+        return (self.slot_names, self.slot_ranges) == (tuple(other.slot_names), tuple(other.slot_ranges))
+
+    def __hash__(self) -> int:
+        return hash((self.slot_names, self.slot_ranges))
+
+    # ------------------------------------------------------------------ constructors
+    @classmethod
+    def from_offsets(
+        cls, offset_ranges: Sequence[Sequence[int]], action_token_begin_idx: int, slot_names: Sequence[str]
+    ) -> ActionTokenLayout:
+        """From tokenizer offsets (``tokenizer.slot_ranges``) and the absolute id of offset 0."""
+        b = int(action_token_begin_idx)
+        return cls(tuple(slot_names), tuple((int(lo) + b, int(hi) + b) for lo, hi in offset_ranges))
+
+    @classmethod
+    def from_slot_sizes(
+        cls,
+        slot_sizes: Sequence[int],
+        action_token_begin_idx: int,
+        slot_names: Sequence[str] = GRID_SLOT_NAMES,
+    ) -> ActionTokenLayout:
+        """Contiguous slots of the given sizes starting at ``action_token_begin_idx`` (legacy
+        ``config.action_slot_sizes``)."""
+        stops = np.cumsum([int(s) for s in slot_sizes]).tolist()
+        starts = [0, *stops[:-1]]
+        return cls.from_offsets(list(zip(starts, stops)), action_token_begin_idx, slot_names)
+
+    @classmethod
+    def released_split(cls, num_action_tokens: int, action_token_begin_idx: int) -> ActionTokenLayout:
+        """The released convention when nothing says otherwise: gripper 2 tokens, the rest split evenly
+        between translation and rotation (8194 -> 4096 / 4096 / 2)."""
+        n_t = (int(num_action_tokens) - 2) // 2
+        return cls.from_slot_sizes((n_t, int(num_action_tokens) - 2 - n_t, 2), action_token_begin_idx)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any] | ActionTokenLayout) -> ActionTokenLayout:
+        """Inverse of :meth:`to_dict`; an instance is returned unchanged, and a layout object of another
+        copy of this module (a checkpoint's remote-code files) is converted."""
+        if isinstance(data, ActionTokenLayout):
+            return data
+        if hasattr(data, "slot_names") and hasattr(data, "slot_ranges"):
+            return cls(tuple(data.slot_names), tuple(tuple(r) for r in data.slot_ranges))
+        if not isinstance(data, Mapping) or not {"slot_names", "slot_ranges"} <= set(data):
+            raise ValueError(
+                f"an action-token layout dict needs 'slot_names' and 'slot_ranges'; got {data!r}"
+            )
+        return cls(tuple(data["slot_names"]), tuple(tuple(r) for r in data["slot_ranges"]))
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON form stored in ``config.json`` (``action_token_layout``)."""
+        return {"slot_names": list(self.slot_names), "slot_ranges": [list(r) for r in self.slot_ranges]}
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def tokens_per_step(self) -> int:
+        return len(self.slot_ranges)
+
+    @property
+    def slot_sizes(self) -> tuple[int, ...]:
+        return tuple(hi - lo for lo, hi in self.slot_ranges)
+
+    @property
+    def id_span(self) -> tuple[int, int]:
+        """``(min lo, max hi)``: the smallest id range holding every slot."""
+        return min(lo for lo, _ in self.slot_ranges), max(hi for _, hi in self.slot_ranges)
+
+    def describe(self) -> str:
+        """``"translation [1239, 1303) | rotation [1303, 1367) | gripper [1367, 1369)"``."""
+        return " | ".join(f"{n} [{lo}, {hi})" for n, (lo, hi) in zip(self.slot_names, self.slot_ranges))
+
+    def offset_ranges(self, action_token_begin_idx: int) -> tuple[tuple[int, int], ...]:
+        """Slot ranges relative to ``action_token_begin_idx`` (tokenizer offsets)."""
+        b = int(action_token_begin_idx)
+        return tuple((lo - b, hi - b) for lo, hi in self.slot_ranges)
+
+    # ------------------------------------------------------------------ checks
+    def check_matches(
+        self, other: ActionTokenLayout | None, self_name: str, other_name: str, hint: str = ""
+    ) -> None:
+        """Raise ``ValueError`` naming both sides when ``other`` is a different layout (None: no check)."""
+        if other is not None and other != self:
+            raise ValueError(
+                f"action-token layouts disagree: {self_name} has {self.describe()}, {other_name} has "
+                f"{other.describe()}" + (f"; {hint}" if hint else "")
+            )
+
+    def check_within(self, vocab_size: int, what: str = "the vocabulary") -> None:
+        """Raise ``ValueError`` when a slot range exceeds ``[0, vocab_size)``."""
+        hi = self.id_span[1]
+        if hi > int(vocab_size):
+            raise ValueError(f"action-token layout {self.describe()} exceeds {what} of {int(vocab_size)} ids")
+
+    def check_ids(self, token_ids: np.ndarray) -> None:
+        """Raise ``ValueError`` naming every ``(batch, step, slot)`` of ``token_ids (B, T*k)`` (absolute
+        ids) outside its slot's range (first 10 listed)."""
+        ids = np.asarray(token_ids, dtype=np.int64)
+        k = self.tokens_per_step
+        steps = ids.reshape(ids.shape[0], -1, k)
+        bounds = np.asarray(self.slot_ranges, dtype=np.int64)  # (k, 2)
+        bad = (steps < bounds[:, 0]) | (steps >= bounds[:, 1])
+        if not bad.any():
+            return
+        where = np.argwhere(bad)
+        items = [
+            f"(batch {b}, step {t}, {self.slot_names[s]}: id {steps[b, t, s]} not in "
+            f"[{bounds[s, 0]}, {bounds[s, 1]}))"
+            for b, t, s in where[:10].tolist()
+        ]
+        more = f" and {len(where) - 10} more" if len(where) > 10 else ""
+        raise ValueError(
+            f"{len(where)} action token ids outside their slot: {', '.join(items)}{more}; "
+            "use on_invalid='clip' for the original implementation's lenient clipping"
+        )
+
+    # ------------------------------------------------------------------ tensors
+    def allowed_mask(self, vocab_size: int, device: Any = None) -> torch.Tensor:
+        """``(k, vocab_size)`` bool: row ``s`` is True on the ids slot ``s`` may emit."""
+        self.check_within(vocab_size)
+        ids = torch.arange(int(vocab_size), device=device)
+        bounds = torch.tensor(self.slot_ranges, dtype=torch.int64, device=device)  # (k, 2)
+        return (ids[None] >= bounds[:, :1]) & (ids[None] < bounds[:, 1:])
+
+    def target_bounds(self, token_ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per id of ``token_ids (N,)``: ``(lo, hi)`` of the slot range holding it, ``(-1, -1)`` for ids in
+        no slot (two slots holding an id share the range, so the range is unique). Two ``(N,)`` int64."""
+        unique = sorted(set(self.slot_ranges))  # disjoint and sorted
+        starts = torch.tensor([lo for lo, _ in unique], dtype=torch.int64, device=token_ids.device)
+        stops = torch.tensor([hi for _, hi in unique], dtype=torch.int64, device=token_ids.device)
+        ids = token_ids.to(torch.int64)
+        which = (torch.bucketize(ids, starts, right=True) - 1).clamp_min(0)  # last range starting <= id
+        inside = (ids >= starts[which]) & (ids < stops[which])
+        minus_one = torch.full_like(ids, -1)
+        return torch.where(inside, starts[which], minus_one), torch.where(inside, stops[which], minus_one)

@@ -7,9 +7,13 @@ checkpoints (SPEC section 8). A released ``config.json`` (written by transformer
 * the legacy top-level ``_vocab_size`` key maps to ``vocab_size``;
 * keys the 4.47 file omitted because they equalled the 4.47 class defaults are filled with those
   4.47 defaults (``_GEMMA2_447_DEFAULTS`` etc.), never with whatever a newer transformers defaults to;
-* the 4.47-style ZoeDepth dict with a nested BEiT ``backbone_config`` is accepted as is.
+* the 4.47-style ZoeDepth dict with a nested BEiT ``backbone_config`` is accepted as is;
+* the action-token layout (:class:`~action_tokenizer.ActionTokenLayout`) is the ``action_token_layout``
+  dict; a file written before it existed has ``action_slot_sizes`` (3 contiguous slots) instead, which is
+  converted; a released file has neither (the model then takes the layout from the processor's bin policy,
+  else the released split with one warning).
 
-This is a ``trust_remote_code`` Hub file: it imports only transformers and (relatively) nothing else.
+This is a ``trust_remote_code`` Hub file: it imports transformers and (relatively) ``action_tokenizer``.
 """
 
 from __future__ import annotations
@@ -19,6 +23,8 @@ import warnings
 from typing import Any, ClassVar
 
 from transformers import Gemma2Config, PretrainedConfig, SiglipVisionConfig, ZoeDepthConfig
+
+from .action_tokenizer import ActionTokenLayout
 
 ATTENTION_MODES = ("causal", "prefix")
 
@@ -103,12 +109,15 @@ class SpatialVLAConfig(PretrainedConfig):
         action_token_begin_idx (`int`): id of the first action token; ids ``>=`` it are action tokens whose
             input embeddings come from ``spatial_embed_tokens``.
         spatial_token_num (`int`): number of action tokens ``V`` (rows of ``spatial_embed_tokens``).
-        action_slot_sizes (`list[int]` of length 3, *optional*): sizes ``(Nt, Nr, Ng)`` of the translation,
-            rotation and gripper slots, ``Nt + Nr + Ng == spatial_token_num``. Released files lack it; the
-            fallback is ``Ng = 2`` and an even split ``Nt = Nr = (V - 2) // 2`` (released 4096/4096/2,
-            fixture 64/64/2), see [`~SpatialVLAConfig.get_action_slot_sizes`]. The processor's action
-            tokenizer is authoritative: pass its ``slot_ranges`` to ``predict_action`` when they differ.
-        action_chunk_size (`int`): T, the number of action steps per chunk (3 tokens each).
+        action_token_layout (`dict` or `ActionTokenLayout`, *optional*): the action-token layout
+            ``{"slot_names": [...], "slot_ranges": [[lo, hi], ...]}`` (absolute ids; tokens per step = number
+            of slots), inside ``[action_token_begin_idx, action_token_begin_idx + spatial_token_num)``.
+            Released files lack it: see [`~SpatialVLAConfig.get_action_token_layout`].
+        action_slot_sizes (`list[int]` of length 3, *optional*, legacy): sizes ``(Nt, Nr, Ng)`` of contiguous
+            translation / rotation / gripper slots summing to ``spatial_token_num`` (files written before
+            ``action_token_layout``); converted to the layout. Reading it back gives the sizes of a 3-slot
+            contiguous layout, else None.
+        action_chunk_size (`int`): T, the number of action steps per chunk.
         attention_mode (`str`): ``"causal"`` (default, how the released weights were trained) or ``"prefix"``
             (PaliGemma prefix-LM: bidirectional over image + prompt, causal over the suffix).
         projection_dim / hidden_size (`int`): projector output width (= text hidden size).
@@ -135,7 +144,7 @@ class SpatialVLAConfig(PretrainedConfig):
     hidden_size: int = 2304
     action_token_begin_idx: int = 257153
     spatial_token_num: int = 8194
-    action_slot_sizes: list[int] | None = None
+    action_token_layout: dict | None = None
     action_chunk_size: int = 4
     attention_mode: str = "causal"
     use_spatial_token: bool = True
@@ -148,6 +157,7 @@ class SpatialVLAConfig(PretrainedConfig):
     tie_word_embeddings: bool = False
 
     def __post_init__(self, **kwargs):
+        legacy_slot_sizes = kwargs.pop("action_slot_sizes", None)
         legacy_vocab = kwargs.pop("_vocab_size", None)
         if legacy_vocab is not None:
             self.vocab_size = int(legacy_vocab)
@@ -166,37 +176,88 @@ class SpatialVLAConfig(PretrainedConfig):
             self.vision_zoe_config = _as_config(zoe, ZoeDepthConfig)
         elif self.use_vision_zoe:
             raise ValueError("use_vision_zoe=True needs a vision_zoe_config")
-        if self.action_slot_sizes is not None:
-            self.action_slot_sizes = [int(s) for s in self.action_slot_sizes]
-            if len(self.action_slot_sizes) != 3 or sum(self.action_slot_sizes) != self.spatial_token_num:
-                raise ValueError(
-                    f"action_slot_sizes {self.action_slot_sizes} must be 3 sizes summing to "
-                    f"spatial_token_num={self.spatial_token_num}"
-                )
+        self.set_action_token_layout(self._layout_from_fields(self.action_token_layout, legacy_slot_sizes))
         super().__post_init__(**kwargs)
         self.text_config.tie_word_embeddings = False
 
-    # ------------------------------------------------------------------ helpers
-    def get_action_slot_sizes(self) -> tuple[int, int, int]:
-        """Sizes ``(Nt, Nr, Ng)`` of the three action-token slots (see ``action_slot_sizes``)."""
-        if self.action_slot_sizes is not None:
-            return tuple(int(s) for s in self.action_slot_sizes)
-        n_g = 2
-        n_t = (self.spatial_token_num - n_g) // 2
+    # ------------------------------------------------------------------ action-token layout
+    def _layout_from_fields(self, layout, legacy_slot_sizes) -> ActionTokenLayout | None:
+        """The layout from ``action_token_layout`` and / or the legacy ``action_slot_sizes`` (must agree)."""
+        from_sizes = None
+        if legacy_slot_sizes is not None:
+            sizes = [int(s) for s in legacy_slot_sizes]
+            if len(sizes) != 3 or sum(sizes) != self.spatial_token_num or min(sizes) < 1:
+                raise ValueError(
+                    f"action_slot_sizes {sizes} must be 3 positive sizes summing to "
+                    f"spatial_token_num={self.spatial_token_num}"
+                )
+            from_sizes = ActionTokenLayout.from_slot_sizes(sizes, self.action_token_begin_idx)
+        if layout is None:
+            return from_sizes
+        layout = ActionTokenLayout.from_dict(layout)
+        layout.check_matches(from_sizes, "action_token_layout", "action_slot_sizes")
+        return layout
+
+    def set_action_token_layout(self, layout: ActionTokenLayout | dict | None) -> None:
+        """Validate ``layout`` against the action-token range of this config and store it (as a dict)."""
+        if layout is None:
+            self.action_token_layout = None
+            return
+        layout = ActionTokenLayout.from_dict(layout)
+        lo, hi = layout.id_span
+        begin, end = self.action_token_begin_idx, self.action_token_begin_idx + self.spatial_token_num
+        if lo < begin or hi > end:
+            raise ValueError(
+                f"action_token_layout {layout.describe()} must lie in the action tokens [{begin}, {end}) "
+                f"(action_token_begin_idx={begin}, spatial_token_num={self.spatial_token_num})"
+            )
+        self.action_token_layout = layout.to_dict()
+
+    def get_action_token_layout(self, fallback: str = "warn") -> ActionTokenLayout | None:
+        """The stored :class:`ActionTokenLayout`; without one (a released ``config.json``):
+
+        * ``fallback="warn"``: the released split (gripper 2, the rest halved: 4096/4096/2) and a
+          ``UserWarning`` (the model warns once and prefers the processor's bin policy, see
+          ``SpatialVLAForConditionalGeneration.action_token_layout``);
+        * ``fallback="none"``: None.
+        """
+        if fallback not in ("warn", "none"):
+            raise ValueError(f"fallback must be 'warn' or 'none', got {fallback!r}")
+        if self.action_token_layout is not None:
+            return ActionTokenLayout.from_dict(self.action_token_layout)
+        if fallback == "none":
+            return None
+        layout = ActionTokenLayout.released_split(self.spatial_token_num, self.action_token_begin_idx)
         warnings.warn(
-            f"config has no action_slot_sizes: assuming the released split {n_t}/{self.spatial_token_num - n_g - n_t}"
-            f"/{n_g} (translation/rotation/gripper) of {self.spatial_token_num} action tokens; pass "
-            "processor= or action_tokenizer= to predict_action to use the checkpoint's bin_policy instead",
+            "config.json has no action_token_layout and no action_slot_sizes: assuming the released split "
+            f"{layout.describe()} of {self.spatial_token_num} action tokens; load the model from a folder "
+            "holding processor_config.json, or attach / pass the processor, to use the checkpoint's bin_policy",
             UserWarning,
             stacklevel=2,
         )
-        return (n_t, self.spatial_token_num - n_g - n_t, n_g)
+        return layout
+
+    @property
+    def action_slot_sizes(self) -> list[int] | None:
+        """Legacy view: sizes of a 3-slot contiguous layout starting at ``action_token_begin_idx``, else None."""
+        layout = self.get_action_token_layout(fallback="none")
+        if layout is None or layout.tokens_per_step != 3:
+            return None
+        contiguous = ActionTokenLayout.from_slot_sizes(layout.slot_sizes, self.action_token_begin_idx)
+        return list(layout.slot_sizes) if contiguous == layout else None
+
+    @action_slot_sizes.setter
+    def action_slot_sizes(self, sizes) -> None:
+        self.set_action_token_layout(self._layout_from_fields(None, sizes))
+
+    def get_action_slot_sizes(self) -> tuple[int, ...]:
+        """Sizes of the layout's slots (the released-split fallback warns, see
+        :meth:`get_action_token_layout`)."""
+        return self.get_action_token_layout().slot_sizes
 
     def get_slot_ranges(self) -> tuple[tuple[int, int], ...]:
-        """Absolute token-id ranges ``[lo, hi)`` of the translation, rotation and gripper slots."""
-        n_t, n_r, n_g = self.get_action_slot_sizes()
-        b = self.action_token_begin_idx
-        return ((b, b + n_t), (b + n_t, b + n_t + n_r), (b + n_t + n_r, b + n_t + n_r + n_g))
+        """Absolute token-id ranges ``[lo, hi)`` of the layout's slots (fallback as above)."""
+        return self.get_action_token_layout().slot_ranges
 
     def to_dict(self) -> dict[str, Any]:
         """Serialise; also writes the legacy ``_vocab_size`` key so 4.x-era tools can read the file."""
@@ -283,6 +344,7 @@ class SpatialVLAConfig(PretrainedConfig):
         use_vision_zoe: bool = True,
         base_vocab_size: int = 1239,
         action_slot_sizes: tuple[int, int, int] = (64, 64, 2),
+        action_tokenizer=None,
         text_hidden_size: int = 64,
         text_layers: int = 2,
         vision_hidden_size: int = 32,
@@ -292,10 +354,19 @@ class SpatialVLAConfig(PretrainedConfig):
         """A tiny random-init layout for fast CPU tests and demos (the fixture's sizes by default).
 
         Token layout: ``<image>`` = ``base_vocab_size - 1``, action tokens follow it, so
-        ``vocab_size = base_vocab_size + sum(action_slot_sizes)``. The ZoeDepth part is the two-head
-        (nyu + kitti) layout, which needs 4 patch-transformer layers of width 128 (SPEC 12).
+        ``vocab_size = base_vocab_size + sum(action_slot_sizes)``; with ``action_tokenizer`` (any tokenizer
+        of ``action_tokenizer.py``, e.g. the 7-token linear baseline) its ``vocab_size`` tokens and its
+        :class:`ActionTokenLayout` instead. The ZoeDepth part is the two-head (nyu + kitti) layout, which
+        needs 4 patch-transformer layers of width 128 (SPEC 12).
         """
-        n_action = int(sum(action_slot_sizes))
+        if action_tokenizer is not None:
+            n_action = int(action_tokenizer.vocab_size)
+            layout_kwargs = {"action_token_layout": action_tokenizer.token_layout(base_vocab_size).to_dict()}
+        else:
+            n_action = int(sum(action_slot_sizes))
+            layout_kwargs = (
+                {} if "action_token_layout" in kwargs else {"action_slot_sizes": list(action_slot_sizes)}
+            )
         vocab = base_vocab_size + n_action
         heads = 4
         text = dict(
@@ -361,7 +432,7 @@ class SpatialVLAConfig(PretrainedConfig):
             image_token_index=base_vocab_size - 1,
             action_token_begin_idx=base_vocab_size,
             spatial_token_num=n_action,
-            action_slot_sizes=list(action_slot_sizes),
+            **layout_kwargs,
             projection_dim=text_hidden_size,
             hidden_size=text_hidden_size,
         )

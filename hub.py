@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-__all__ = ["render_model_card", "save_hub_folder"]
+__all__ = ["render_model_card", "save_hub_folder", "slot_summary"]
 
 _CARD_TEMPLATE = """---
 library_name: transformers
@@ -28,11 +28,11 @@ tags:
 # {title}
 
 SpatialVLA vision-language-action policy (PaliGemma2 backbone, Ego3D position encoding from depth,
-adaptive Gaussian action grids: 3 tokens per action step, chunks of {chunk} steps).
+{grid_kind}: {tokens_per_step} tokens per action step, chunks of {chunk} steps).
 
 | field | value |
 |---|---|
-| action tokens | {num_action_tokens} (translation {n_trans} / rotation {n_rot} / gripper {n_grip}) |
+| action tokens | {slot_summary} |
 | action chunk | {chunk} steps x 7 DoF `[dx, dy, dz, droll, dpitch, dyaw, gripper]` |
 | attention | {attention_mode} |
 | depth | {depth_source} |
@@ -52,8 +52,8 @@ model = AutoModel.from_pretrained(path, trust_remote_code=True).eval()
 image = Image.open("scene.png").convert("RGB")
 inputs = processor(images=[image], text=["put the red cube on the plate"], unnorm_key={unnorm_key!r})
 with torch.no_grad():
-    token_ids = model.predict_action(**inputs).action_token_ids
-actions = processor.decode_actions(token_ids, unnorm_key={unnorm_key!r})["actions"]  # (1, {chunk}, 7)
+    out = model.predict_action(**inputs, processor=processor, unnorm_key={unnorm_key!r})
+actions = out.actions  # (1, {chunk}, 7) un-normalised; out.action_token_ids: (1, {num_tokens})
 ```
 
 With an RGB-D camera pass `depth=[depth_m]` (metres, same size as the image) and `intrinsic=[K]`
@@ -65,12 +65,21 @@ With an RGB-D camera pass `depth=[depth_m]` (metres, same size as the image) and
 """
 
 
+def slot_summary(layout) -> str:
+    """One line describing an ``ActionTokenLayout``: ``"130 (translation 64 / rotation 64 / gripper 2)"``,
+    or ``"256 shared by the 7 slots x / y / ... / gripper"`` when every slot uses the same ids."""
+    lo, hi = layout.id_span
+    if len(set(layout.slot_ranges)) == 1:
+        return f"{hi - lo} shared by the {layout.tokens_per_step} slots {' / '.join(layout.slot_names)}"
+    slots = " / ".join(f"{n} {size}" for n, size in zip(layout.slot_names, layout.slot_sizes))
+    return f"{hi - lo} ({slots})"
+
+
 def render_model_card(
     *,
     title: str,
     repo_id: str,
-    num_action_tokens: int,
-    slot_sizes: tuple[int, int, int],
+    layout,
     chunk: int,
     attention_mode: str,
     use_vision_zoe: bool,
@@ -79,8 +88,10 @@ def render_model_card(
     license: str = "mit",
     extra_tags: list[str] | None = None,
 ) -> str:
-    """The README.md text of a model folder (YAML metadata + a usage snippet that runs as written)."""
-    n_trans, n_rot, n_grip = slot_sizes
+    """The README.md text of a model folder (YAML metadata + a usage snippet that runs as written).
+
+    ``layout``: the checkpoint's ``ActionTokenLayout`` (tokens per step, slot names and sizes)."""
+    shared = len(set(layout.slot_ranges)) == 1
     tags = "".join(f"- {t}\n" for t in (extra_tags or []))
     depth_source = (
         "built-in ZoeDepth (frozen) or sensor depth"
@@ -93,10 +104,10 @@ def render_model_card(
         license=license,
         extra_tags=tags,
         chunk=chunk,
-        num_action_tokens=num_action_tokens,
-        n_trans=n_trans,
-        n_rot=n_rot,
-        n_grip=n_grip,
+        grid_kind="linear per-dimension action bins" if shared else "adaptive Gaussian action grids",
+        tokens_per_step=layout.tokens_per_step,
+        slot_summary=slot_summary(layout),
+        num_tokens=layout.tokens_per_step * chunk,
         attention_mode=attention_mode,
         depth_source=depth_source,
         unnorm_keys=", ".join(f"`{k}`" for k in unnorm_keys) or "(none)",
@@ -115,16 +126,14 @@ def save_hub_folder(
     """
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    _sync_slot_sizes(model.config, processor.action_tokenizer)
+    layout = _sync_token_layout(model, processor)
     model.save_pretrained(folder)
     processor.save_pretrained(folder)
-    tokenizer = processor.action_tokenizer
     config = model.config
     card = render_model_card(
         title=title,
         repo_id=card_kwargs.pop("repo_id", str(folder)),
-        num_action_tokens=tokenizer.vocab_size,
-        slot_sizes=tuple(stop - start for start, stop in tokenizer.slot_ranges),
+        layout=layout,
         chunk=processor.action_chunk_size,
         attention_mode=getattr(config, "attention_mode", "causal"),
         use_vision_zoe=bool(getattr(config, "use_vision_zoe", False)),
@@ -136,18 +145,14 @@ def save_hub_folder(
     return folder
 
 
-def _sync_slot_sizes(config, action_tokenizer) -> None:
-    """Write the processor's slot sizes into the model config (so ``predict_action`` needs no processor);
-    raise when the two disagree."""
-    sizes = [stop - start for start, stop in action_tokenizer.slot_ranges]
-    if sum(sizes) != config.spatial_token_num:
-        raise ValueError(
-            f"processor grids have {sum(sizes)} action tokens, the model {config.spatial_token_num}"
-        )
-    current = getattr(config, "action_slot_sizes", None)
-    if current is not None and [int(s) for s in current] != sizes:
-        raise ValueError(f"model action_slot_sizes {list(current)} differ from the processor grids {sizes}")
-    config.action_slot_sizes = sizes
+def _sync_token_layout(model, processor):
+    """The processor's ``ActionTokenLayout``, written into the model config (so the saved ``config.json``
+    carries it and ``predict_action`` needs no processor); ``ValueError`` naming both when they disagree."""
+    layout = processor.action_token_layout
+    if layout is None:
+        raise ValueError("the processor has no bin_policy / action tokens: nothing to decode actions with")
+    model.attach_processor(processor)  # checks against config.action_token_layout, fills it when missing
+    return layout
 
 
 def _check_auto_maps(folder: Path) -> None:

@@ -21,12 +21,15 @@ Decisions:
   checkpoints are written in the released layout (and ``auto_map`` + the Hub files are written/copied);
 * attention: Gemma2 eager (softcapping); SigLIP and BEiT default to eager too, which reproduces the
   authors' fixture bit for bit (request ``attn_implementation={"vision_config": "sdpa"}`` for speed);
-* decoding: :meth:`~SpatialVLAForConditionalGeneration.predict_action` is a compact prefill + 3T-step
-  greedy loop over a ``DynamicCache`` with per-slot allowed-id masks; ``generate()`` also works
-  (image inputs only at prefill, positions always from the mask);
-* slot sizes: ``predict_action(slot_ranges=...)`` / ``action_tokenizer=`` / ``processor=`` (the
-  processor's grids are authoritative), else ``config.action_slot_sizes``, else the documented fallback
-  of :meth:`SpatialVLAConfig.get_action_slot_sizes` (even split + 2 gripper tokens).
+* decoding: :meth:`~SpatialVLAForConditionalGeneration.predict_action` prefills once into a
+  ``StaticCache`` and runs exactly ``T*k`` greedy steps, step ``j`` computing logits only over the rows
+  of slot ``j % k`` of the output head (:class:`SlotHead`); ``generate()`` also works (image inputs only
+  at prefill, positions always from the mask) and :class:`ActionSlotLogitsProcessor` gives it the same
+  constraint and the same tokens;
+* action-token layout: one :class:`~action_tokenizer.ActionTokenLayout`, from ``predict_action(layout=)``,
+  else the processor (passed or attached; checked against the config), else ``config.action_token_layout``
+  (released files: taken at load from the folder's ``processor_config.json``), else the released split
+  with one warning (see :attr:`SpatialVLAForConditionalGeneration.action_token_layout`).
 
 This is a ``trust_remote_code`` Hub file: only public transformers imports and relative imports of the
 other top-level files.
@@ -35,7 +38,11 @@ other top-level files.
 from __future__ import annotations
 
 import inspect
+import json
+import os
+from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -45,17 +52,22 @@ from transformers import (
     DynamicCache,
     Gemma2ForCausalLM,
     GenerationMixin,
+    LogitsProcessor,
     PreTrainedModel,
     SiglipVisionModel,
+    StaticCache,
     ZoeDepthForDepthEstimation,
 )
 from transformers import initialization as hf_init
 from transformers.modeling_outputs import ModelOutput
 
+from .action_tokenizer import ActionTokenLayout, build_action_tokenizer
 from .configuration_spatialvla import SpatialVLAConfig
 from .ego3d import ZOEDEPTH_KEY_MAPPING, Ego3DPositionEncoding, backproject_patches, estimate_depth
 
 __all__ = [
+    "ActionSlotLogitsProcessor",
+    "SlotHead",
     "SpatialVLAActionOutput",
     "SpatialVLACausalLMOutputWithPast",
     "SpatialVLAForConditionalGeneration",
@@ -63,6 +75,7 @@ __all__ = [
     "SpatialVLAPreTrainedModel",
     "build_attention_masks",
     "positions_from_mask",
+    "static_cache_masks",
 ]
 
 
@@ -116,12 +129,15 @@ class SpatialVLAActionOutput(ModelOutput):
     """Output of :meth:`SpatialVLAForConditionalGeneration.predict_action` (key or attribute access).
 
     Attributes:
-        action_token_ids: ``(B, 3T)`` absolute token ids, ``t0 r0 g0 t1 r1 g1 ...``.
-        actions: ``processor.decode_actions(...)`` result when a ``processor`` was passed, else None.
+        action_token_ids: ``(B, T*k)`` absolute token ids, step-major (``t0 r0 g0 t1 r1 g1 ...`` for the
+            adaptive grids, k = tokens per step of the action-token layout).
+        actions: ``(B, T, 7)`` float32 un-normalised actions (with a processor holding statistics), else None.
+        actions_norm: ``(B, T, 7)`` float32 normalised actions (same condition), else None.
     """
 
     action_token_ids: torch.LongTensor | None = None
-    actions: Any | None = None
+    actions: torch.FloatTensor | None = None
+    actions_norm: torch.FloatTensor | None = None
 
 
 class SpatialVLAMultiModalProjector(nn.Module):
@@ -188,14 +204,57 @@ def build_attention_masks(
         allowed = allowed | prefix_keys[:, None, :]
     elif mode != "causal":
         raise ValueError(f"unknown attention mode {mode!r}")
-    minimum = torch.finfo(dtype).min
-    full = torch.zeros(allowed.shape, dtype=dtype, device=device).masked_fill(~allowed, minimum)[:, None]
-    sliding = full
+    full = _additive(allowed, dtype)[:, None]
+    sliding = full  # the same tensor unless the window is shorter than the keys
     if sliding_window is not None and kv_len > sliding_window:
         pos = attention_mask.long().cumsum(-1)
         near = (pos[:, -q_len:, None] - pos[:, None, :]) < sliding_window
-        sliding = full.masked_fill(~near[:, None], minimum)
+        sliding = full.masked_fill(~near[:, None], torch.finfo(dtype).min)
     return {"full_attention": full, "sliding_attention": sliding}
+
+
+def _additive(allowed: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """Bool ``allowed`` -> additive mask of the same shape (0 where allowed, dtype minimum elsewhere), one
+    allocation."""
+    zero = torch.zeros((), dtype=dtype, device=allowed.device)
+    minimum = torch.full((), torch.finfo(dtype).min, dtype=dtype, device=allowed.device)
+    return torch.where(allowed, zero, minimum)
+
+
+def static_cache_masks(
+    attention_mask: torch.Tensor,
+    n_steps: int,
+    mode: str,
+    dtype: torch.dtype,
+    token_type_ids: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Additive masks of the static-cache decoder.
+
+    The prefill runs over the prompt alone (:func:`build_attention_masks`, exactly as ``forward``); the
+    decode steps run over a static KV cache of ``S = L + n_steps`` slots, the prompt in slots ``0..L-1``
+    and the token fed at step ``j`` in slot ``L + j``: step ``j`` sees the real prompt keys and the slots
+    up to its own, never a slot not written yet (the same causal / prefix rule: decode queries come after
+    every prefix key).
+
+    Args:
+        attention_mask: ``(B, L)`` prompt mask, 1 = real token (left padded).
+        n_steps: number of one-token decode steps after the prefill.
+        mode: ``"causal"`` or ``"prefix"`` (prompt keys with ``token_type_ids == 0`` visible to all queries).
+        dtype: dtype of the additive masks.
+        token_type_ids: ``(B, L)`` or None (= the whole prompt is prefix).
+
+    Returns:
+        ``prefill (B, 1, L, L)`` and ``steps (B, 1, n_steps, S)`` (row ``j``: decode step ``j``).
+    """
+    bsz, prompt_len = attention_mask.shape
+    prefill = build_attention_masks(attention_mask, prompt_len, mode, dtype, token_type_ids)["full_attention"]
+    device = attention_mask.device
+    real = torch.cat(
+        [attention_mask.bool(), torch.ones(bsz, n_steps, dtype=torch.bool, device=device)], dim=1
+    )  # (B, S)
+    slots = torch.arange(prompt_len + n_steps, device=device)
+    allowed = (slots[None, :] <= slots[prompt_len:, None])[None] & real[:, None, :]  # (B, n_steps, S)
+    return prefill, _additive(allowed, dtype)[:, None]
 
 
 def _softcap(logits: torch.Tensor, cap: float | None) -> torch.Tensor:
@@ -291,12 +350,16 @@ class SpatialVLAForConditionalGeneration(SpatialVLAPreTrainedModel, GenerationMi
         self.post_init()
 
     @classmethod
-    def from_pretrained(cls, *args, **kwargs):
+    def from_pretrained(cls, pretrained_model_name_or_path, *args, **kwargs):
         """``PreTrainedModel.from_pretrained``; the loaded ZoeDepth is frozen again (loading replaces the
-        parameters, which resets ``requires_grad``)."""
-        loaded = super().from_pretrained(*args, **kwargs)
+        parameters, which resets ``requires_grad``). A ``config.json`` without an action-token layout (the
+        released files) takes it from the bin policy of the folder's ``processor_config.json``; a layout
+        that disagrees with that file raises ``ValueError`` naming both."""
+        loaded = super().from_pretrained(pretrained_model_name_or_path, *args, **kwargs)
         model = loaded[0] if isinstance(loaded, tuple) else loaded
         model.freeze_depth_model()
+        if pretrained_model_name_or_path is not None and os.path.isdir(pretrained_model_name_or_path):
+            model._adopt_folder_layout(pretrained_model_name_or_path, kwargs.get("subfolder", ""))
         return loaded
 
     # ------------------------------------------------------------------ embeddings API
@@ -582,29 +645,72 @@ class SpatialVLAForConditionalGeneration(SpatialVLAPreTrainedModel, GenerationMi
             model_inputs.update(pixel_values=pixel_values, intrinsic=intrinsic, depth=depth)
         return model_inputs
 
-    def _allowed_token_mask(self, slot_ranges, device) -> torch.Tensor:
-        """``(3, vocab)`` bool: which ids each slot (translation, rotation, gripper) may emit."""
-        vocab = self.config.text_config.vocab_size
-        ids = torch.arange(vocab, device=device)
-        lo = torch.tensor([r[0] for r in slot_ranges], device=device)
-        hi = torch.tensor([r[1] for r in slot_ranges], device=device)
-        return (ids[None] >= lo[:, None]) & (ids[None] < hi[:, None])
+    # ------------------------------------------------------------------ action-token layout
+    @property
+    def action_token_layout(self) -> ActionTokenLayout:
+        """The :class:`ActionTokenLayout` used for decoding: ``config.action_token_layout`` (written by our
+        checkpoints, or taken from the processor's bin policy at load / :meth:`attach_processor`), else the
+        released split with one warning per model."""
+        layout = self.config.get_action_token_layout(fallback="none")
+        if layout is not None:
+            return layout
+        if not getattr(self, "_warned_released_split", False):
+            self._warned_released_split = True
+            return self.config.get_action_token_layout(fallback="warn")
+        return ActionTokenLayout.released_split(
+            self.config.spatial_token_num, self.config.action_token_begin_idx
+        )
 
-    def resolve_slot_ranges(self, slot_ranges=None, action_tokenizer=None) -> tuple[tuple[int, int], ...]:
-        """Absolute id ranges of the 3 slots: from ``slot_ranges`` (offsets from ``action_token_begin_idx``,
-        as ``SpatialActionTokenizer.slot_ranges``), else the tokenizer's, else the config's."""
-        if slot_ranges is None and action_tokenizer is not None:
-            slot_ranges = action_tokenizer.slot_ranges
-        if slot_ranges is None:
-            return self.config.get_slot_ranges()
-        b = self.config.action_token_begin_idx
-        ranges = tuple((int(lo) + b, int(hi) + b) for lo, hi in slot_ranges)
-        if len(ranges) != 3 or any(lo >= hi for lo, hi in ranges):
-            raise ValueError(f"slot_ranges must be 3 non-empty (lo, hi) offset ranges; got {slot_ranges}")
-        if ranges[-1][1] > self.config.text_config.vocab_size:
-            raise ValueError(f"slot_ranges {slot_ranges} exceed the vocabulary")
-        return ranges
+    @property
+    def processor(self):
+        """The processor attached with :meth:`attach_processor` (None if none)."""
+        return getattr(self, "_attached_processor", None)
 
+    def attach_processor(self, processor) -> None:
+        """Attach a ``SpatialVLAProcessor``: ``predict_action`` then decodes actions without ``processor=``.
+
+        Its layout must equal ``config.action_token_layout`` (ValueError naming both otherwise); a config
+        without one (a released ``config.json``) takes the processor's, so a later save writes it.
+        """
+        layout = self._processor_layout(processor)
+        if self.config.get_action_token_layout(fallback="none") is None:
+            self.config.set_action_token_layout(layout)
+        self._attached_processor = processor
+
+    def _processor_layout(self, processor) -> ActionTokenLayout:
+        """``processor.action_token_layout``, checked against the vocabulary and the config's layout."""
+        layout = getattr(processor, "action_token_layout", None)
+        if layout is None:
+            raise ValueError(
+                f"processor {type(processor).__name__} has no action-token layout (no bin_policy / action "
+                "tokens): it cannot be used to decode actions"
+            )
+        layout.check_within(self.config.text_config.vocab_size, "the model's vocabulary")
+        layout.check_matches(
+            self.config.get_action_token_layout(fallback="none"),
+            "the processor (bin_policy)",
+            "the model (config.action_token_layout)",
+            hint="model and processor must come from the same checkpoint",
+        )
+        return layout
+
+    def _adopt_folder_layout(self, folder: str | os.PathLike, subfolder: str = "") -> None:
+        """Released checkpoints (no layout in ``config.json``): take the layout from the bin policy of the
+        ``processor_config.json`` next to the weights (a local folder); a disagreeing one raises."""
+        path = Path(folder) / (subfolder or "") / "processor_config.json"
+        if not path.is_file():
+            return
+        saved = json.loads(path.read_text())
+        if saved.get("bin_policy") is None:
+            return
+        tokenizer = build_action_tokenizer(saved["bin_policy"], saved.get("action_config"))
+        layout = tokenizer.token_layout(self.config.action_token_begin_idx)
+        stored = self.config.get_action_token_layout(fallback="none")
+        layout.check_matches(stored, f"{path} (bin_policy)", "config.json (action_token_layout)")
+        if stored is None:
+            self.config.set_action_token_layout(layout)
+
+    # ------------------------------------------------------------------ action decoding
     @torch.no_grad()
     def predict_action(
         self,
@@ -614,75 +720,251 @@ class SpatialVLAForConditionalGeneration(SpatialVLAPreTrainedModel, GenerationMi
         attention_mask: torch.Tensor | None = None,
         depth: torch.FloatTensor | None = None,
         token_type_ids: torch.LongTensor | None = None,
-        unconstrained: bool = False,
-        slot_ranges=None,
-        action_tokenizer=None,
-        num_steps: int | None = None,
-        max_new_tokens: int | None = None,
+        *,
         processor=None,
-        unnorm_key: str | None = None,
-        **kwargs,
+        unnorm_key: str | Sequence[str] | None = None,
+        num_steps: int | None = None,
+        layout: ActionTokenLayout | None = None,
+        unconstrained: bool = False,
+        max_new_tokens: int | None = None,
+        compile: bool | dict = False,
+        **unexpected,
     ) -> SpatialVLAActionOutput:
-        """Greedy, KV-cached, batched action decoding.
+        """Greedy, constrained, batched action decoding (the fast path).
 
-        Generates exactly ``3 * T`` tokens (``T = num_steps or config.action_chunk_size``); new token ``j``
-        is restricted to slot ``j % 3`` (translation, rotation, gripper; see :meth:`resolve_slot_ranges`).
-        ``unconstrained=True``: plain greedy over the whole vocabulary (parity checks only; then
-        ``max_new_tokens`` may override the count). Prompts must be left padded.
+        Prefill once (static KV cache of prompt + ``T*k - 1`` slots), then exactly ``T*k`` greedy tokens
+        (``T = num_steps or config.action_chunk_size``, ``k = layout.tokens_per_step``); new token ``j`` is
+        the argmax over the rows of slot ``j % k`` of the output head only (same tokens, ties included, as
+        full-vocabulary logits with the other ids masked: first maximum). No host sync inside the loop.
+        Prompts must be left padded (as the processor makes them).
 
-        Returns a :class:`SpatialVLAActionOutput` (``out.action_token_ids`` or ``out["action_token_ids"]``,
-        ``(B, 3T)`` absolute ids) and, when a ``processor`` is given, ``actions`` =
-        ``processor.decode_actions(action_token_ids, unnorm_key=unnorm_key)``.
+        Args:
+            input_ids, attention_mask, token_type_ids: ``(B, L)`` processor outputs.
+            pixel_values: ``(B, 3, 224, 224)`` in [0, 1]; intrinsic: ``(B, 3, 3)`` (float32 geometry in
+                any model dtype); depth: ``(B, 1, 224, 224)`` metres (sensor; ZoeDepth is skipped).
+            processor: a ``SpatialVLAProcessor`` (default: the one attached with :meth:`attach_processor`):
+                its layout is used (checked against the config) and, when it holds statistics, the tokens
+                are decoded into ``actions`` / ``actions_norm``.
+            unnorm_key: statistics key, or one key per sample (mixed batches); None = the only key.
+            num_steps: T (default ``config.action_chunk_size``).
+            layout: an :class:`ActionTokenLayout` overriding the processor's / config's.
+            unconstrained: plain greedy over the whole vocabulary (parity checks); ``max_new_tokens`` may
+                then override ``T*k``; nothing is decoded.
+            compile: ``torch.compile`` the per-token decode step (True, or a dict of ``torch.compile``
+                keyword arguments); compiled once per model and reused.
+
+        Returns:
+            :class:`SpatialVLAActionOutput` with ``action_token_ids`` ``(B, T*k)`` absolute ids and, with
+            a processor holding statistics, ``actions`` ``(B, T, 7)`` un-normalised and ``actions_norm``
+            ``(B, T, 7)`` (float32 tensors on the ids' device).
+
+        Raises:
+            TypeError: an unknown keyword argument (listing the accepted ones).
         """
-        steps = int(num_steps or self.config.action_chunk_size)
-        n_new = int(max_new_tokens) if (unconstrained and max_new_tokens) else 3 * steps
-        device = input_ids.device
-        if action_tokenizer is None and processor is not None:
-            action_tokenizer = getattr(processor, "action_tokenizer", None)
-        allowed = None
-        if not unconstrained:
-            allowed = self._allowed_token_mask(
-                self.resolve_slot_ranges(slot_ranges, action_tokenizer), device
+        if unexpected:
+            raise TypeError(
+                f"predict_action() got unexpected keyword argument(s) {sorted(unexpected)}; accepted: "
+                f"{_PREDICT_ACTION_ARGUMENTS}"
             )
+        processor = processor if processor is not None else self.processor
+        if layout is None:
+            layout = self._processor_layout(processor) if processor is not None else self.action_token_layout
+        layout.check_within(self.config.text_config.vocab_size, "the model's vocabulary")
+        steps = int(num_steps or self.config.action_chunk_size)
+        n_new = int(max_new_tokens) if (unconstrained and max_new_tokens) else layout.tokens_per_step * steps
+        decode = processor is not None and not unconstrained and bool(getattr(processor, "statistics", None))
+        keys = processor.resolve_unnorm_keys(unnorm_key, input_ids.shape[0]) if decode else None
+        mask = self._prompt_mask(input_ids, attention_mask)
+        image_features, _ = self.get_image_features(pixel_values, intrinsic, depth)
+        embeds = self.embed_inputs(input_ids, image_features)
+        pick = self._full_vocab_argmax if unconstrained else self._slot_picker(layout)
+        action_ids = self._greedy_tokens(embeds, mask, token_type_ids, n_new, pick, compile)
+        if not decode:
+            return SpatialVLAActionOutput(action_token_ids=action_ids)
+        decoded = processor.decode_actions(action_ids, unnorm_key=keys)
+        return SpatialVLAActionOutput(
+            action_token_ids=action_ids, actions=decoded["actions"], actions_norm=decoded["actions_norm"]
+        )
+
+    @staticmethod
+    def _prompt_mask(input_ids: torch.Tensor, attention_mask: torch.Tensor | None) -> torch.Tensor:
+        """``(B, L)`` int64 mask on the ids' device; the prompts must be left padded."""
         if attention_mask is None:
-            attention_mask = torch.ones_like(input_ids)
-        mask = attention_mask.to(device=device, dtype=torch.long)
+            return torch.ones_like(input_ids, dtype=torch.long)
+        mask = attention_mask.to(device=input_ids.device, dtype=torch.long)
         if not bool(mask[:, -1].all()):
             raise ValueError("predict_action needs left-padded prompts (the last position of every row real)")
-        cache = DynamicCache()
-        out = self(
-            input_ids=input_ids,
-            pixel_values=pixel_values,
-            intrinsic=intrinsic,
-            attention_mask=mask,
-            token_type_ids=token_type_ids,
-            depth=depth,
-            cache=cache,
-            use_cache=True,
-            logits_to_keep=1,
+        return mask
+
+    def _slot_picker(self, layout: ActionTokenLayout):
+        """``pick(hidden (B, H), j) -> (B,)`` absolute ids constrained to slot ``j % k``: a
+        :class:`SlotHead` over views of the head's rows, or the masked full head for a non-standard head
+        (e.g. a peft wrapper)."""
+        head = self.language_model.lm_head
+        cap = self.config.text_config.final_logit_softcapping
+        if type(head).forward is nn.Linear.forward:
+            return SlotHead(head, layout, cap)
+        allowed = layout.allowed_mask(self.config.text_config.vocab_size, head.weight.device)
+        k = layout.tokens_per_step
+
+        def pick(hidden: torch.Tensor, j: int) -> torch.Tensor:
+            logits = self._lm_logits(hidden).float()
+            return logits.masked_fill(~allowed[j % k], float("-inf")).argmax(dim=-1)
+
+        return pick
+
+    def _full_vocab_argmax(self, hidden: torch.Tensor, j: int) -> torch.Tensor:
+        """Unconstrained greedy choice ``(B,)`` over the whole vocabulary."""
+        return self._lm_logits(hidden).float().argmax(dim=-1)
+
+    def _greedy_tokens(self, embeds, mask, token_type_ids, n_new: int, pick, compile) -> torch.Tensor:
+        """``(B, n_new)`` greedy ids after the prompt ``embeds (B, L, hidden)``: a static cache when the
+        whole sequence fits the sliding window (always at SpatialVLA's lengths), else a dynamic one."""
+        window = getattr(self.config.text_config, "sliding_window", None)
+        if window is None or mask.shape[1] + n_new - 1 <= window:
+            return self._greedy_static(embeds, mask, token_type_ids, n_new, pick, compile)
+        return self._greedy_dynamic(embeds, mask, token_type_ids, n_new, pick)
+
+    def _greedy_static(self, embeds, mask, token_type_ids, n_new: int, pick, compile) -> torch.Tensor:
+        """Prefill over the prompt alone (exactly ``forward``'s numbers), its keys / values copied into a
+        ``StaticCache`` of ``L + n_new - 1`` slots, then ``n_new - 1`` one-token steps with precomputed masks
+        and positions (no host sync, fixed shapes: ``torch.compile`` friendly)."""
+        prompt_len = mask.shape[1]
+        prefill_mask, step_masks = static_cache_masks(
+            mask, n_new - 1, self.config.attention_mode, embeds.dtype, token_type_ids
         )
+        step_positions = mask.sum(-1, keepdim=True) + torch.arange(1, n_new, device=mask.device)
+        prefill_cache = DynamicCache()
+        positions = positions_from_mask(mask, prompt_len)
+        hidden = self._lm_hidden(embeds, prefill_mask, positions, prefill_cache)[:, -1]
+        cache = StaticCache(config=self.config.text_config, max_cache_len=prompt_len + n_new - 1)
+        for layer_idx, layer in enumerate(prefill_cache.layers):
+            cache.update(layer.keys, layer.values, layer_idx)
+        del prefill_cache
+        step = self._compiled_decode_step(compile) if compile else self._decode_step
         tokens = []
         for j in range(n_new):
-            logits = out.logits[:, -1].float()
-            if allowed is not None:
-                logits = logits.masked_fill(~allowed[j % 3], float("-inf"))
-            nxt = logits.argmax(dim=-1)
-            tokens.append(nxt)
-            if j == n_new - 1:
-                break
-            mask = torch.cat([mask, mask.new_ones(mask.shape[0], 1)], dim=1)
-            out = self(
-                input_ids=nxt[:, None],
-                attention_mask=mask,
-                cache=out.cache,
-                use_cache=True,
-                logits_to_keep=1,
+            tokens.append(pick(hidden, j))
+            if j + 1 < n_new:
+                hidden = step(tokens[-1], step_masks[:, :, j : j + 1], step_positions[:, j : j + 1], cache)
+        return torch.stack(tokens, dim=1)
+
+    def _greedy_dynamic(self, embeds, mask, token_type_ids, n_new: int, pick) -> torch.Tensor:
+        """Fallback for sequences longer than the sliding window: a ``DynamicCache`` and per-step masks."""
+        cache = DynamicCache()
+        window = self.config.text_config.sliding_window
+        mode = self.config.attention_mode
+        masks = build_attention_masks(mask, mask.shape[1], mode, embeds.dtype, token_type_ids, window)
+        hidden = self._lm_hidden(embeds, masks, positions_from_mask(mask, mask.shape[1]), cache)[:, -1]
+        tokens = []
+        for j in range(n_new):
+            tokens.append(pick(hidden, j))
+            if j + 1 < n_new:
+                mask = torch.cat([mask, mask.new_ones(mask.shape[0], 1)], dim=1)
+                masks = build_attention_masks(mask, 1, mode, embeds.dtype, sliding_window=window)
+                step_embeds = self.embed_inputs(tokens[-1][:, None])
+                hidden = self._lm_hidden(step_embeds, masks, positions_from_mask(mask, 1), cache)[:, -1]
+        return torch.stack(tokens, dim=1)
+
+    def _lm_hidden(self, embeds, masks, position_ids, cache) -> torch.Tensor:
+        """Gemma2 decoder over ``embeds (B, Q, hidden)`` -> final-norm hidden states ``(B, Q, hidden)``.
+
+        ``masks``: one additive ``(B, 1, Q, S)`` mask for both layer kinds, or the
+        ``{"full_attention", "sliding_attention"}`` dict of :func:`build_attention_masks`."""
+        if not isinstance(masks, dict):
+            masks = {"full_attention": masks, "sliding_attention": masks}
+        lm = self.language_model.model
+        out = lm(
+            inputs_embeds=embeds,
+            attention_mask=masks,
+            position_ids=position_ids,
+            use_cache=True,
+            **{_lm_cache_kwarg(lm): cache},
+        )
+        return out.last_hidden_state
+
+    def _decode_step(self, token_ids, mask4d, position_ids, cache) -> torch.Tensor:
+        """One new token ``(B,)`` (mask ``(B, 1, 1, S)``, positions ``(B, 1)``) -> last hidden ``(B, H)``."""
+        return self._lm_hidden(self.embed_inputs(token_ids[:, None]), mask4d, position_ids, cache)[:, -1]
+
+    def _compiled_decode_step(self, options: bool | dict):
+        """``torch.compile(self._decode_step, **options)``, built once per model and option set."""
+        options = {} if options is True else dict(options)
+        key = repr(sorted(options.items()))
+        compiled = self.__dict__.setdefault("_compiled_decode_steps", {})
+        if key not in compiled:
+            compiled[key] = torch.compile(self._decode_step, **options)
+        return compiled[key]
+
+
+class SlotHead:
+    """Greedy choice of a constrained token over one slot's rows of the output head.
+
+    ``pick(hidden (B, H), j) -> (B,)`` absolute ids: ``argmax(softcap(hidden @ W[lo:hi].T (+ b[lo:hi]))) +
+    lo`` for slot ``j % k``'s range ``[lo, hi)``; ``W[lo:hi]`` are views of ``lm_head.weight`` (no copy,
+    follow the weights' dtype and device). The same operations as the full head in the same dtype, and the
+    first maximum on ties, so the choice equals the full-vocabulary masked argmax; only ``hi - lo`` of the
+    ``V`` rows are read (4096 + 4096 + 2 of 265,347 at the released size).
+    """
+
+    def __init__(self, lm_head: nn.Linear, layout: ActionTokenLayout, softcap: float | None):
+        weight, bias = lm_head.weight, lm_head.bias
+        self.slots = [
+            (weight[lo:hi], None if bias is None else bias[lo:hi], lo) for lo, hi in layout.slot_ranges
+        ]
+        self.softcap = softcap
+
+    def logits(self, hidden: torch.Tensor, slot: int) -> torch.Tensor:
+        """Softcapped logits ``(B, hi - lo)`` of slot ``slot``."""
+        weight, bias, _ = self.slots[slot]
+        return _softcap(F.linear(hidden, weight, bias), self.softcap)
+
+    def __call__(self, hidden: torch.Tensor, j: int) -> torch.Tensor:
+        slot = j % len(self.slots)
+        return self.logits(hidden, slot).argmax(dim=-1) + self.slots[slot][2]
+
+
+class ActionSlotLogitsProcessor(LogitsProcessor):
+    """``generate()`` constraint: new token ``j`` may only be an id of slot ``j % k`` of ``layout``.
+
+    ``model.generate(**inputs, max_new_tokens=T * k, do_sample=False,
+    logits_processor=[ActionSlotLogitsProcessor(model.action_token_layout, inputs["input_ids"].shape[1])])``
+    gives the tokens of ``model.predict_action(**inputs)``.
+
+    Args:
+        layout: the model's :class:`ActionTokenLayout`.
+        prompt_length: ``L``, the (padded) prompt length; ``input_ids.shape[1] - L`` tokens are new.
+    """
+
+    def __init__(self, layout: ActionTokenLayout, prompt_length: int):
+        if not hasattr(layout, "slot_ranges"):
+            raise TypeError(
+                f"layout must be an ActionTokenLayout (model.action_token_layout), got {layout!r}"
             )
-        action_ids = torch.stack(tokens, dim=1)
-        actions = None
-        if processor is not None and hasattr(processor, "decode_actions"):
-            actions = processor.decode_actions(action_ids, unnorm_key=unnorm_key)
-        return SpatialVLAActionOutput(action_token_ids=action_ids, actions=actions)
+        if int(prompt_length) < 1:
+            raise ValueError(f"prompt_length must be >= 1, got {prompt_length}")
+        self.layout = ActionTokenLayout.from_dict(layout)
+        self.prompt_length = int(prompt_length)
+        self._allowed: dict[tuple[int, str], torch.Tensor] = {}
+
+    def __call__(self, input_ids: torch.LongTensor, scores: torch.FloatTensor) -> torch.FloatTensor:
+        j = input_ids.shape[1] - self.prompt_length
+        if j < 0:
+            raise ValueError(
+                f"input_ids has {input_ids.shape[1]} tokens, fewer than prompt_length={self.prompt_length}"
+            )
+        key = (scores.shape[-1], str(scores.device))
+        if key not in self._allowed:
+            self._allowed[key] = self.layout.allowed_mask(scores.shape[-1], scores.device)
+        allowed = self._allowed[key][j % self.layout.tokens_per_step]
+        return scores.masked_fill(~allowed, float("-inf"))
+
+
+_PREDICT_ACTION_ARGUMENTS = [
+    name
+    for name, p in inspect.signature(SpatialVLAForConditionalGeneration.predict_action).parameters.items()
+    if name != "self" and p.kind is not inspect.Parameter.VAR_KEYWORD
+]
 
 
 # save_pretrained writes auto_map {"AutoModel": ...} and copies this file and its relative imports

@@ -49,8 +49,9 @@ class SpatialVLAPolicy:
 
     Args:
         model: a ``SpatialVLAForConditionalGeneration`` (e.g. from ``AutoModel`` with trust_remote_code).
-        processor: its ``SpatialVLAProcessor``.
-        unnorm_key: statistics key used to un-normalise (None when the processor has a single key).
+        processor: its ``SpatialVLAProcessor`` (statistics, grids, cameras).
+        unnorm_key: statistics key used to un-normalise; None only when the processor has a single key.
+            Checked here: an unknown or ambiguous key raises ``ValueError`` listing the valid keys.
         ensemble_decay: None for the chunk queue, else the temporal-ensembling decay a (see module doc).
     """
 
@@ -59,7 +60,7 @@ class SpatialVLAPolicy:
             raise ValueError(f"ensemble_decay must be None or >= 0, got {ensemble_decay}")
         self.model = model
         self.processor = processor
-        self.unnorm_key = unnorm_key
+        self.unnorm_key = processor.resolve_unnorm_keys(unnorm_key, 1)[0]
         self.ensemble_decay = ensemble_decay
         self.chunk_size = int(processor.action_chunk_size)
         self.reset()
@@ -71,8 +72,9 @@ class SpatialVLAPolicy:
 
     @torch.no_grad()
     def predict_chunk(self, image, instruction: str, depth=None, intrinsic=None) -> np.ndarray:
-        """One model call: (T, 7) un-normalised actions for ``image`` (PIL or HxWx3 uint8) and
-        ``instruction``; ``depth`` (H,W) metres and ``intrinsic`` (3,3) at the image size are optional."""
+        """One model call: (T, 7) un-normalised actions (float64) for ``image`` (PIL or HxWx3 uint8) and
+        ``instruction``; ``depth`` (H,W) metres and ``intrinsic`` (3,3) at the image size are optional
+        (with depth the depth model is not run). The tokens are decoded once, inside ``predict_action``."""
         inputs = self.processor(
             images=[image],
             text=[instruction],
@@ -82,9 +84,8 @@ class SpatialVLAPolicy:
         )
         device = next(self.model.parameters()).device
         inputs = {k: v.to(device) for k, v in inputs.items()}
-        ids = self.model.predict_action(**inputs, processor=self.processor).action_token_ids
-        actions = self.processor.decode_actions(ids.cpu().numpy(), unnorm_key=self.unnorm_key)["actions"]
-        return np.asarray(actions[0], np.float64)
+        out = self.model.predict_action(**inputs, processor=self.processor, unnorm_key=self.unnorm_key)
+        return out.actions[0].cpu().numpy().astype(np.float64)
 
     def select_action(self, image, instruction: str, depth=None, intrinsic=None) -> np.ndarray:
         """The (7,) action to execute now."""

@@ -3,7 +3,8 @@
 A ``trust_remote_code`` Hub file: it imports the rest of the package only relatively.
 
 Prompt (released layout, SPEC 6): ``"<image>" * 256 + "<bos>" + instruction.lower() + "\\n"``; in
-training the suffix is the ``3T`` action tokens + ``<eos>``. Batches are left padded by default.
+training the suffix is the ``k*T`` action tokens + ``<eos>`` (``k`` tokens per step: 3 for the adaptive
+grids, 7 for the linear baseline; see ``action_token_layout``). Batches are left padded by default.
 
 Loading a released checkpoint folder unchanged (``SpatialVLAProcessor.from_pretrained(folder)``):
 
@@ -31,13 +32,16 @@ Conventions (decisions):
   released rule; a missing key falls back to ``"default"`` with a warning, ``None`` -> ``"default"``).
   Scaling is done in float32 exactly as released.
 * Depth: masked area resize (see :func:`resize_depths`), invalid (0 / NaN) pixels never leak into valid ones.
-* ``decode_actions``: a length that is not a multiple of 3 raises; ``on_invalid="clip"`` reproduces the
-  released behaviour (truncate / zero-pad to ``3 * action_chunk_size``, clip each id into its slot).
+* ``decode_actions``: a length that is not a multiple of ``k`` raises; ``on_invalid="clip"`` reproduces the
+  released behaviour (truncate / zero-pad to ``k * action_chunk_size``, clip each id into its slot).
+* Slot information (tokens per step, the ids each slot may emit, slot names) comes only from
+  ``action_token_layout`` (an ``ActionTokenLayout`` built by the action tokenizer).
 """
 
 from __future__ import annotations
 
 import copy
+import inspect
 import itertools
 import warnings
 from collections.abc import Sequence
@@ -50,13 +54,12 @@ from PIL import Image
 from transformers import BatchFeature, PreTrainedTokenizerFast
 from transformers.processing_utils import ProcessorMixin
 
-from .action_tokenizer import SpatialActionTokenizer
+from .action_tokenizer import ActionTokenLayout, build_action_tokenizer
 from .ego3d import scale_intrinsics
 
 IMAGE_TOKEN = "<image>"
 ACTION_TOKEN_FORMAT = "<ACTION{:05d}>"
 IGNORE_INDEX = -100
-SLOT_NAMES = ("translation", "rotation", "gripper")
 _HUB_KWARGS = ("cache_dir", "force_download", "local_files_only", "token", "revision", "subfolder", "proxies")
 
 
@@ -241,15 +244,24 @@ class SpatialVLAProcessor(ProcessorMixin):
         return int(h)
 
     def _build_action_tokenizer(self):
+        """Grid (or linear) tokenizer from the saved ``bin_policy`` / ``action_config``; None without them."""
         if self.bin_policy is None:
             return None
-        num_bins = self.action_config.get("num_bins")
-        if num_bins is None:
-            raise ValueError("action_config['num_bins'] is required together with bin_policy")
-        use_spherical = bool(self.action_config.get("use_spherical", True))
-        return SpatialActionTokenizer.from_bin_policy(
-            self.bin_policy, num_bins=num_bins, use_spherical=use_spherical
-        )
+        return build_action_tokenizer(self.bin_policy, self.action_config)
+
+    @property
+    def action_token_layout(self) -> ActionTokenLayout | None:
+        """The :class:`ActionTokenLayout` of this processor's action tokenizer at its token ids (None when
+        the processor has no bin policy / action tokens)."""
+        if self.action_tokenizer is None or self.action_token_begin_idx is None:
+            return None
+        return self.action_tokenizer.token_layout(self.action_token_begin_idx)
+
+    @property
+    def tokens_per_step(self) -> int:
+        """Action tokens per step ``k`` (3 for the adaptive grids, 7 for the linear baseline)."""
+        self._require_actions()
+        return self.action_token_layout.tokens_per_step
 
     def _find_action_token_begin(self) -> int | None:
         """Id of ``<ACTION00000>``; checks that the V action tokens are contiguous in the tokenizer."""
@@ -341,6 +353,11 @@ class SpatialVLAProcessor(ProcessorMixin):
             raise ValueError(f"intrinsic for {key!r} must be 3x3")
         return cam
 
+    def resolve_unnorm_keys(self, unnorm_key: str | Sequence[str] | None, batch_size: int) -> list[str]:
+        """``batch_size`` statistics keys from one key, None (the only key) or one key per sample; raises
+        ValueError listing the valid keys for an unknown or ambiguous key."""
+        return [self._resolve_unnorm_key(k) for k in _per_sample_keys(unnorm_key, batch_size)]
+
     def _resolve_unnorm_key(self, unnorm_key: str | None) -> str:
         """Statistics key: ``None`` -> the only key; unknown or ambiguous -> ValueError listing the keys."""
         keys = self.unnorm_keys
@@ -407,7 +424,7 @@ class SpatialVLAProcessor(ProcessorMixin):
         return f"{IMAGE_TOKEN * self.num_image_tokens}{self.tokenizer.bos_token}{text}\n"
 
     def encode_actions(self, actions_norm) -> np.ndarray:
-        """Normalised actions (..., T, 7) -> absolute action token ids (..., 3T) int64."""
+        """Normalised actions (..., T, 7) -> absolute action token ids (..., k*T) int64."""
         self._require_actions()
         a = _to_numpy(actions_norm).astype(np.float64)
         if a.shape[-1] != 7 or a.ndim < 2:
@@ -418,7 +435,7 @@ class SpatialVLAProcessor(ProcessorMixin):
         return offsets.reshape(*a.shape[:-2], -1) + self.action_token_begin_idx
 
     def _suffix(self, suffix_actions, action_mask, batch_size: int):
-        """(ids (B,S), labels (B,S)) of the training suffix: 3T action tokens + ``<eos>``."""
+        """(ids (B,S), labels (B,S)) of the training suffix: k*T action tokens + ``<eos>``."""
         ids = self.encode_actions(suffix_actions)
         if ids.ndim != 2 or ids.shape[0] != batch_size:
             raise ValueError(
@@ -427,10 +444,11 @@ class SpatialVLAProcessor(ProcessorMixin):
         labels = ids.copy()
         if action_mask is not None:
             m = _to_numpy(action_mask).astype(bool)
-            steps = ids.shape[1] // 3
+            k = self.tokens_per_step
+            steps = ids.shape[1] // k
             if m.shape != (batch_size, steps):
                 raise ValueError(f"action_mask must be (B, T) = ({batch_size}, {steps}), got {m.shape}")
-            labels[~np.repeat(m, 3, axis=1)] = IGNORE_INDEX
+            labels[~np.repeat(m, k, axis=1)] = IGNORE_INDEX
         eos = np.full((batch_size, 1), self.tokenizer.eos_token_id, dtype=np.int64)
         return np.concatenate([ids, eos], 1), np.concatenate([labels, eos], 1)
 
@@ -468,7 +486,7 @@ class SpatialVLAProcessor(ProcessorMixin):
             text: B instructions (lower-cased unless ``lowercase=False``; whitespace kept as given).
             unnorm_key: dataset key (or B keys) selecting the camera when ``intrinsic`` is None.
             suffix_actions: (B,T,7) normalised actions -> training suffix, ``labels``, ``token_type_ids``.
-            action_mask: (B,T) bool, False for padded steps past an episode's end: their 3 tokens stay in
+            action_mask: (B,T) bool, False for padded steps past an episode's end: their k tokens stay in
                 the input but get label -100.
             depth: B depth maps (H,W) in metres at the original size (0/NaN = invalid) -> ``depth``.
             intrinsic: (3,3), (B,3,3) or B 3x3 at each image's original size; None -> ``intrinsic_config``.
@@ -482,7 +500,10 @@ class SpatialVLAProcessor(ProcessorMixin):
             depth ``depth`` (B,1,224,224) float32.
         """
         if kwargs:
-            raise TypeError(f"unexpected arguments: {sorted(kwargs)}")
+            raise TypeError(
+                f"SpatialVLAProcessor.__call__() got unexpected keyword argument(s) {sorted(kwargs)}; "
+                f"accepted: {_CALL_ARGUMENTS}"
+            )
         if padding_side not in ("left", "right"):
             raise ValueError(f"padding_side must be 'left' or 'right', got {padding_side!r}")
         pil = [_to_pil(im) for im in _as_list(images, "images")]
@@ -525,8 +546,8 @@ class SpatialVLAProcessor(ProcessorMixin):
             )
 
     def _lenient_length(self, ids: np.ndarray) -> np.ndarray:
-        """Authors' behaviour: keep the first 3T ids and right-pad short rows with id 0."""
-        n = 3 * self.action_chunk_size
+        """Authors' behaviour: keep the first k*T ids and right-pad short rows with id 0."""
+        n = self.tokens_per_step * self.action_chunk_size
         if ids.shape[1] != n:
             warnings.warn(
                 f"decode_actions: got {ids.shape[1]} ids, truncating/padding with 0 to {n}", stacklevel=3
@@ -534,25 +555,6 @@ class SpatialVLAProcessor(ProcessorMixin):
         out = np.zeros((ids.shape[0], n), dtype=np.int64)
         out[:, : min(n, ids.shape[1])] = ids[:, :n]
         return out
-
-    def _check_slots(self, offsets: np.ndarray) -> None:
-        """Raise a ValueError naming every (batch, step, slot) whose id is outside its slot's range."""
-        ranges = np.asarray(self.action_tokenizer.slot_ranges, dtype=np.int64)  # (3, 2)
-        bad = (offsets < ranges[:, 0]) | (offsets >= ranges[:, 1])
-        if not bad.any():
-            return
-        where = np.argwhere(bad)
-        begin = self.action_token_begin_idx
-        items = [
-            f"(batch {b}, step {t}, {SLOT_NAMES[s]}: id {offsets[b, t, s] + begin} not in "
-            f"[{ranges[s, 0] + begin}, {ranges[s, 1] + begin}))"
-            for b, t, s in where[:10].tolist()
-        ]
-        more = f" and {len(where) - 10} more" if len(where) > 10 else ""
-        raise ValueError(
-            f"{len(where)} action token ids outside their slot: {', '.join(items)}{more}; "
-            "use on_invalid='clip' for the original implementation's lenient clipping"
-        )
 
     def unnormalize(self, actions_norm: np.ndarray, unnorm_key: str | None = None) -> np.ndarray:
         """(..., 7) normalised -> a = 0.5 (a_n + 1)(q99 - q01) + q01 where mask is True (float64)."""
@@ -568,43 +570,46 @@ class SpatialVLAProcessor(ProcessorMixin):
         """Absolute action token ids -> un-normalised action chunks.
 
         Args:
-            token_ids: (B, 3T) or (3T,) ids (torch or numpy), step-major ``t0 r0 g0 t1 r1 g1 ...``.
+            token_ids: (B, k*T) or (k*T,) ids (torch or numpy), step-major (``t0 r0 g0 t1 r1 g1 ...`` for
+                the adaptive grids, k = ``tokens_per_step``).
             unnorm_key: statistics key (or B keys); None works when there is exactly one key.
-            on_invalid: "raise" (default): a length that is not a multiple of 3 or an id outside its slot
+            on_invalid: "raise" (default): a length that is not a multiple of k or an id outside its slot
                 raises ValueError naming the positions. "clip": the original implementation's lenient
-                decoding: the ids are truncated / right-padded with id 0 to ``3 * action_chunk_size`` and
+                decoding: the ids are truncated / right-padded with id 0 to ``k * action_chunk_size`` and
                 every id is clipped into its slot's range.
 
         Returns:
             dict with ``actions`` (B,T,7) un-normalised, ``actions_norm`` (B,T,7) and ``action_token_ids``
-            (B,T,3) absolute ids (after the lenient length fix). numpy float64 for numpy input; for torch
-            input torch tensors (float32 actions) on the input's device. A (3T,) input gives B = 1.
+            (B,T,k) absolute ids (after the lenient length fix). numpy float64 for numpy input; for torch
+            input torch tensors (float32 actions) on the input's device. A (k*T,) input gives B = 1.
         """
         if on_invalid not in ("raise", "clip"):
             raise ValueError(f"on_invalid must be 'raise' or 'clip', got {on_invalid!r}")
         self._require_actions()
+        layout = self.action_token_layout
+        k = layout.tokens_per_step
         is_torch = isinstance(token_ids, torch.Tensor)
         device = token_ids.device if is_torch else None
         ids = _to_numpy(token_ids).astype(np.int64)
         if ids.ndim == 1:
             ids = ids[None]
         if ids.ndim != 2:
-            raise ValueError(f"token_ids must be (B, 3T) or (3T,), got shape {ids.shape}")
+            raise ValueError(f"token_ids must be (B, {k}T) or ({k}T,), got shape {ids.shape}")
         if on_invalid == "clip":
             ids = self._lenient_length(ids)
-        elif ids.shape[1] % 3 or ids.shape[1] == 0:
+        elif ids.shape[1] % k or ids.shape[1] == 0:
             raise ValueError(
-                f"got {ids.shape[1]} action token ids per sample, not a positive multiple of 3 "
-                "(translation, rotation, gripper per step); use on_invalid='clip' to pad/truncate as the "
+                f"got {ids.shape[1]} action token ids per sample, not a positive multiple of {k} "
+                f"({', '.join(layout.slot_names)} per step); use on_invalid='clip' to pad/truncate as the "
                 "original implementation did"
             )
         b = ids.shape[0]
-        ids = ids.reshape(b, -1, 3)
-        offsets = ids - self.action_token_begin_idx
+        keys = self.resolve_unnorm_keys(unnorm_key, b)
         if on_invalid == "raise":
-            self._check_slots(offsets)
+            layout.check_ids(ids)
+        ids = ids.reshape(b, -1, k)
+        offsets = ids - self.action_token_begin_idx
         norm = _to_numpy(self.action_tokenizer.decode(offsets, on_invalid=on_invalid)).astype(np.float64)
-        keys = _per_sample_keys(unnorm_key, b)
         if len(set(keys)) == 1:
             actions = self.unnormalize(norm, keys[0])
         else:
@@ -618,5 +623,11 @@ class SpatialVLAProcessor(ProcessorMixin):
             }
         return out
 
+
+_CALL_ARGUMENTS = [
+    name
+    for name, p in inspect.signature(SpatialVLAProcessor.__call__).parameters.items()
+    if name != "self" and p.kind is not inspect.Parameter.VAR_KEYWORD
+]
 
 SpatialVLAProcessor.register_for_auto_class("AutoProcessor")

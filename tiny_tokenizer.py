@@ -147,18 +147,21 @@ def build_tiny_processor(
     intrinsic_config: dict | None = None,
     action_chunk_size: int = 4,
     image_size: int = 224,
+    patch_size: int = 14,
     **processor_kwargs,
 ):
     """A ready ``SpatialVLAProcessor`` around a tiny tokenizer, for tests and demos.
 
     Args:
-        action_tokenizer: a ``SpatialActionTokenizer`` (its ``bin_policy`` / ``num_bins`` are stored).
+        action_tokenizer: a ``SpatialActionTokenizer`` or ``LinearActionTokenizer`` (its ``bin_policy`` and
+            ``action_config`` are stored).
         statistics: ``{dataset_key: {"action": {"q01", "q99", "mask", ...}, ...}}``.
         words: tokenizer vocabulary words.
         intrinsic_config: ``{key: {"intrinsic": 3x3, "height": H, "width": W}}``; default: one
             ``"default"`` camera (fx = fy = 224, centred principal point) at ``image_size``.
         action_chunk_size: T.
         image_size: model input size (SigLIP 224).
+        patch_size: vision patch size (sets the number of ``<image>`` tokens, ``(image_size // patch_size)**2``).
         processor_kwargs: further ``SpatialVLAProcessor`` arguments (``num_obs_steps``, ``min_sigma``, ...).
     """
     from transformers import SiglipImageProcessorPil
@@ -176,13 +179,12 @@ def build_tiny_processor(
         image_mean=[0.5, 0.5, 0.5],
         image_std=[0.5, 0.5, 0.5],
     )
-    image_processor.image_seq_length = (image_size // 14) ** 2
+    image_processor.image_seq_length = (image_size // patch_size) ** 2
     if intrinsic_config is None:
         c = image_size / 2
         k = [[float(image_size), 0.0, c], [0.0, float(image_size), c], [0.0, 0.0, 1.0]]
         intrinsic_config = {"default": {"intrinsic": k, "height": image_size, "width": image_size}}
-    num_bins = dict(action_tokenizer.num_bins)
-    action_config = {"num_bins": num_bins, "distribution": "gaussian", "use_spherical": True}
+    action_config = dict(action_tokenizer.action_config)  # grids: num_bins + use_spherical; linear: num_bins
     return SpatialVLAProcessor(
         image_processor=image_processor,
         tokenizer=tokenizer,

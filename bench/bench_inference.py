@@ -1,21 +1,32 @@
-"""Inference and training-memory benchmark; prints one JSON object.
+"""Inference benchmark: the fast constrained decoder (``predict_action``) vs the plain HF ``generate`` path.
 
-* ``predict_action`` latency (greedy, constrained, KV-cached, 12 new tokens) at batch 1 and 8 on the tiny
-  config (with its two-head ZoeDepth) and on a mid-size random config (sensor depth, released action-token
-  layout of 8194 tokens), median of ``--repeats`` runs after one warm-up;
-* peak RSS of the process;
-* the logits memory of one training step (forward + backward) at batch 32, sequence length 270, with the
-  released vocabulary (265,347) and 13 supervised tokens per sample (12 action tokens + <eos>):
-  analytic fp32 bytes of full-sequence logits vs supervised-only logits, the bytes of the logits tensor our
-  forward actually materialises (lm_head forward hook), and the measured peak-RSS increase of a training
-  step in a fresh subprocess (VmHWM after resetting it via /proc/self/clear_refs, minus VmRSS before). The model is a small-hidden (64) 1-layer Gemma2 with the real vocabulary and
-  text-only inputs, so the LM head dominates. The full-logit step is measured at a reduced batch
-  (``--full-batch``, default 2) and scaled linearly to 32 (it would need ~30 GB at 32).
+For every config x dtype x batch it runs both paths on the same random prompts (256 image tokens +
+``<bos>`` + 12 words + ``"\\n"``, sensor depth unless the config has its own ZoeDepth):
 
-Also reported: ``saved_for_backward`` bytes (tensors autograd keeps for the backward pass, counted once
-per storage), which does not depend on the allocator.
+* ``path="fast"``: ``model.predict_action(**inputs)``: prefill once into a static KV cache, then ``T*k``
+  greedy steps whose logits cover only the current slot's rows of the output head;
+* ``path="generate"``: ``model.generate(**inputs, max_new_tokens=T*k, do_sample=False,
+  logits_processor=[ActionSlotLogitsProcessor(...)])``: dynamic cache, full-vocabulary head every step,
+  the same slot constraint as a logits processor (what a plain HF user gets);
 
-Usage: ``python bench/bench_inference.py [--repeats 3] [--threads 1,2] [--skip-memory]``.
+and prints, with ``--json``, one JSON list of records: ``config``, ``batch``, ``dtype``, ``path``,
+``p50_ms`` / ``p99_ms`` (one chunk, end to end), ``chunks_per_s``, ``actions_per_s``, ``prefill_ms``
+(time to the first token: vision, embeddings, decoder over the prompt, first head), ``decode_step_ms``
+(each later token), ``head_ms`` (the output-head work of one step measured alone on the real hidden
+shape: full ``lm_head`` + softcap for ``generate``, the slot rows for ``fast``), ``head_share``
+(= head_ms / decode_step_ms), ``decode_bytes`` / ``hbm_bound_ms`` (bytes read per decode step: decoder
+weights + head rows + KV cache, and that divided by ``--hbm-gbps`` when given or known for the GPU),
+``peak_rss_mb`` (process high-water mark during the record, CPU), ``tokens_identical`` (fast tokens ==
+generate tokens), ``speedup_vs_generate`` and ``prefill_vs_generate`` (fast records). ``--compile`` adds
+``path="fast_compiled"`` (the decode step under ``torch.compile``, ``--compile-mode``).
+
+Configs: ``tiny`` (tests' sizes, with its two-head ZoeDepth; ``tiny_sensor_depth`` without it), ``mid`` (hidden 512, 6 layers, released
+8194 action tokens), ``released_width`` (released hidden sizes and the full 265,347 vocabulary, 2 text +
+2 vision layers so it fits a CPU), ``released`` (the full released 4B layout without ZoeDepth: GPU).
+
+Usage: ``python bench/bench_inference.py --json [--quick] [--configs tiny,mid,released_width]
+[--batches 1,8,32] [--dtypes float32,bfloat16] [--repeats 5] [--threads 2] [--device cpu]``;
+``--train-memory`` instead prints the training-logits memory comparison (full vs supervised-only logits).
 """
 
 from __future__ import annotations
@@ -25,19 +36,251 @@ import json
 import multiprocessing as mp
 import os
 import resource
-import statistics
+import sys
 import time
+from collections.abc import Callable
+from functools import partial
 
+import numpy as np
 import torch
 
 RELEASED_VOCAB = 265347
 SEQ_LEN = 270
 N_SUPERVISED = 13
 BATCH = 32
+CONFIG_NAMES = ("tiny", "tiny_sensor_depth", "mid", "released_width", "released")
+#: peak HBM bandwidth (GB/s) of known GPUs, for the memory-bound floor of a decode step
+HBM_GBPS = {"H100": 3350.0, "H200": 4800.0, "A100": 2039.0}
 
 
-def _peak_rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
+# ----------------------------------------------------------------------------------------------------
+# configs and inputs
+# ----------------------------------------------------------------------------------------------------
+def build_config(name: str):
+    """``(SpatialVLAConfig, sensor_depth)`` of a benchmark config (see the module docstring)."""
+    from spatialvla.configuration_spatialvla import SpatialVLAConfig
+
+    if name == "tiny":
+        return SpatialVLAConfig.tiny(use_vision_zoe=True), False
+    if name == "tiny_sensor_depth":
+        return SpatialVLAConfig.tiny(use_vision_zoe=False), True
+    if name == "mid":
+        cfg = SpatialVLAConfig.tiny(
+            use_vision_zoe=False, base_vocab_size=16385, action_slot_sizes=(4096, 4096, 2),
+            text_hidden_size=512, text_layers=6, vision_hidden_size=256, vision_layers=6,
+        )  # fmt: skip
+        return cfg, True
+    if name in ("released_width", "released"):
+        cfg = SpatialVLAConfig.released_4b(use_vision_zoe=False, vision_zoe_config=None)
+        if name == "released_width":
+            _truncate_layers(cfg, text_layers=2, vision_layers=2)
+        return cfg, True
+    raise ValueError(f"unknown config {name!r}; choose from {list(CONFIG_NAMES)}")
+
+
+def _truncate_layers(cfg, text_layers: int, vision_layers: int) -> None:
+    """Keep the first layers of the text and vision towers (widths and vocabulary unchanged)."""
+    cfg.text_config.num_hidden_layers = text_layers
+    cfg.text_config.layer_types = list(cfg.text_config.layer_types[:text_layers])
+    cfg.vision_config.num_hidden_layers = vision_layers
+
+
+def make_model(config, dtype: torch.dtype, device: str):
+    """Random-init model in eval mode; the head is widened so greedy choices vary (timing only)."""
+    from spatialvla.modeling_spatialvla import SpatialVLAForConditionalGeneration
+
+    torch.manual_seed(0)
+    with torch.device(device):
+        model = SpatialVLAForConditionalGeneration(config)
+    with torch.no_grad():
+        model.language_model.lm_head.weight.normal_(0.0, 0.5)
+    return model.to(dtype).eval()
+
+
+def make_inputs(config, batch: int, sensor_depth: bool, device: str, seed: int = 0) -> dict:
+    """Prompts ``(B, 270)``: 256 ``<image>``, ``<bos>``, 12 words, ``"\\n"``; images, intrinsics, depth."""
+    g = torch.Generator().manual_seed(seed)
+    n_img = (config.vision_config.image_size // config.vision_config.patch_size) ** 2
+    words = torch.randint(5, 80, (batch, 12), generator=g)
+    ids = torch.cat(
+        [
+            torch.full((batch, n_img), config.image_token_index),
+            torch.full((batch, 1), config.bos_token_id),
+            words,
+            torch.full((batch, 1), 4),
+        ],
+        dim=1,
+    )
+    k = torch.tensor([[200.0, 0.0, 112.0], [0.0, 210.0, 111.0], [0.0, 0.0, 1.0]]).expand(batch, 3, 3)
+    inputs = {
+        "input_ids": ids,
+        "attention_mask": torch.ones_like(ids),
+        "pixel_values": torch.rand(batch, 3, 224, 224, generator=g),
+        "intrinsic": k.clone(),
+    }
+    if sensor_depth:
+        inputs["depth"] = 0.5 + 2.5 * torch.rand(batch, 1, 224, 224, generator=g)
+    return {k: v.to(device) for k, v in inputs.items()}
+
+
+# ----------------------------------------------------------------------------------------------------
+# the two paths
+# ----------------------------------------------------------------------------------------------------
+def run_fast(model, inputs: dict) -> torch.Tensor:
+    return model.predict_action(**inputs).action_token_ids
+
+
+def run_generate(model, inputs: dict) -> torch.Tensor:
+    from transformers import LogitsProcessorList
+
+    from spatialvla.modeling_spatialvla import ActionSlotLogitsProcessor
+
+    layout = model.action_token_layout
+    prompt_len = inputs["input_ids"].shape[1]
+    n_new = layout.tokens_per_step * model.config.action_chunk_size
+    out = model.generate(
+        **inputs,
+        max_new_tokens=n_new,
+        do_sample=False,
+        logits_processor=LogitsProcessorList([ActionSlotLogitsProcessor(layout, prompt_len)]),
+    )
+    return out[:, prompt_len:]
+
+
+def run_fast_compiled(model, inputs: dict, mode: str | None = None) -> torch.Tensor:
+    """The fast path with its decode step under ``torch.compile`` (``mode``, e.g. ``"reduce-overhead"``:
+    CUDA graphs on a GPU)."""
+    return model.predict_action(**inputs, compile={"mode": mode} if mode else True).action_token_ids
+
+
+PATHS: dict[str, Callable] = {"fast": run_fast, "generate": run_generate, "fast_compiled": run_fast_compiled}
+
+
+# ----------------------------------------------------------------------------------------------------
+# measurements
+# ----------------------------------------------------------------------------------------------------
+def _sync(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+class PhaseTimer:
+    """Start times of the Gemma2 decoder calls (forward pre-hook): the first call is the prefill, the
+    second starts when the first token has been chosen, each later one is a decode step. On CUDA the hook
+    synchronises, so it is attached only for a separate run there."""
+
+    def __init__(self, model, device: str):
+        self.model, self.device, self.starts = model, device, []
+
+    def _mark(self, module, args, kwargs):
+        _sync(self.device)
+        self.starts.append(time.perf_counter())
+
+    def run(self, fn: Callable[[], torch.Tensor]) -> tuple[float, float, float, torch.Tensor]:
+        """``(total_s, prefill_s, decode_step_s, output)`` of one call."""
+        self.starts = []
+        handle = self.model.language_model.model.register_forward_pre_hook(self._mark, with_kwargs=True)
+        try:
+            _sync(self.device)
+            t0 = time.perf_counter()
+            out = fn()
+            _sync(self.device)
+            t_end = time.perf_counter()
+        finally:
+            handle.remove()
+        n_steps = max(len(self.starts) - 1, 1)
+        return t_end - t0, self.starts[1] - t0, (t_end - self.starts[1]) / n_steps, out
+
+
+def measure_interleaved(model, fns: dict[str, Callable[[], torch.Tensor]], args) -> dict[str, dict]:
+    """Warm-up every path once, then timed rounds that run every path once each, alternating the order
+    (so a shared, busy CPU slows all paths alike): ``repeats`` rounds (fewer when calls are slow: about
+    ``--max-record-s`` per path, at least 2). Per path: call times, median prefill and decode-step times
+    and the last output."""
+    timer = PhaseTimer(model, args.device)
+    t_first = max(timer.run(fn)[0] for fn in fns.values())  # warm-up
+    repeats = int(np.clip(args.max_record_s // max(t_first, 1e-9), 2, args.repeats))
+    res = {name: {"times": [], "prefill": [], "step": [], "out": None} for name in fns}
+    names = list(fns)
+    for r in range(repeats):
+        for name in names if r % 2 == 0 else names[::-1]:
+            if args.device == "cpu":  # the phase hook costs nothing here
+                total, pre, step, out = timer.run(fns[name])
+                res[name]["prefill"].append(pre)
+                res[name]["step"].append(step)
+            else:
+                _sync(args.device)
+                t0 = time.perf_counter()
+                out = fns[name]()
+                _sync(args.device)
+                total = time.perf_counter() - t0
+            res[name]["times"].append(total)
+            res[name]["out"] = out
+    for name, fn in fns.items():
+        if not res[name]["prefill"]:  # CUDA: one separate run with the synchronising hook
+            _, pre, step, _ = timer.run(fn)
+            res[name]["prefill"], res[name]["step"] = [pre], [step]
+        res[name]["prefill"] = float(np.median(res[name]["prefill"]))
+        res[name]["step"] = float(np.median(res[name]["step"]))
+    return res
+
+
+@torch.no_grad()
+def head_seconds(model, batch: int, path: str, repeats: int, device: str) -> float:
+    """Seconds of the output-head work of one decode step, alone, on a ``(B, hidden)`` input: the full
+    ``lm_head`` + softcap + fp32 copy (``generate``) or the slot rows of every slot in turn (``fast``)."""
+    from spatialvla.modeling_spatialvla import SlotHead
+
+    weight = model.language_model.lm_head.weight
+    hidden = torch.randn(batch, weight.shape[1], device=weight.device).to(weight.dtype)
+    layout = model.action_token_layout
+    if path == "fast":
+        head = SlotHead(
+            model.language_model.lm_head, layout, model.config.text_config.final_logit_softcapping
+        )
+
+        def step(j):
+            return head(hidden, j)
+
+    else:
+
+        def step(j):
+            return model._lm_logits(hidden[:, None]).float().argmax(-1)
+
+    k = layout.tokens_per_step
+    for j in range(k):
+        step(j)
+    _sync(device)
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        for j in range(k):
+            step(j)
+    _sync(device)
+    return (time.perf_counter() - t0) / (repeats * k)
+
+
+def decode_bytes(model, batch: int, seq_len: int, path: str) -> int:
+    """Bytes read per decode step: every decoder-layer weight + the final norm, the head rows the path
+    reads (all V rows for ``generate``, the mean slot size for ``fast``), and the KV cache of ``seq_len``
+    tokens."""
+    lm = model.language_model.model
+    layer_bytes = sum(p.numel() * p.element_size() for p in lm.layers.parameters())
+    layer_bytes += sum(p.numel() * p.element_size() for p in lm.norm.parameters())
+    weight = model.language_model.lm_head.weight
+    row_bytes = weight.shape[1] * weight.element_size()
+    sizes = model.action_token_layout.slot_sizes
+    head_rows = weight.shape[0] if path == "generate" else sum(sizes) / len(sizes)
+    tc = model.config.text_config
+    kv = (
+        2
+        * tc.num_hidden_layers
+        * batch
+        * tc.num_key_value_heads
+        * tc.head_dim
+        * seq_len
+        * weight.element_size()
+    )
+    return int(layer_bytes + head_rows * row_bytes + kv)
 
 
 def _status_mb(field: str) -> float | None:
@@ -62,91 +305,106 @@ def _reset_peak_rss() -> bool:
         return False
 
 
-def _prompts(config, batch: int, text_len: int = 12, seed: int = 0) -> dict:
-    g = torch.Generator().manual_seed(seed)
-    words = torch.randint(5, 80, (batch, text_len), generator=g)
-    img = torch.full((batch, 256), config.image_token_index)
-    bos = torch.full((batch, 1), config.bos_token_id)
-    nl = torch.full((batch, 1), 4)
-    ids = torch.cat([img, bos, words, nl], dim=1)
-    k = torch.tensor([[200.0, 0.0, 112.0], [0.0, 210.0, 111.0], [0.0, 0.0, 1.0]]).expand(batch, 3, 3)
+def _peak_rss_mb() -> float:
+    return _status_mb("VmHWM") or resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _hbm_gbps(device: str, override: float | None) -> float | None:
+    if override:
+        return override
+    if device.startswith("cuda"):
+        name = torch.cuda.get_device_name()
+        return next((v for k, v in HBM_GBPS.items() if k in name), None)
+    return None
+
+
+def _record(model, config_name: str, batch: int, dtype_name: str, path: str, m: dict, n_prompt: int, args):
+    """One record from the measurements ``m`` of one path (see the module docstring)."""
+    head_path = "generate" if path == "generate" else "fast"
+    head_s = head_seconds(model, batch, head_path, max(3, args.repeats), args.device)
+    layout = model.action_token_layout
+    n_new = layout.tokens_per_step * model.config.action_chunk_size
+    nbytes = decode_bytes(model, batch, n_prompt + n_new // 2, head_path)
+    gbps = _hbm_gbps(args.device, args.hbm_gbps)
+    p50 = float(np.percentile(m["times"], 50))
+    config = model.config
     return {
-        "input_ids": ids,
-        "attention_mask": torch.ones_like(ids),
-        "pixel_values": torch.rand(batch, 3, 224, 224, generator=g),
-        "intrinsic": k.clone(),
-        "depth": 0.5 + 2.5 * torch.rand(batch, 1, 224, 224, generator=g),
+        "config": config_name,
+        "batch": batch,
+        "dtype": dtype_name,
+        "path": path,
+        "device": args.device_name,
+        "threads": torch.get_num_threads(),
+        "p50_ms": round(1e3 * p50, 2),
+        "p99_ms": round(1e3 * float(np.percentile(m["times"], 99)), 2),
+        "repeats": len(m["times"]),
+        "chunks_per_s": round(batch / p50, 3),
+        "actions_per_s": round(batch * config.action_chunk_size / p50, 2),
+        "prefill_ms": round(1e3 * m["prefill"], 2),
+        "decode_step_ms": round(1e3 * m["step"], 3),
+        "head_ms": round(1e3 * head_s, 3),
+        "head_share": round(head_s / m["step"], 3),
+        "new_tokens": n_new,
+        "decode_bytes": nbytes,
+        "hbm_bound_ms": None if gbps is None else round(1e3 * nbytes / (gbps * 1e9), 4),
+        "peak_rss_mb": round(_peak_rss_mb(), 1) if args.device == "cpu" else None,
+        "params": sum(p.numel() for p in model.parameters()),
+        "vocab": config.text_config.vocab_size,
+        "text_hidden": config.text_config.hidden_size,
+        "text_layers": config.text_config.num_hidden_layers,
     }
 
 
-def _mid_config():
-    from spatialvla.configuration_spatialvla import SpatialVLAConfig
-
-    return SpatialVLAConfig.tiny(
-        use_vision_zoe=False,
-        base_vocab_size=16385,
-        action_slot_sizes=(4096, 4096, 2),
-        text_hidden_size=512,
-        text_layers=6,
-        vision_hidden_size=256,
-        vision_layers=6,
-    )
-
-
-def _latency(model, batch: int, repeats: int, use_depth: bool) -> dict:
-    inputs = _prompts(model.config, batch)
-    if not use_depth:
-        inputs.pop("depth")
-    model.predict_action(**inputs)  # warm-up
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        ids = model.predict_action(**inputs)["action_token_ids"]
-        times.append(time.perf_counter() - t0)
-    assert ids.shape == (batch, 3 * model.config.action_chunk_size)
-    med = statistics.median(times)
-    return {
-        "median_s": round(med, 4),
-        "per_sample_s": round(med / batch, 4),
-        "runs_s": [round(t, 4) for t in times],
+def bench_case(model, config_name: str, batch: int, dtype_name: str, args) -> list[dict]:
+    """Records of every path on the same prompts, measured interleaved."""
+    inputs = make_inputs(model.config, batch, args.sensor_depth, args.device)
+    paths = ["generate", "fast"] + (["fast_compiled"] if args.compile else [])
+    fns = {}
+    for path in paths:
+        fn = partial(run_fast_compiled, mode=args.compile_mode) if path == "fast_compiled" else PATHS[path]
+        fns[path] = partial(fn, model, inputs)
+    if args.device.startswith("cuda"):
+        torch.cuda.reset_peak_memory_stats()
+    _reset_peak_rss()
+    measured = measure_interleaved(model, fns, args)
+    n_prompt = inputs["input_ids"].shape[1]
+    records = {
+        p: _record(model, config_name, batch, dtype_name, p, measured[p], n_prompt, args) for p in paths
     }
+    reference = measured["generate"]["out"].cpu()
+    gen = records["generate"]
+    for path in paths[1:]:
+        rec = records[path]
+        rec["tokens_identical"] = bool(torch.equal(measured[path]["out"].cpu(), reference))
+        rec["speedup_vs_generate"] = round(gen["p50_ms"] / rec["p50_ms"], 3)
+        rec["prefill_vs_generate"] = round(rec["prefill_ms"] / gen["prefill_ms"], 3)
+    gen["tokens_identical"] = all(records[p]["tokens_identical"] for p in paths[1:])
+    if args.device.startswith("cuda"):
+        for rec in records.values():
+            rec["peak_gpu_mb"] = round(torch.cuda.max_memory_allocated() / 2**20, 1)
+    return list(records.values())
 
 
-def bench_latency_threads(repeats: int, threads: list[int]) -> dict:
-    """``bench_latency`` for each torch intra-op thread count (on a shared/contended CPU, 2 threads can be
-    much slower than 1: every parallel op waits for both threads to be scheduled)."""
-    out = {}
-    for n in threads:
-        torch.set_num_threads(n)
-        out[f"threads_{n}"] = bench_latency(repeats)
-    return out
+def bench_config(name: str, args) -> list[dict]:
+    """Records of one config for every dtype and batch (the first dtype's weights, then cast)."""
+    config, args.sensor_depth = build_config(name)
+    records = []
+    model = None
+    for dtype_name in args.dtypes:
+        dtype = getattr(torch, dtype_name)
+        model = make_model(config, dtype, args.device) if model is None else model.to(dtype)
+        for batch in args.batches:
+            for rec in bench_case(model, name, batch, dtype_name, args):
+                records.append(rec)
+                if args.progress:
+                    print(json.dumps(rec), file=sys.stderr, flush=True)
+    del model
+    return records
 
 
-def bench_latency(repeats: int) -> dict:
-    from spatialvla.configuration_spatialvla import SpatialVLAConfig
-    from spatialvla.modeling_spatialvla import SpatialVLAForConditionalGeneration
-
-    out = {}
-    torch.manual_seed(0)
-    cases = {
-        "tiny_zoedepth": (SpatialVLAConfig.tiny(use_vision_zoe=True), False),
-        "mid_sensor_depth": (_mid_config(), True),
-    }
-    for name, (cfg, use_depth) in cases.items():
-        model = SpatialVLAForConditionalGeneration(cfg).eval()
-        n_params = sum(p.numel() for p in model.parameters())
-        out[name] = {
-            "params": n_params,
-            "text_hidden": cfg.text_config.hidden_size,
-            "text_layers": cfg.text_config.num_hidden_layers,
-            "vocab": cfg.vocab_size,
-            "batch_1": _latency(model, 1, repeats, use_depth),
-            "batch_8": _latency(model, 8, repeats, use_depth),
-        }
-        del model
-    return out
-
-
+# ----------------------------------------------------------------------------------------------------
+# training-logits memory (``--train-memory``)
+# ----------------------------------------------------------------------------------------------------
 def _memory_worker(batch: int, full: bool, queue) -> None:
     """One training step in a fresh process; reports the peak-RSS increase and logits bytes."""
     torch.set_num_threads(1)
@@ -154,13 +412,9 @@ def _memory_worker(batch: int, full: bool, queue) -> None:
     from spatialvla.modeling_spatialvla import SpatialVLAForConditionalGeneration
 
     cfg = SpatialVLAConfig.tiny(
-        use_vision_zoe=False,
-        base_vocab_size=RELEASED_VOCAB - 8194,
-        action_slot_sizes=(4096, 4096, 2),
-        text_hidden_size=64,
-        text_layers=1,
-        vision_layers=1,
-    )
+        use_vision_zoe=False, base_vocab_size=RELEASED_VOCAB - 8194, action_slot_sizes=(4096, 4096, 2),
+        text_hidden_size=64, text_layers=1, vision_layers=1,
+    )  # fmt: skip
     torch.manual_seed(0)
     model = SpatialVLAForConditionalGeneration(cfg).train()
     ids = torch.randint(5, 1000, (batch, SEQ_LEN))
@@ -171,31 +425,18 @@ def _memory_worker(batch: int, full: bool, queue) -> None:
     hook = model.language_model.lm_head.register_forward_hook(
         lambda m, i, o: logits_bytes.append(o.numel() * o.element_size())
     )
-    saved: dict[int, int] = {}
-
-    def pack(t):  # tensors kept for backward, counted once per storage
-        saved[t.untyped_storage().data_ptr()] = t.untyped_storage().nbytes()
-        return t
-
     base = _status_mb("VmRSS")
     if base is None or not _reset_peak_rss():
-        base = _peak_rss_mb()  # fallback: high-water mark so far (under-estimates the step)
-    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
-        out = model(input_ids=ids, labels=labels, logits_to_keep=0 if full else None)
+        base = _peak_rss_mb()
+    out = model(input_ids=ids, labels=labels, logits_to_keep=0 if full else None)
     out.loss.backward()
     hook.remove()
-    peak = _status_mb("VmHWM") or _peak_rss_mb()
     queue.put(
-        {
-            "peak_rss_increase_mb": round(peak - base, 1),
-            "lm_head_output_bytes": sum(logits_bytes),
-            "saved_for_backward_bytes": sum(saved.values()),
-        }
+        {"peak_rss_increase_mb": round(_peak_rss_mb() - base, 1), "lm_head_output_bytes": sum(logits_bytes)}
     )
 
 
 def _run_worker(batch: int, full: bool) -> dict:
-    # large tensors via mmap, so freeing returns memory to the OS and RSS tracks live tensors
     os.environ.setdefault("MALLOC_MMAP_THRESHOLD_", "1048576")
     ctx = mp.get_context("spawn")
     queue = ctx.Queue()
@@ -206,9 +447,9 @@ def _run_worker(batch: int, full: bool) -> dict:
     return result
 
 
-def bench_memory(full_batch: int) -> dict:
+def bench_train_memory(full_batch: int) -> dict:
+    """Logits memory of one training step at batch 32, released vocabulary, 13 supervised tokens each."""
     full_bytes = BATCH * SEQ_LEN * RELEASED_VOCAB * 4
-    sup_bytes = BATCH * N_SUPERVISED * RELEASED_VOCAB * 4
     ours = _run_worker(BATCH, full=False)
     full_small = _run_worker(full_batch, full=True)
     scale = BATCH / full_batch
@@ -216,45 +457,63 @@ def bench_memory(full_batch: int) -> dict:
         "batch": BATCH,
         "seq_len": SEQ_LEN,
         "vocab": RELEASED_VOCAB,
-        "supervised_per_sample": N_SUPERVISED,
         "analytic_full_fp32_logits_gb": round(full_bytes / 1e9, 3),
-        "analytic_supervised_fp32_logits_gb": round(sup_bytes / 1e9, 3),
+        "analytic_supervised_fp32_logits_gb": round(BATCH * N_SUPERVISED * RELEASED_VOCAB * 4 / 1e9, 3),
         "ours_lm_head_output_gb": round(ours["lm_head_output_bytes"] / 1e9, 3),
-        "ours_saved_for_backward_gb": round(ours["saved_for_backward_bytes"] / 1e9, 3),
-        "full_saved_for_backward_gb_scaled_to_32": round(
-            full_small["saved_for_backward_bytes"] / 1e9 * scale, 3
-        ),
         "ours_train_step_peak_rss_increase_gb": round(ours["peak_rss_increase_mb"] / 1024, 3),
-        "full_logits_train_step_peak_rss_increase_gb_at_batch": full_batch,
-        "full_logits_train_step_peak_rss_increase_gb_measured": round(
-            full_small["peak_rss_increase_mb"] / 1024, 3
-        ),
         "full_logits_train_step_peak_rss_increase_gb_scaled_to_32": round(
             full_small["peak_rss_increase_mb"] / 1024 * scale, 3
         ),
-        "reduction_factor_logits": round(full_bytes / max(ours["lm_head_output_bytes"], 1), 1),
     }
 
 
-def main(argv=None) -> None:
+# ----------------------------------------------------------------------------------------------------
+# CLI
+# ----------------------------------------------------------------------------------------------------
+def _csv(text: str) -> list[str]:
+    return [t for t in str(text).split(",") if t]
+
+
+def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--threads", default="1,2", help="comma-separated torch thread counts")
+    parser.add_argument("--json", action="store_true", help="print the JSON list of records (only)")
+    parser.add_argument("--quick", action="store_true", help="tiny + mid, batch 1 and 8, float32, 2 repeats")
+    parser.add_argument("--configs", default="tiny,mid,released_width")
+    parser.add_argument("--batches", default="1,8,32")
+    parser.add_argument("--dtypes", default="float32,bfloat16")
+    parser.add_argument("--repeats", type=int, default=5, help="timed calls per record (at most)")
+    parser.add_argument("--max-record-s", type=float, default=40.0, help="fewer repeats when calls are slow")
+    parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--hbm-gbps", type=float, default=None, help="peak memory bandwidth for hbm_bound_ms")
+    parser.add_argument("--progress", action="store_true", help="also print each record to stderr")
+    parser.add_argument("--compile", action="store_true", help="also time the fast path under torch.compile")
+    parser.add_argument("--compile-mode", default=None, help="torch.compile mode, e.g. reduce-overhead")
+    parser.add_argument("--train-memory", action="store_true", help="print the training-logits memory JSON")
     parser.add_argument("--full-batch", type=int, default=2)
-    parser.add_argument("--skip-memory", action="store_true")
     args = parser.parse_args(argv)
-    threads = [int(t) for t in str(args.threads).split(",") if t]
-    result = {
-        "torch": torch.__version__,
-        "device": "cpu",
-        "cpu_count": os.cpu_count(),
-        "load_average_1min": round(os.getloadavg()[0], 2),
-        "predict_action_latency": bench_latency_threads(args.repeats, threads),
-    }
-    result["peak_rss_mb"] = round(_peak_rss_mb(), 1)
-    if not args.skip_memory:
-        result["train_logits_memory"] = bench_memory(args.full_batch)
-    print(json.dumps(result, indent=2))
+    if args.quick:
+        args.configs, args.batches, args.dtypes, args.repeats = "tiny,mid", "1,8", "float32", 2
+    args.configs, args.dtypes = _csv(args.configs), _csv(args.dtypes)
+    args.batches = [int(b) for b in _csv(args.batches)]
+    for name in args.dtypes:
+        if not isinstance(getattr(torch, name, None), torch.dtype):
+            parser.error(f"--dtypes: {name!r} is not a torch dtype (e.g. float32, bfloat16, float16)")
+    return args
+
+
+def main(argv=None) -> list[dict] | dict:
+    args = parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if args.train_memory:
+        result = bench_train_memory(args.full_batch)
+        print(json.dumps(result, indent=2))
+        return result
+    args.device_name = torch.cuda.get_device_name() if args.device.startswith("cuda") else "cpu"
+    records = [r for name in args.configs for r in bench_config(name, args)]
+    print(json.dumps(records, indent=None if args.json else 2))
+    return records
 
 
 if __name__ == "__main__":

@@ -1,11 +1,12 @@
-"""The README's main job: a tiny random SpatialVLA, saved Hub-style, loaded back through the Auto
-classes with ``trust_remote_code=True``, predicting an action chunk for the shipped example image.
+"""The README's main job: the shipped SpatialVLA policy controlling MetaWorld, closed loop, on a CPU.
 
-    python -m spatialvla.examples.demo [--out DIR] [--instruction TEXT] [--image PNG]
+    spatialvla-demo [--episodes 3] [--tasks reach push ...] [--out runs/demo]
 
-No network and no Hub: the tokenizer is built locally, the weights are random (the actions are
-therefore meaningless, but every step of the real pipeline runs: processor, SigLIP, ZoeDepth, Ego3D,
-Gemma2, constrained decoding of 3 tokens per step, un-normalisation).
+Loads ``examples/metaworld_policy`` (a policy trained from scratch by ``examples/train_metaworld.py``)
+through ``AutoModel`` / ``AutoProcessor`` with ``trust_remote_code=True``, runs a few *held-out*
+configurations per task (never seen in training) in the real simulator from RGB + metric depth + K and
+the instruction, prints per-task success, and writes ``report.json`` plus a rollout video (MP4 + GIF) per
+task. No network. The random-weights pipeline demo is ``python -m spatialvla.examples.random_model_demo``.
 """
 
 from __future__ import annotations
@@ -13,120 +14,59 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-import torch
-from PIL import Image
-
 HERE = Path(__file__).resolve().parent
-EXAMPLE_IMAGE = HERE / "example_scene.png"
-
-# Gaussians of the normalised (polar) actions and statistics of a WidowX-like robot: embedded so the
-# demo needs no data files; values are of the magnitude of the released Bridge statistics.
-DEMO_GAUSSIANS = {
-    "x": {"mu": 0.0, "sigma": 0.33},
-    "y": {"mu": 0.0, "sigma": 0.32},
-    "z": {"mu": -0.2, "sigma": 0.37},
-    "theta": {"mu": 2.18, "sigma": 0.78},
-    "phi": {"mu": 0.14, "sigma": 1.79},
-    "r": {"mu": 0.55, "sigma": 0.30},
-    "roll": {"mu": 0.0, "sigma": 0.30},
-    "pitch": {"mu": 0.0, "sigma": 0.31},
-    "yaw": {"mu": 0.0, "sigma": 0.31},
-}
-DEMO_STATISTICS = {
-    "demo_robot": {
-        "action": {
-            "q01": [-0.03, -0.04, -0.03, -0.13, -0.13, -0.17, 0.0],
-            "q99": [0.03, 0.04, 0.04, 0.13, 0.13, 0.17, 1.0],
-            "mean": [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.58],
-            "std": [0.01, 0.013, 0.012, 0.03, 0.03, 0.04, 0.49],
-            "min": [-0.4, -0.4, -0.4, -0.4, -0.4, -0.4, 0.0],
-            "max": [0.4, 0.4, 0.4, 0.4, 0.4, 0.4, 1.0],
-            "mask": [True, True, True, True, True, True, False],
-        },
-        "num_transitions": 0,
-        "num_trajectories": 0,
-    }
-}
-DEMO_CAMERA = {  # pinhole camera of the 320x240 example image
-    "demo_robot": {
-        "intrinsic": [[300.0, 0.0, 160.0], [0.0, 300.0, 120.0], [0.0, 0.0, 1.0]],
-        "height": 240,
-        "width": 320,
-    }
-}
-DEMO_NUM_BINS = {
-    "translation": {"theta_bins": 4, "phi_bins": 8, "r_bins": 2},
-    "rotation": {"roll_bins": 4, "pitch_bins": 4, "yaw_bins": 4},
-    "gripper": 2,
-}
-DEMO_WORDS = "put pick place the a an red blue green cube block plate bowl on in into of to up open close drawer".split()
-
-
-def build_and_save(out: Path, seed: int = 0) -> Path:
-    """Build the tiny random model + processor and save them as a Hub folder; returns the folder."""
-    from spatialvla import SpatialActionTokenizer, SpatialVLAConfig, SpatialVLAForConditionalGeneration
-    from spatialvla.hub import save_hub_folder
-    from spatialvla.tiny_tokenizer import build_tiny_processor
-
-    torch.manual_seed(seed)
-    grids = SpatialActionTokenizer.from_gaussians(DEMO_GAUSSIANS, num_bins=DEMO_NUM_BINS)
-    processor = build_tiny_processor(grids, DEMO_STATISTICS, words=DEMO_WORDS, intrinsic_config=DEMO_CAMERA)
-    config = SpatialVLAConfig.tiny(
-        base_vocab_size=len(processor.tokenizer) - grids.vocab_size,
-        action_slot_sizes=tuple(stop - start for start, stop in grids.slot_ranges),
-    )
-    model = SpatialVLAForConditionalGeneration(config).eval()
-    return save_hub_folder(model, processor, out, title="SpatialVLA tiny random demo")
-
-
-def predict(folder: Path, image: Image.Image, instruction: str) -> dict:
-    """Load ``folder`` through the Auto classes and predict one action chunk; returns a report dict."""
-    from transformers import AutoModel, AutoProcessor
-
-    t0 = time.perf_counter()
-    processor = AutoProcessor.from_pretrained(folder, trust_remote_code=True)
-    model = AutoModel.from_pretrained(folder, trust_remote_code=True).eval()
-    t_load = time.perf_counter() - t0
-    inputs = processor(images=[image], text=[instruction], unnorm_key="demo_robot")
-    with torch.no_grad():
-        model.predict_action(**inputs)  # warm-up
-        t0 = time.perf_counter()
-        out = model.predict_action(**inputs)
-        t_predict = time.perf_counter() - t0
-    decoded = processor.decode_actions(out.action_token_ids, unnorm_key="demo_robot")
-    return {
-        "model_class": type(model).__module__ + "." + type(model).__name__,
-        "instruction": instruction,
-        "action_token_ids": np.asarray(out.action_token_ids).tolist(),
-        "actions": np.round(np.asarray(decoded["actions"])[0], 5).tolist(),
-        "load_s": round(t_load, 3),
-        "predict_action_s": round(t_predict, 4),
-    }
+POLICY_DIR = HERE / "metaworld_policy"
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    p = argparse.ArgumentParser(prog="spatialvla-demo", description=__doc__.split("\n\n")[0])
+    p.add_argument(
+        "--policy", default=str(POLICY_DIR), help="checkpoint folder (default: the shipped policy)"
     )
-    parser.add_argument("--out", type=Path, default=None, help="Hub folder to write (default: a temp dir)")
-    parser.add_argument("--image", type=Path, default=EXAMPLE_IMAGE)
-    parser.add_argument("--instruction", default="put the red cube on the plate")
-    args = parser.parse_args(argv)
-    torch.set_num_threads(min(2, torch.get_num_threads()))
-    with tempfile.TemporaryDirectory() as tmp:
-        folder = build_and_save(args.out or Path(tmp) / "spatialvla-tiny")
-        report = predict(folder, Image.open(args.image).convert("RGB"), args.instruction)
-        report["folder"] = str(folder)
-        report["files"] = sorted(p.name for p in folder.iterdir())
-    print("actions (T=4 steps x [dx, dy, dz, droll, dpitch, dyaw, gripper]):")
-    for step in report["actions"]:
-        print("  " + "  ".join(f"{v:+.4f}" for v in step))
-    print(json.dumps(report, indent=1))
+    p.add_argument("--tasks", nargs="+", default=None, help="default: the policy's tasks (metaworld.json)")
+    p.add_argument("--episodes", type=int, default=3, help="held-out episodes per task")
+    p.add_argument("--seed", type=int, default=0, help="held-out configuration seed")
+    p.add_argument("--out", default="runs/demo", help="report.json and videos/ go here")
+    args = p.parse_args(argv)
+    meta_path = Path(args.policy) / "metaworld.json"
+    if not meta_path.is_file():
+        raise SystemExit(f"{args.policy} has no metaworld.json: not a MetaWorld policy folder")
+    meta = json.loads(meta_path.read_text())
+    from ..sim.evaluate import build_parser, evaluate
+
+    tasks = args.tasks or meta["tasks"]
+    eval_args = build_parser().parse_args(
+        [
+            "--policy",
+            args.policy,
+            "--tasks",
+            *tasks,
+            "--episodes",
+            str(args.episodes),
+            "--seed",
+            str(args.seed),
+            "--num-envs",
+            str(args.episodes),
+            "--videos",
+            "1",
+            "--out",
+            args.out,
+            "--max-steps",
+            str(meta["max_steps"]),
+        ]
+    )
+    t0 = time.perf_counter()
+    report = evaluate(eval_args)
+    print(f"\nSpatialVLA ({args.policy}) on held-out MetaWorld configurations (seed {args.seed}):")
+    for task, r in report["tasks"].items():
+        lo, hi = r["ci95"]
+        print(f"  {task:22s} {r['successes']}/{r['episodes']} succeeded  (Wilson 95% [{lo:.2f}, {hi:.2f}])")
+    videos = sorted((Path(args.out) / "videos").glob("*.mp4"))
+    print(f"report: {Path(args.out) / 'report.json'}\nvideos: {', '.join(str(v) for v in videos)}")
+    print(f"{time.perf_counter() - t0:.0f} s")
     return 0
 
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from huggingface_hub import ModelCard
 
-from spatialvla.examples import demo
+from spatialvla.examples import random_model_demo as demo
 
 
 @pytest.fixture(scope="module")
@@ -79,18 +79,41 @@ def _tiny_pair(slot_sizes):
     return SpatialVLAForConditionalGeneration(config), processor
 
 
-def test_save_writes_the_processor_slot_sizes_into_the_config(tmp_path):
+def test_save_writes_the_processor_layout_into_the_config(tmp_path):
     from spatialvla.hub import save_hub_folder
 
     model, processor = _tiny_pair((64, 64, 2))
-    model.config.action_slot_sizes = None  # as in a released config.json
+    model.config.set_action_token_layout(None)  # as in a released config.json
     save_hub_folder(model, processor, tmp_path / "m")
-    assert json.loads((tmp_path / "m" / "config.json").read_text())["action_slot_sizes"] == [64, 64, 2]
+    saved = json.loads((tmp_path / "m" / "config.json").read_text())
+    assert saved["action_token_layout"] == processor.action_token_layout.to_dict()
+    b = processor.action_token_begin_idx
+    assert saved["action_token_layout"]["slot_ranges"] == [[b, b + 64], [b + 64, b + 128], [b + 128, b + 130]]
+    assert "action_slot_sizes" not in saved  # one source of truth in the file
 
 
-def test_save_rejects_slot_sizes_that_disagree_with_the_grids(tmp_path):
+def test_save_rejects_a_layout_that_disagrees_with_the_grids(tmp_path):
     from spatialvla.hub import save_hub_folder
 
     model, processor = _tiny_pair((66, 62, 2))
-    with pytest.raises(ValueError, match="differ from the processor grids"):
+    b = processor.action_token_begin_idx
+    with pytest.raises(
+        ValueError,
+        match=rf"disagree: the processor \(bin_policy\) has translation \[{b}, {b + 64}\).*"
+        rf"the model \(config.action_token_layout\) has translation \[{b}, {b + 66}\)",
+    ):
         save_hub_folder(model, processor, tmp_path / "m")
+
+
+def test_card_describes_the_linear_layout():
+    from spatialvla import LinearActionTokenizer
+    from spatialvla.hub import render_model_card
+
+    layout = LinearActionTokenizer(256).token_layout(1239)
+    card = render_model_card(
+        title="t", repo_id="r", layout=layout, chunk=4, attention_mode="causal", use_vision_zoe=False,
+        unnorm_keys=["a"],
+    )  # fmt: skip
+    assert "7 tokens per action step" in card
+    assert "256 shared by the 7 slots x / y / z / roll / pitch / yaw / gripper" in card
+    assert "(1, 28)" in card

@@ -385,14 +385,16 @@ def test_predict_action_output_access(tiny):
     batch = make_prompt_batch(tiny.config, [4], seed=8)
     out = tiny.predict_action(**batch)
     assert torch.equal(out.action_token_ids, out["action_token_ids"])
-    assert out.actions is None
+    assert out.actions is None and out.actions_norm is None  # no processor: nothing to decode with
 
-    class FakeProcessor:
-        def decode_actions(self, token_ids, unnorm_key=None):
-            return {"actions": token_ids.shape, "unnorm_key": unnorm_key}
 
-    out = tiny.predict_action(**batch, processor=FakeProcessor(), unnorm_key="robot")
-    assert out.actions == {"actions": (1, 12), "unnorm_key": "robot"}
+def test_predict_action_rejects_unknown_keywords(tiny):
+    batch = make_prompt_batch(tiny.config, [4], seed=8)
+    for typo in ({"depht": batch["depth"]}, {"temperature": 0.5}, {"slot_ranges": ((0, 5),)}):
+        with pytest.raises(
+            TypeError, match=r"unexpected keyword argument.*accepted: \[.*'depth'.*'unnorm_key'"
+        ):
+            tiny.predict_action(**batch, **typo)
 
 
 def test_right_padding_is_rejected(tiny):
@@ -402,20 +404,17 @@ def test_right_padding_is_rejected(tiny):
         tiny.predict_action(**batch)
 
 
-def test_slot_ranges_argument_and_num_steps(tiny):
+def test_layout_argument_and_num_steps(tiny):
+    from spatialvla.action_tokenizer import ActionTokenLayout
+
     inputs = make_prompt_batch(tiny.config, [4, 9], seed=3)
-    narrow = ((0, 5), (64, 70), (128, 130))  # offsets, as SpatialActionTokenizer.slot_ranges
-    ids = tiny.predict_action(**inputs, slot_ranges=narrow, num_steps=2)["action_token_ids"]
+    narrow = ActionTokenLayout.from_offsets(((0, 5), (64, 70), (128, 130)), 1239, ("t", "r", "g"))
+    ids = tiny.predict_action(**inputs, layout=narrow, num_steps=2)["action_token_ids"]
     assert ids.shape == (2, 6)
-    _assert_in_slots(ids, tiny.resolve_slot_ranges(narrow))
-
-    class FakeTokenizer:
-        slot_ranges = narrow
-
-    ids2 = tiny.predict_action(**inputs, action_tokenizer=FakeTokenizer(), num_steps=2)["action_token_ids"]
-    assert torch.equal(ids, ids2)
-    with pytest.raises(ValueError, match="slot_ranges"):
-        tiny.resolve_slot_ranges(((0, 5), (5, 5), (6, 7)))
+    _assert_in_slots(ids, narrow.slot_ranges)
+    too_wide = ActionTokenLayout(("a",), ((1300, 1400),))
+    with pytest.raises(ValueError, match="exceeds the model's vocabulary of 1369"):
+        tiny.predict_action(**inputs, layout=too_wide)
 
 
 @pytest.mark.parametrize("mode", MODES)
@@ -599,7 +598,9 @@ def test_end_to_end_with_processor(model, npz):
         out = model.predict_action(**inputs, processor=proc, unnorm_key=ex["unnorm_key"])
     assert raw.tolist() == npz["causal"]["call1/causal/gen/new_tokens"].tolist()
     _assert_in_slots(out.action_token_ids, model.config.get_slot_ranges())
-    assert tuple(np.asarray(out.actions["actions"]).shape) == (1, 4, 7)
+    assert tuple(out.actions.shape) == tuple(out.actions_norm.shape) == (1, 4, 7)
+    decoded = proc.decode_actions(out.action_token_ids, unnorm_key=ex["unnorm_key"])
+    assert torch.equal(out.actions, decoded["actions"])
 
 
 def test_random_init_is_sane():

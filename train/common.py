@@ -13,7 +13,7 @@ import torch
 from transformers import TrainingArguments
 from transformers.trainer_utils import get_last_checkpoint
 
-from ..action_tokenizer import SpatialActionTokenizer
+from ..action_tokenizer import LinearActionTokenizer, SpatialActionTokenizer
 from ..configuration_spatialvla import SpatialVLAConfig
 from ..modeling_spatialvla import SpatialVLAForConditionalGeneration
 from ..processing_spatialvla import SpatialVLAProcessor
@@ -21,6 +21,7 @@ from ..tiny_tokenizer import build_tiny_processor
 from .collator import SpatialVLACollator
 from .data import MixtureDataset, SpatialVLAFrameDataset, load_mixture_weights
 from .lerobot_dataset import LeRobotDataset
+from .presets import TINY_NUM_BINS, get_preset  # noqa: F401  (TINY_NUM_BINS re-exported)
 from .trainer import SpatialVLATrainer
 
 __all__ = [
@@ -31,6 +32,7 @@ __all__ = [
     "register_datasets",
     "build_train_dataset",
     "fit_grids",
+    "build_action_grids",
     "tiny_model_and_processor",
     "make_trainer",
     "finalize_training_args",
@@ -66,6 +68,9 @@ class DataArguments:
     )
     action_key: str = field(default="action")
     augment: bool = field(default=True, metadata={"help": "random-resized crop + colour jitter"})
+    preload_frames: bool = field(
+        default=False, metadata={"help": "decode all video frames into memory once (small datasets: faster)"}
+    )
     samples_per_epoch: int | None = field(default=None)
 
 
@@ -87,7 +92,11 @@ class ModelArguments:
         default=None,
         metadata={"help": "with --base_vlm: local ZoeDepthForDepthEstimation folder (zoedepth-nyu-kitti)"},
     )
-    tiny: bool = field(default=False, metadata={"help": "start from a tiny random config (tests, demos)"})
+    tiny: bool = field(default=False, metadata={"help": "start from a tiny random config (= --preset tiny)"})
+    preset: str | None = field(
+        default=None,
+        metadata={"help": "start from a small random config: tiny | metaworld (train/presets.py)"},
+    )
     tiny_depth_model: bool = field(default=False, metadata={"help": "tiny config with the ZoeDepth part"})
     min_sigma: float = field(default=0.5, metadata={"help": "Gaussian sigma floor of the fitted grids"})
     refit_grids: bool = field(
@@ -127,6 +136,7 @@ def build_frame_datasets(args: DataArguments, horizon: int, seed: int, train: bo
             horizon=horizon,
             train=train and args.augment,
             seed=seed,
+            preload_frames=args.preload_frames,
         )
     return out
 
@@ -154,11 +164,22 @@ def fit_grids(actions_norm: np.ndarray, num_bins: dict | None, min_sigma: float)
     return SpatialActionTokenizer.from_gaussians(gaussians, num_bins=num_bins, min_sigma=min_sigma)
 
 
-TINY_NUM_BINS = {
-    "translation": {"theta_bins": 4, "phi_bins": 8, "r_bins": 2},
-    "rotation": {"roll_bins": 4, "pitch_bins": 4, "yaw_bins": 4},
-    "gripper": 2,
-}
+GRID_KINDS = ("gaussian", "uniform", "linear")
+
+
+def build_action_grids(
+    grid: str, actions_norm: np.ndarray, num_bins: dict | None, min_sigma: float, linear_bins: int = 256
+):
+    """The action tokenizer of a run: ``"gaussian"`` (adaptive grids fitted on ``actions_norm (N, 7)``,
+    3 tokens per step), ``"uniform"`` grids, or the ``"linear"`` baseline (``linear_bins`` per dimension,
+    7 tokens per step). ``num_bins`` is the grids' ``action_config["num_bins"]`` dict (None = released)."""
+    if grid == "gaussian":
+        return fit_grids(actions_norm, num_bins, min_sigma)
+    if grid == "uniform":
+        return SpatialActionTokenizer.uniform(num_bins)
+    if grid == "linear":
+        return LinearActionTokenizer(linear_bins)
+    raise ValueError(f"grid must be one of {list(GRID_KINDS)}, got {grid!r}")
 
 
 def set_processor_grids(processor, action_tokenizer: SpatialActionTokenizer, min_sigma: float) -> None:
@@ -215,20 +236,35 @@ def tiny_model_and_processor(
     use_vision_zoe: bool = False,
     attention_mode: str = "causal",
     chunk: int = 4,
+    preset: str = "tiny",
 ):
-    """A tiny random SpatialVLA + processor whose tokenizer knows the datasets' words."""
+    """A small random SpatialVLA (sizes of ``train/presets.py``'s ``preset``) + processor whose tokenizer
+    knows the datasets' words."""
+    sizes = get_preset(preset)
     statistics = {k: d.statistics for k, d in frames.items()}
     processor = build_tiny_processor(
-        action_tokenizer, statistics, words=instruction_words(frames), action_chunk_size=chunk
+        action_tokenizer,
+        statistics,
+        words=instruction_words(frames),
+        action_chunk_size=chunk,
+        image_size=sizes.image_size,
+        patch_size=sizes.patch_size,
     )
     n_action = action_tokenizer.vocab_size
     config = SpatialVLAConfig.tiny(
         use_vision_zoe=use_vision_zoe,
         base_vocab_size=len(processor.tokenizer) - n_action,
-        action_slot_sizes=tuple(stop - start for start, stop in action_tokenizer.slot_ranges),
+        action_tokenizer=action_tokenizer,  # its ActionTokenLayout (grids: 3 slots, linear: 7)
         attention_mode=attention_mode,
         action_chunk_size=chunk,
+        text_hidden_size=sizes.text_hidden_size,
+        text_layers=sizes.text_layers,
+        vision_hidden_size=sizes.vision_hidden_size,
+        vision_layers=sizes.vision_layers,
     )
+    config.vision_config.image_size = sizes.image_size
+    config.vision_config.patch_size = sizes.patch_size
+    config.text_config.num_image_tokens = sizes.num_image_tokens
     register_datasets(processor, frames)
     model = SpatialVLAForConditionalGeneration(config)
     return model, processor
@@ -280,7 +316,8 @@ def resolve_resume(training_args: TrainingArguments) -> str | None:
 
 def train_and_save(trainer, processor, training_args: TrainingArguments) -> None:
     """Train (resuming per ``--resume_from_checkpoint``), then write the final model + processor folder."""
-    trainer.train(resume_from_checkpoint=resolve_resume(training_args))
+    result = trainer.train(resume_from_checkpoint=resolve_resume(training_args))
     trainer.save_model(training_args.output_dir)
+    trainer.save_metrics("train", result.metrics)  # train_results.json: runtime, samples/s, final loss
     if trainer.is_world_process_zero():
         processor.save_pretrained(training_args.output_dir)

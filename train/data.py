@@ -214,6 +214,8 @@ class SpatialVLAFrameDataset(torch.utils.data.Dataset):
             returned per sample for the processor.
         action_key: the (7,) action feature. horizon: chunk length T.
         train: apply ``augment`` (default ``AugmentConfig()``) when True. seed: augmentation seed.
+        preload_frames: decode every episode of the camera once into memory (H*W*3 bytes per frame) so
+            samples never touch the video decoder (shuffled access to a small dataset: several x faster).
     """
 
     def __init__(
@@ -231,6 +233,7 @@ class SpatialVLAFrameDataset(torch.utils.data.Dataset):
         train: bool = False,
         augment: AugmentConfig | None = None,
         seed: int = 0,
+        preload_frames: bool = False,
     ) -> None:
         self.ds = dataset if isinstance(dataset, LeRobotDataset) else LeRobotDataset(dataset)
         self.dataset_key = dataset_key or self.ds.root.name
@@ -262,6 +265,18 @@ class SpatialVLAFrameDataset(torch.utils.data.Dataset):
         for key in (depth_key, intrinsic_feature, "task_index", "episode_index"):
             if key is not None:
                 self.ds.column(key)
+        if preload_frames:
+            self._preload()
+
+    def _preload(self) -> None:
+        """Decode all episodes of ``image_key`` into the dataset's episode cache (kept, never evicted)."""
+        if self.ds.features[self.image_key]["dtype"] != "video":
+            return
+        from tqdm.auto import tqdm
+
+        self.ds.cache_episodes = self.ds.num_episodes + 1
+        for e in tqdm(range(self.ds.num_episodes), desc=f"decode {self.dataset_key}", unit="ep"):
+            self.ds.episode_video(self.image_key, e)
 
     def __len__(self) -> int:
         return len(self.ds)

@@ -183,6 +183,26 @@ def _arrow_column(values: np.ndarray, ft: Mapping[str, Any], arrow_type: pa.Data
     return pa.ExtensionArray.from_storage(arrow_type, storage)
 
 
+def restore_normal_scheduling() -> int:
+    """Put every thread of this process back on the normal (SCHED_OTHER) scheduler; returns how many moved.
+
+    SVT-AV1, run as root, switches its worker threads *and the calling thread* to SCHED_FIFO priority 99:
+    a collection job then starves every other process on a small machine (a concurrent training run on
+    2 cores slowed ~10x). Called after each encode; a no-op where threads already run normally.
+    """
+    if not hasattr(os, "sched_setscheduler") or not os.path.isdir("/proc/self/task"):
+        return 0
+    moved = 0
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            if os.sched_getscheduler(int(tid)) != os.SCHED_OTHER:
+                os.sched_setscheduler(int(tid), os.SCHED_OTHER, os.sched_param(0))
+                moved += 1
+        except OSError:  # the thread ended meanwhile
+            continue
+    return moved
+
+
 class _VideoEncoder:
     """One mp4 stream; episodes are appended with continuous pts (time base 1/fps)."""
 
@@ -217,6 +237,7 @@ class _VideoEncoder:
             vf.pts = self.num_frames
             self.num_frames += 1
             self._mux(self.stream.encode(vf))
+        restore_normal_scheduling()
 
     def close(self) -> None:
         self._mux(self.stream.encode())

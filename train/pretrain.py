@@ -22,7 +22,6 @@ from collections.abc import Sequence
 from transformers import HfArgumentParser, TrainingArguments, set_seed
 
 from .common import (
-    TINY_NUM_BINS,
     DataArguments,
     ModelArguments,
     build_frame_datasets,
@@ -35,22 +34,27 @@ from .common import (
     tiny_model_and_processor,
     train_and_save,
 )
+from .presets import get_preset
 
 
 def build(model_args: ModelArguments, data_args: DataArguments, training_args: TrainingArguments):
     """(trainer, processor) for a pre-training run."""
     chunk = 4
-    if model_args.tiny and not model_args.tiny_depth_model and data_args.depth_key is None:
+    if model_args.tiny and model_args.preset not in (None, "tiny"):
+        raise ValueError(f"give one of --tiny and --preset {model_args.preset}")
+    preset = "tiny" if model_args.tiny else model_args.preset
+    if preset and not model_args.tiny_depth_model and data_args.depth_key is None:
         raise ValueError(
-            "--tiny has no depth model: give --depth_key (sensor depth) or add --tiny_depth_model (tiny ZoeDepth)"
+            f"--preset {preset} has no depth model: give --depth_key (sensor depth) or add --tiny_depth_model "
+            "(tiny ZoeDepth)"
         )
     set_seed(training_args.seed)  # the tiny model's random init is part of the run's seed
     frames = build_frame_datasets(data_args, horizon=chunk, seed=training_args.seed)
     actions_norm = pooled_actions_norm(frames)
-    if model_args.tiny:
-        grids = fit_grids(actions_norm, TINY_NUM_BINS, model_args.min_sigma)
+    if preset:
+        grids = fit_grids(actions_norm, get_preset(preset).num_bins, model_args.min_sigma)
         model, processor = tiny_model_and_processor(
-            frames, grids, model_args.tiny_depth_model, model_args.attention_mode, chunk
+            frames, grids, model_args.tiny_depth_model, model_args.attention_mode, chunk, preset=preset
         )
     elif model_args.base_vlm:
         from .base_vlm import spatialvla_from_paligemma
@@ -80,7 +84,7 @@ def build(model_args: ModelArguments, data_args: DataArguments, training_args: T
             adapt_action_grids(model, processor, actions_norm, model_args.min_sigma)
         register_datasets(processor, frames)
     else:
-        raise ValueError("give --model CHECKPOINT_DIR, --base_vlm PALIGEMMA_DIR or --tiny")
+        raise ValueError("give --model CHECKPOINT_DIR, --base_vlm PALIGEMMA_DIR, --preset NAME or --tiny")
     model.freeze_text_embeddings()
     model.freeze_depth_model()
     trainer = make_trainer(

@@ -14,44 +14,39 @@ __all__ = ["SpatialVLATrainer", "action_token_metrics"]
 IGNORE_INDEX = -100
 
 
-def action_token_metrics(
-    logits_sup: torch.Tensor, labels: torch.Tensor, action_tokenizer, action_token_begin_idx: int
-) -> torch.Tensor:
+def action_token_metrics(logits_sup: torch.Tensor, labels: torch.Tensor, processor) -> torch.Tensor:
     """Sums for the action-token metrics of one batch, on the logits' device.
 
     Args:
         logits_sup: (N, V) logits at the supervised positions (batch-major, as the model returns them
             with ``labels``), i.e. rows predicting ``labels[:, 1:][labels[:, 1:] != -100]``.
         labels: (B, L) int64 with -100 off the supervised positions.
-        action_tokenizer: grid tokenizer (``slot_ranges``, ``vocab_size``, torch ``decode``).
-        action_token_begin_idx: absolute id of action offset 0.
+        processor: the ``SpatialVLAProcessor``: its ``action_token_layout`` (which ids each target's slot
+            may emit, tokens per step k), ``action_tokenizer`` (torch ``decode``) and
+            ``action_token_begin_idx``.
 
     Returns:
         (4,) float32 ``[correct_tokens, action_tokens, l1_sum, l1_count]``: greedy prediction within each
-        target's slot (as constrained decoding would pick), and the L1 distance in normalised action space
-        between the decoded predicted and target steps (all 7 dims).
+        target's slot (as constrained decoding picks it: first maximum among the slot's ids), and the L1
+        distance in normalised action space between the decoded predicted and target steps (all 7 dims).
     """
+    layout = processor.action_token_layout
     targets = labels[:, 1:][labels[:, 1:] != IGNORE_INDEX].to(logits_sup.device)
-    begin, vocab = action_token_begin_idx, action_tokenizer.vocab_size
-    offsets = targets - begin
-    is_action = (offsets >= 0) & (offsets < vocab)
-    action_logits = logits_sup[is_action, begin : begin + vocab].float()
-    target_off = offsets[is_action]
-    starts = torch.as_tensor([s for s, _ in action_tokenizer.slot_ranges], device=target_off.device)
-    stops = torch.as_tensor([e for _, e in action_tokenizer.slot_ranges], device=target_off.device)
-    slot = torch.bucketize(target_off, stops, right=True)  # index of the slot holding each target
-    cols = torch.arange(vocab, device=target_off.device)
-    in_slot = (cols >= starts[slot, None]) & (cols < stops[slot, None])
-    pred_off = action_logits.masked_fill(~in_slot, float("-inf")).argmax(dim=-1)
-    correct = (pred_off == target_off).sum()
-    n_tok = target_off.numel()
-    per_step = action_tokenizer.tokens_per_step
+    lo, hi = layout.target_bounds(targets)  # (N,) slot range of every target, -1 off the action tokens
+    is_action = lo >= 0
+    span_lo, span_hi = layout.id_span
+    cols = torch.arange(span_lo, span_hi, device=targets.device)
+    in_slot = (cols >= lo[is_action, None]) & (cols < hi[is_action, None])
+    action_logits = logits_sup[is_action, span_lo:span_hi].float()
+    pred = action_logits.masked_fill(~in_slot, float("-inf")).argmax(dim=-1) + span_lo
+    target = targets[is_action]
+    n_tok, per_step = target.numel(), layout.tokens_per_step
     sums = torch.zeros(4, device=logits_sup.device)
-    sums[0], sums[1] = correct.float(), float(n_tok)
+    sums[0], sums[1] = (pred == target).sum().float(), float(n_tok)
     if n_tok and n_tok % per_step == 0:
-        pred_actions = action_tokenizer.decode(pred_off.view(-1, per_step))
-        target_actions = action_tokenizer.decode(target_off.view(-1, per_step))
-        diff = (pred_actions.float() - target_actions.float()).abs()
+        begin = processor.action_token_begin_idx
+        decode = processor.action_tokenizer.decode
+        diff = (decode((pred - begin).view(-1, per_step)) - decode((target - begin).view(-1, per_step))).abs()
         sums[2], sums[3] = diff.sum(), float(diff.numel())
     return sums
 
@@ -96,10 +91,7 @@ class SpatialVLATrainer(Trainer):
         labels = inputs.get("labels")
         if labels is not None and outputs.get("logits") is not None:
             with torch.no_grad():
-                proc = self.processing_class
-                sums = action_token_metrics(
-                    outputs["logits"].detach(), labels, proc.action_tokenizer, proc.action_token_begin_idx
-                )
+                sums = action_token_metrics(outputs["logits"].detach(), labels, self.processing_class)
             phase = "train" if model.training else "eval"
             acc = self._metric_sums[phase]
             self._metric_sums[phase] = sums if acc is None else acc + sums

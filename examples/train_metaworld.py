@@ -1,0 +1,411 @@
+"""Reproduce the shipped MetaWorld policy (``examples/metaworld_policy``) from nothing, on a CPU.
+
+    python -m spatialvla.examples.train_metaworld --workdir runs/metaworld
+
+Stages (each resumable; re-running the command continues where it stopped):
+
+1. ``collect``: scripted-expert demos with ``spatialvla-collect`` (train split of seed 0).
+2. ``train``: ``spatialvla.train.pretrain --preset metaworld`` from scratch, ``--resume_from_checkpoint last``.
+3. ``curve``: every checkpoint closed-loop on held-out configurations of seed 1 (``--curve-episodes`` per
+   task; seed 1 so that checkpoint selection never looks at the final test configurations).
+4. ``final``: the last checkpoint on ``--final-episodes`` held-out configurations of seed 0, the vision
+   check (``--blank-image``) on reach and push, and the chunk-execution comparison.
+5. ``export``: the Hub folder (model, processor, remote code, ``metaworld.json`` camera, model card with the
+   measured table) and ``learning_curve.png``.
+
+Budget measured on the 2-core development machine: see the model card (``examples/metaworld_policy/README.md``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+DEFAULT_EXPORT = HERE / "metaworld_policy"
+
+TASKS = ["reach", "push", "button-press-topdown", "drawer-close", "window-open"]
+COLLECT = {
+    "episodes": 80,
+    "seed": 0,
+    "image_size": 128,
+    "camera": "corner4",
+    "crop": (0.14, 0.28, 0.68, 0.68),
+    "max_steps": 200,
+}
+CURVE_SEED, FINAL_SEED = 1, 0
+FINAL_FOLDERS = {"main": "chunk", "blank": "blank", "receding": "receding", "ensemble": "ensemble"}
+DATASET_KEY = "metaworld"
+
+
+def train_argv(data: Path, out: Path, max_steps: int, seed: int) -> list[str]:
+    """The pre-training command line of the shipped policy."""
+    return [
+        "--preset",
+        "metaworld",
+        "--dataset",
+        f"{DATASET_KEY}={data}",
+        "--depth_key",
+        "observation.depth",
+        "--intrinsic_feature",
+        "observation.intrinsic",
+        "--preload_frames",
+        "--output_dir",
+        str(out),
+        "--max_steps",
+        str(max_steps),
+        "--per_device_train_batch_size",
+        "32",
+        "--learning_rate",
+        "3e-3",
+        "--lr_scheduler_type",
+        "linear",
+        "--warmup_steps",
+        "90",
+        "--weight_decay",
+        "0.0",
+        "--use_cpu",
+        "--logging_steps",
+        "25",
+        "--save_steps",
+        "1000",
+        "--seed",
+        str(seed),
+        "--report_to",
+        "none",
+        "--resume_from_checkpoint",
+        "last",
+    ]
+
+
+def _run(argv: list[str], env: dict | None = None) -> None:
+    print("+", " ".join(argv), flush=True)
+    subprocess.run(argv, check=True, env={**os.environ, **(env or {})})
+
+
+def stage_collect(work: Path) -> Path:
+    data = work / "data"
+    if (data / "meta" / "info.json").exists():
+        print(f"collect: {data} exists, skipped")
+        return data
+    c = COLLECT
+    _run(
+        [
+            sys.executable,
+            "-m",
+            "spatialvla.sim.collect",
+            "--tasks",
+            *TASKS,
+            "--episodes",
+            str(c["episodes"]),
+            "--seed",
+            str(c["seed"]),
+            "--image-size",
+            str(c["image_size"]),
+            "--camera",
+            c["camera"],
+            "--crop",
+            ",".join(str(v) for v in c["crop"]),
+            "--max-steps",
+            str(c["max_steps"]),
+            "--out",
+            str(data),
+            "--overwrite",
+        ]
+    )
+    return data
+
+
+def stage_train(work: Path, data: Path, max_steps: int, seed: int, threads: int) -> Path:
+    out = work / "train"
+    _run(
+        [sys.executable, "-m", "spatialvla.train.pretrain", *train_argv(data, out, max_steps, seed)],
+        env={"OMP_NUM_THREADS": str(threads)},
+    )
+    return out
+
+
+def checkpoints(train_dir: Path) -> list[Path]:
+    found = [p for p in train_dir.glob("checkpoint-*") if re.fullmatch(r"checkpoint-\d+", p.name)]
+    return sorted(found, key=lambda p: int(p.name.split("-")[1]))
+
+
+def write_camera(folder: Path) -> None:
+    """``metaworld.json``: the camera the policy was trained with (``spatialvla-eval`` reads it)."""
+    c = COLLECT
+    meta = {
+        "tasks": TASKS,
+        "camera": {"name": c["camera"], "image_size": c["image_size"], "crop": list(c["crop"])},
+        "max_steps": c["max_steps"],
+        "unnorm_key": DATASET_KEY,
+    }
+    (folder / "metaworld.json").write_text(json.dumps(meta, indent=2))
+
+
+def eval_argv(policy: Path, tasks: list[str], episodes: int, seed: int, out: Path, *extra: str) -> list[str]:
+    return [
+        sys.executable,
+        "-m",
+        "spatialvla.sim.evaluate",
+        "--policy",
+        str(policy),
+        "--tasks",
+        *tasks,
+        "--episodes",
+        str(episodes),
+        "--seed",
+        str(seed),
+        "--out",
+        str(out),
+        "--num-envs",
+        "10",
+        *extra,
+    ]
+
+
+def cached_eval(policy: Path, tasks: list[str], episodes: int, seed: int, out: Path, *extra: str) -> dict:
+    report = out / "report.json"
+    if not report.exists():
+        _run(eval_argv(policy, tasks, episodes, seed, out, *extra), env={"OMP_NUM_THREADS": "1"})
+    return json.loads(report.read_text())
+
+
+def stage_curve(work: Path, train_dir: Path, episodes: int, every: int) -> list[dict]:
+    """Checkpoints at multiples of ``every`` steps (and the last) on held-out configurations of seed 1."""
+    ckpts = checkpoints(train_dir)
+    picked = [c for c in ckpts if int(c.name.split("-")[1]) % every == 0 or c == ckpts[-1]]
+    points = []
+    for ckpt in picked:
+        write_camera(ckpt)
+        extra = ("--videos", "0", "--quiet")
+        rep = cached_eval(ckpt, TASKS, episodes, CURVE_SEED, work / "curve" / ckpt.name, *extra)
+        points.append(
+            {
+                "step": int(ckpt.name.split("-")[1]),
+                "success": {t: r["success_rate"] for t, r in rep["tasks"].items()},
+                "mean_success": rep["mean_success_rate"],
+            }
+        )
+    (work / "curve" / "curve.json").write_text(json.dumps(points, indent=2))
+    return points
+
+
+def stage_final(work: Path, policy: Path, episodes: int, compare_episodes: int, names: list[str]) -> dict:
+    """The shipped setting (chunk execution) on ``episodes`` per task; the vision check (``--blank-image``)
+    and the other chunk executions on ``compare_episodes`` per task (the first configurations of the same
+    held-out list). ``names``: which of main / blank / receding / ensemble to run (cached per run)."""
+    write_camera(policy)
+    final = work / "final"
+    runs = {
+        "main": (episodes, ["--videos", "2"]),
+        "blank": (compare_episodes, ["--blank-image", "--videos", "1"]),
+        "receding": (compare_episodes, ["--execution", "receding", "--videos", "0"]),
+        "ensemble": (compare_episodes, ["--execution", "ensemble", "--videos", "0"]),
+    }
+    out = {}
+    for name in names:
+        n, extra = runs[name]
+        out[name] = cached_eval(policy, TASKS, n, FINAL_SEED, final / FINAL_FOLDERS[name], *extra)
+    return out
+
+
+def plot_learning_curve(work: Path, train_dir: Path, points: list[dict], path: Path) -> Path | None:
+    """Closed-loop success per task vs step, and training loss / action-token accuracy."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print("plot skipped: matplotlib is not installed (pip install matplotlib)")
+        return None
+    state = json.loads((checkpoints(train_dir)[-1] / "trainer_state.json").read_text())
+    logs = [r for r in state["log_history"] if "loss" in r]
+    fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(11, 4))
+    steps = [p["step"] for p in points]
+    for task in TASKS:
+        ax0.plot(steps, [p["success"][task] for p in points], marker="o", label=task)
+    ax0.plot(steps, [p["mean_success"] for p in points], "k--", lw=2, label="mean")
+    ax0.set(
+        xlabel="training step", ylabel="held-out success (seed 1)", ylim=(-0.02, 1.02), title="closed loop"
+    )
+    ax0.legend(fontsize=8)
+    ax1.plot([r["step"] for r in logs], [r["loss"] for r in logs], label="loss")
+    ax1.set(xlabel="training step", ylabel="loss", yscale="log", title="training")
+    twin = ax1.twinx()
+    twin.plot(
+        [r["step"] for r in logs], [float(r["action_accuracy"]) for r in logs], "g", label="action accuracy"
+    )
+    twin.set(ylabel="action-token accuracy", ylim=(0, 1))
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _rate(report: dict | None, task: str) -> str:
+    r = (report or {}).get("tasks", {}).get(task)
+    return "-" if r is None else f"{r['success_rate']:.2f}"
+
+
+def results_table(final: dict) -> str:
+    """Markdown table: per task success (Wilson 95%) of the shipped setting and the compared ones."""
+
+    def head(name: str, label: str) -> str:
+        rep = final.get(name)
+        return f"{label} ({next(iter(rep['tasks'].values()))['episodes']} ep.)" if rep else label
+
+    lines = [
+        f"| task | {head('main', 'success, chunk')} | Wilson 95% | mean steps to success "
+        f"| {head('receding', 'receding k=2')} | {head('ensemble', 'ensemble')} | {head('blank', 'blank image')} |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for task, r in final["main"]["tasks"].items():
+        lo, hi = r["ci95"]
+        steps = "-" if r["mean_steps_to_success"] is None else f"{r['mean_steps_to_success']:.0f}"
+        lines.append(
+            f"| {task} | {r['successes']}/{r['episodes']} = {r['success_rate']:.2f} | [{lo:.2f}, {hi:.2f}] | {steps} "
+            f"| {_rate(final.get('receding'), task)} | {_rate(final.get('ensemble'), task)} "
+            f"| {_rate(final.get('blank'), task)} |"
+        )
+    return "\n".join(lines)
+
+
+def measured_budget(work: Path, train_dir: Path) -> dict:
+    """Seconds spent collecting (``meta/collect.json``) and training (the Trainer's ``train_runtime``)."""
+    out = {}
+    collect = work / "data" / "meta" / "collect.json"
+    if collect.exists():
+        c = json.loads(collect.read_text())
+        out.update(collect_s=c["seconds"], frames=c["frames"])
+    log = train_dir / "train_results.json"  # written by the Trainer at the end (runtime of this invocation)
+    if log.exists():
+        out.update(train_s=json.loads(log.read_text()).get("train_runtime"))
+    return out
+
+
+def stage_export(work: Path, policy: Path, final: dict, export: Path, budget: dict) -> Path:
+    import shutil
+
+    from transformers import AutoModel, AutoProcessor
+
+    from ..hub import save_hub_folder
+
+    model = AutoModel.from_pretrained(str(policy), trust_remote_code=True).eval()
+    processor = AutoProcessor.from_pretrained(str(policy), trust_remote_code=True)
+    if export.exists():
+        shutil.rmtree(export)
+    table = results_table(final)
+    provenance = (
+        "Trained from scratch on CPU by this repository's own scripts on MetaWorld scripted-expert demos:\n\n"
+        "```bash\npython -m spatialvla.examples.train_metaworld --workdir runs/metaworld\n```\n\n"
+        f"Data: {COLLECT['episodes']} successful demos per task ({', '.join(TASKS)}), MT1 train configurations "
+        f"of seed {COLLECT['seed']}, {COLLECT['camera']} camera, workspace crop {COLLECT['crop']} resized to "
+        f"{COLLECT['image_size']} px, metric depth + per-frame K. Budget: {json.dumps(budget)}.\n\n"
+        f"Held-out success (MT1 held-out configurations of seed {FINAL_SEED}, {COLLECT['max_steps']} steps, "
+        "Wilson 95% intervals; `spatialvla-eval --policy examples/metaworld_policy --tasks ... --episodes 50`):\n\n"
+        f"{table}\n\nThe blank-image column replaces every image by a constant one (depth and instruction kept). "
+        "At this scale the policy solves window-open and partly button-press / drawer-close from the scene "
+        "layout the camera and depth give, but has not learned to localise the small goal markers of reach "
+        "and push (see the repository README for the analysis).\n\n![learning curve](learning_curve.png)\n"
+    )
+    save_hub_folder(
+        model,
+        processor,
+        export,
+        title="SpatialVLA MetaWorld policy (small, from scratch)",
+        provenance=provenance,
+        extra_tags=["metaworld"],
+    )
+    write_camera(export)
+    (export / "results.json").write_text(
+        json.dumps(
+            {
+                k: {
+                    "tasks": {
+                        t: {
+                            kk: r[kk]
+                            for kk in (
+                                "success_rate",
+                                "ci95",
+                                "episodes",
+                                "successes",
+                                "mean_steps_to_success",
+                            )
+                        }
+                        for t, r in v["tasks"].items()
+                    },
+                    "execution": v["execution"],
+                    "blank_image": v["blank_image"],
+                    "seed": v["seed"],
+                }
+                for k, v in final.items()
+            },
+            indent=2,
+        )
+    )
+    return export
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--workdir", default="runs/metaworld", help="data, checkpoints and evaluations go here")
+    p.add_argument("--max-steps", type=int, default=7000, help="training steps (batch 32)")
+    p.add_argument("--seed", type=int, default=0, help="training seed")
+    p.add_argument("--threads", type=int, default=1, help="OMP threads of the training process")
+    p.add_argument("--curve-episodes", type=int, default=6, help="held-out episodes per task and checkpoint")
+    p.add_argument("--curve-every", type=int, default=2000, help="evaluate checkpoints at multiples of this")
+    p.add_argument("--final-episodes", type=int, default=50, help="held-out episodes per task, final model")
+    p.add_argument(
+        "--compare-episodes", type=int, default=20, help="per task, for the other chunk executions"
+    )
+    p.add_argument("--final-runs", nargs="+", default=list(FINAL_FOLDERS), choices=list(FINAL_FOLDERS))
+    p.add_argument("--export", default=str(DEFAULT_EXPORT), help="Hub folder to write")
+    p.add_argument(
+        "--stages",
+        nargs="+",
+        default=["collect", "train", "curve", "final", "export"],
+        choices=["collect", "train", "curve", "final", "export"],
+    )
+    args = p.parse_args(argv)
+    work = Path(args.workdir).resolve()
+    work.mkdir(parents=True, exist_ok=True)
+    timing_path = work / "timing.json"
+    timing = json.loads(timing_path.read_text()) if timing_path.exists() else {}
+    data, train_dir = work / "data", work / "train"
+    for stage in args.stages:
+        t0 = time.perf_counter()
+        if stage == "collect":
+            data = stage_collect(work)
+        elif stage == "train":
+            train_dir = stage_train(work, data, args.max_steps, args.seed, args.threads)
+        elif stage == "curve":
+            points = stage_curve(work, train_dir, args.curve_episodes, args.curve_every)
+            plot_learning_curve(work, train_dir, points, work / "learning_curve.png")
+        elif stage == "final":
+            stage_final(
+                work, checkpoints(train_dir)[-1], args.final_episodes, args.compare_episodes, args.final_runs
+            )
+        elif stage == "export":
+            reports = {k: work / "final" / f / "report.json" for k, f in FINAL_FOLDERS.items()}
+            final = {k: json.loads(p.read_text()) for k, p in reports.items() if p.exists()}
+            budget = measured_budget(work, train_dir)
+            export = stage_export(work, checkpoints(train_dir)[-1], final, Path(args.export), budget)
+            if (work / "learning_curve.png").exists():
+                import shutil
+
+                shutil.copy(work / "learning_curve.png", export / "learning_curve.png")
+        timing[f"{stage}_s"] = round(timing.get(f"{stage}_s", 0) + time.perf_counter() - t0, 1)
+        timing_path.write_text(json.dumps(timing, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

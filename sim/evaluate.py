@@ -1,0 +1,290 @@
+"""``spatialvla-eval``: closed-loop evaluation of a policy on held-out MetaWorld configurations.
+
+    spatialvla-eval --policy examples/metaworld_policy --tasks reach push --episodes 50 --seed 0 --out runs/eval
+    spatialvla-eval --policy expert --tasks reach --episodes 50 --out runs/eval_expert
+
+``--policy`` is ``expert`` (MetaWorld's scripted expert), ``random`` or a SpatialVLA checkpoint folder
+(loaded with ``AutoModel`` / ``AutoProcessor.from_pretrained(..., trust_remote_code=True)``). Episode ``e``
+of a task runs held-out configuration ``e`` of ``--seed`` (``split="heldout"``: never a configuration that
+``spatialvla-collect --seed S`` used, for any S). ``--num-envs K`` steps K environments in lockstep and
+calls the model once per step for all of them that need a chunk; the model is batch-invariant, so the
+per-episode results equal one-at-a-time evaluation (``--num-envs 1``).
+
+The camera (name, image size, crop) defaults to the checkpoint's ``metaworld.json`` (written by the
+shipped policy's training script) and else to ``--camera`` / ``--image-size`` / ``--crop``.
+
+``DIR/report.json``: ``{"tasks": {TASK: {"success_rate", "ci95", "episodes", "successes",
+"mean_steps_to_success", "mean_return", "episode_success", "episode_steps", "episode_returns"}}, "policy",
+"seed", "execution", ..., "seconds", "episodes_per_min"}``; ``DIR/videos/TASK_epE.mp4`` (+ ``.gif``) for the
+first ``--videos`` episodes of each task, instruction and outcome overlaid.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .metaworld_env import CameraSpec, make_envs
+from .policies import EXECUTIONS, ExpertPolicy, ModelBatchPolicy, PerEnvPolicy, RandomPolicy
+
+__all__ = ["wilson_interval", "evaluate_task", "evaluate", "TaskResult", "load_model_policy", "main"]
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """Wilson score 95% interval of a binomial proportion (``(0, 1)`` for ``n == 0``)."""
+    if n <= 0:
+        return 0.0, 1.0
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    lo, hi = max(0.0, centre - half), min(1.0, centre + half)
+    # exact at the ends (the closed form gives 0 and 1 there; floating point gives 1 - 1e-16)
+    return (0.0 if successes == 0 else lo), (1.0 if successes == n else hi)
+
+
+@dataclass
+class TaskResult:
+    """Per-episode outcomes of one task (index = held-out configuration)."""
+
+    task: str
+    success: list[bool] = field(default_factory=list)
+    steps: list[int] = field(default_factory=list)
+    returns: list[float] = field(default_factory=list)
+
+    def summary(self) -> dict:
+        n, k = len(self.success), int(sum(self.success))
+        lo, hi = wilson_interval(k, n)
+        ok_steps = [s for s, ok in zip(self.steps, self.success) if ok]
+        return {
+            "success_rate": k / n if n else 0.0,
+            "ci95": [lo, hi],
+            "episodes": n,
+            "successes": k,
+            "mean_steps_to_success": float(np.mean(ok_steps)) if ok_steps else None,
+            "mean_return": float(np.mean(self.returns)) if self.returns else None,
+            "episode_success": [bool(v) for v in self.success],
+            "episode_steps": [int(v) for v in self.steps],
+            "episode_returns": [round(float(v), 4) for v in self.returns],
+        }
+
+
+def _frame_lines(instruction: str, task: str, episode: int, step: int) -> list[str]:
+    return [instruction, f"{task}  episode {episode}  step {step}"]
+
+
+def evaluate_task(
+    task: str,
+    policy,
+    episodes: int,
+    seed: int = 0,
+    num_envs: int = 1,
+    camera: CameraSpec | None = None,
+    max_steps: int = 200,
+    videos: int = 0,
+    video_dir: Path | None = None,
+    progress=None,
+) -> TaskResult:
+    """Run ``episodes`` held-out episodes of ``task`` with a batch policy (``reset(n, ids)`` / ``act``)."""
+    from .video import annotate, write_gif, write_mp4
+
+    camera = camera or CameraSpec()
+    n_envs = max(1, min(int(num_envs), int(episodes)))
+    envs = make_envs(task, n_envs, seed, "heldout", camera, max_steps, num_configurations=max(episodes, 1))
+    result = TaskResult(task)
+    outcomes: dict[int, tuple[bool, int, float]] = {}
+    try:
+        for start in range(0, episodes, n_envs):
+            ids = list(range(start, min(start + n_envs, episodes)))
+            group = envs[: len(ids)]
+            obs = [env.reset(options={"config_index": e})[0] for env, e in zip(group, ids)]
+            policy.reset(len(ids), ids)
+            done = [False] * len(ids)
+            ret = [0.0] * len(ids)
+            frames: dict[int, list[np.ndarray]] = {e: [] for e in ids if e < videos}
+            while not all(done):
+                actions = policy.act([None if d else o for o, d in zip(obs, done)])
+                for j, (env, e) in enumerate(zip(group, ids)):
+                    if done[j]:
+                        continue
+                    if e in frames:
+                        frames[e].append(
+                            annotate(obs[j]["image"], _frame_lines(env.instruction, task, e, env.steps))
+                        )
+                    obs[j], reward, terminated, truncated, info = env.step(actions[j])
+                    ret[j] += reward
+                    if terminated or truncated:
+                        done[j] = True
+                        outcomes[e] = (bool(info["success"]), env.steps, ret[j])
+                        if e in frames:
+                            ok = bool(info["success"])
+                            last = annotate(
+                                obs[j]["image"], _frame_lines(env.instruction, task, e, env.steps), ok
+                            )
+                            frames[e].extend([last] * 10)
+                            name = f"{task}_ep{e:03d}_{'success' if ok else 'failure'}"
+                            write_mp4(video_dir / f"{name}.mp4", frames[e])
+                            write_gif(video_dir / f"{name}.gif", frames[e])
+                        if progress is not None:
+                            progress.update(1)
+    finally:
+        for env in envs:
+            env.close()
+        envs[0].renderer.close()
+    for e in range(episodes):
+        ok, steps, ret_e = outcomes[e]
+        result.success.append(ok)
+        result.steps.append(steps)
+        result.returns.append(ret_e)
+    return result
+
+
+def load_model_policy(path: str | Path, **policy_kwargs) -> ModelBatchPolicy:
+    """A :class:`ModelBatchPolicy` over a checkpoint folder, loaded as a Hub user would."""
+    import torch
+    from transformers import AutoModel, AutoProcessor
+
+    processor = AutoProcessor.from_pretrained(str(path), trust_remote_code=True)
+    model = AutoModel.from_pretrained(str(path), trust_remote_code=True, dtype=torch.float32).eval()
+    return ModelBatchPolicy(model, processor, **policy_kwargs)
+
+
+def camera_for_policy(policy: str, camera: str, image_size: int, crop) -> CameraSpec:
+    """The checkpoint's ``metaworld.json`` camera when it has one, else the command line's."""
+    meta = Path(policy) / "metaworld.json"
+    if meta.is_file():
+        cam = json.loads(meta.read_text())["camera"]
+        return CameraSpec(
+            name=cam["name"],
+            image_size=int(cam["image_size"]),
+            crop=tuple(cam["crop"]) if cam.get("crop") else None,
+        )
+    return CameraSpec(name=camera, image_size=image_size, crop=crop)
+
+
+def make_policy(args) -> object:
+    """``expert`` | ``random`` | checkpoint folder -> a batch policy."""
+    if args.policy == "expert":
+        return None  # built per task
+    if args.policy == "random":
+        return PerEnvPolicy(lambda e: RandomPolicy(seed=(args.seed * 1_000_003 + e)))
+    if not Path(args.policy).is_dir():
+        raise FileNotFoundError(
+            f"--policy must be 'expert', 'random' or a checkpoint folder; {args.policy!r} is none of these"
+        )
+    return load_model_policy(
+        args.policy,
+        unnorm_key=args.unnorm_key,
+        execution=args.execution,
+        replan_every=args.replan_every,
+        ensemble_decay=args.ensemble_decay,
+        sticky_gripper=args.sticky_gripper,
+        blank_images=args.blank_image,
+    )
+
+
+def evaluate(args) -> dict:
+    """Run the evaluation described by parsed ``args``; writes and returns the report."""
+    from tqdm.auto import tqdm
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    camera = camera_for_policy(args.policy, args.camera, args.image_size, args.crop)
+    policy = make_policy(args)
+    t0 = time.perf_counter()
+    report: dict = {"tasks": {}}
+    bar = tqdm(total=args.episodes * len(args.tasks), desc="eval", unit="ep", disable=args.quiet)
+    for task in args.tasks:
+        bar.set_postfix(task=task)
+        task_policy = PerEnvPolicy(lambda e, t=task: ExpertPolicy(t)) if args.policy == "expert" else policy
+        res = evaluate_task(
+            task,
+            task_policy,
+            args.episodes,
+            seed=args.seed,
+            num_envs=args.num_envs,
+            camera=camera,
+            max_steps=args.max_steps,
+            videos=args.videos,
+            video_dir=out / "videos",
+            progress=bar,
+        )
+        report["tasks"][task] = res.summary()
+    bar.close()
+    seconds = time.perf_counter() - t0
+    rates = [t["success_rate"] for t in report["tasks"].values()]
+    report.update(
+        policy=str(args.policy),
+        seed=args.seed,
+        split="heldout",
+        execution=args.execution,
+        replan_every=getattr(policy, "replan_every", None),
+        ensemble_decay=args.ensemble_decay if args.execution == "ensemble" else None,
+        sticky_gripper=args.sticky_gripper,
+        blank_image=bool(args.blank_image),
+        num_envs=args.num_envs,
+        max_steps=args.max_steps,
+        camera={"name": camera.name, "image_size": camera.image_size, "crop": camera.crop},
+        mean_success_rate=float(np.mean(rates)) if rates else 0.0,
+        seconds=round(seconds, 2),
+        episodes_per_min=round(60 * args.episodes * len(args.tasks) / max(seconds, 1e-9), 2),
+        model_calls=getattr(policy, "num_model_calls", None),
+        mean_batch_size=float(np.mean(policy.batch_sizes)) if getattr(policy, "batch_sizes", None) else None,
+    )
+    (out / "report.json").write_text(json.dumps(report, indent=2))
+    return report
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .collect import parse_crop
+
+    p = argparse.ArgumentParser(prog="spatialvla-eval", description=__doc__.split("\n\n")[0])
+    p.add_argument("--policy", required=True, help="expert | random | CHECKPOINT_DIR")
+    p.add_argument("--tasks", nargs="+", required=True, help="MetaWorld task names")
+    p.add_argument("--episodes", type=int, default=50, help="held-out episodes per task")
+    p.add_argument("--seed", type=int, default=0, help="held-out configuration seed")
+    p.add_argument(
+        "--num-envs", type=int, default=10, help="environments stepped in lockstep (one model batch)"
+    )
+    p.add_argument("--execution", choices=EXECUTIONS, default="chunk", help="chunk execution strategy")
+    p.add_argument(
+        "--replan-every", type=int, default=None, help="receding: actions executed per chunk (T//2)"
+    )
+    p.add_argument("--ensemble-decay", type=float, default=0.8, help="ensemble: weight exp(-decay * age)")
+    p.add_argument("--sticky-gripper", type=int, default=0, help="hold a gripper change this many steps")
+    p.add_argument("--blank-image", action="store_true", help="replace every image by a constant one")
+    p.add_argument("--unnorm-key", default=None, help="statistics key (default: the checkpoint's only one)")
+    p.add_argument("--max-steps", type=int, default=200, help="episode length limit")
+    p.add_argument("--camera", default="corner4")
+    p.add_argument("--image-size", type=int, default=224)
+    p.add_argument("--crop", type=parse_crop, default=None, help="top,left,height,width fractions")
+    p.add_argument("--videos", type=int, default=2, help="episodes per task recorded as MP4 + GIF")
+    p.add_argument("--out", required=True, help="output folder (report.json, videos/)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.episodes < 1:
+        raise SystemExit("--episodes must be >= 1")
+    report = evaluate(args)
+    for task, r in report["tasks"].items():
+        lo, hi = r["ci95"]
+        print(
+            f"{task:24s} success {r['successes']}/{r['episodes']} = {r['success_rate']:.2f}  [{lo:.2f}, {hi:.2f}]"
+        )
+    print(f"report: {Path(args.out) / 'report.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

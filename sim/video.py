@@ -1,0 +1,76 @@
+"""Rollout videos: frames with the instruction, step and outcome overlaid -> MP4 (H.264/AV1) and a small GIF."""
+
+from __future__ import annotations
+
+import fractions
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+from PIL import Image, ImageDraw
+
+__all__ = ["annotate", "write_mp4", "write_gif"]
+
+
+def annotate(
+    frame_rgb: np.ndarray, lines: Sequence[str], success: bool | None = None, scale: int = 2
+) -> np.ndarray:
+    """Upscale ``frame_rgb`` (H, W, 3) uint8 by ``scale`` and write ``lines`` on a dark band at the top;
+    a green (success) or red (failure) border when ``success`` is known."""
+    img = Image.fromarray(frame_rgb).resize(
+        (frame_rgb.shape[1] * scale, frame_rgb.shape[0] * scale), Image.NEAREST
+    )
+    draw = ImageDraw.Draw(img)
+    band = 12 * len(lines) + 4
+    draw.rectangle([0, 0, img.width, band], fill=(0, 0, 0))
+    for k, line in enumerate(lines):
+        draw.text((4, 2 + 12 * k), line, fill=(255, 255, 255))
+    if success is not None:
+        color = (40, 200, 40) if success else (220, 40, 40)
+        draw.rectangle([0, 0, img.width - 1, img.height - 1], outline=color, width=4)
+    return np.asarray(img)
+
+
+def write_mp4(path: str | Path, frames: Sequence[np.ndarray], fps: int = 20) -> Path:
+    """Encode (H, W, 3) uint8 frames as an MP4: H.264 where PyAV has it (plays in every browser), else
+    the encoder LeRobot datasets use here. Odd sizes lose their last row / column."""
+    import os
+
+    import av
+
+    from ..train.lerobot_dataset import pick_video_codec, restore_normal_scheduling
+
+    os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its banner otherwise
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    encoder = "libx264" if "libx264" in av.codecs_available else pick_video_codec()[0]
+    h, w = frames[0].shape[:2]
+    with av.open(str(path), "w") as container:
+        stream = container.add_stream(encoder, rate=fps)
+        stream.width, stream.height, stream.pix_fmt = w - w % 2, h - h % 2, "yuv420p"
+        stream.time_base = fractions.Fraction(1, fps)
+        for k, f in enumerate(frames):
+            vf = av.VideoFrame.from_ndarray(np.ascontiguousarray(f[: h - h % 2, : w - w % 2]), format="rgb24")
+            vf.pts = k
+            for packet in stream.encode(vf):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+    restore_normal_scheduling()
+    return path
+
+
+def write_gif(
+    path: str | Path, frames: Sequence[np.ndarray], fps: int = 10, every: int = 2, max_side: int = 256
+) -> Path:
+    """A small looping GIF of every ``every``-th frame, downscaled to ``max_side`` pixels."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    picked = list(frames[::every]) or list(frames[:1])
+    h, w = picked[0].shape[:2]
+    s = min(1.0, max_side / max(h, w))
+    images = [Image.fromarray(f).resize((int(w * s), int(h * s)), Image.BILINEAR) for f in picked]
+    images[0].save(
+        path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0, optimize=True
+    )
+    return path
