@@ -21,8 +21,8 @@ Decisions:
   checkpoints are written in the released layout (and ``auto_map`` + the Hub files are written/copied);
 * attention: Gemma2 eager (softcapping); SigLIP and BEiT default to eager too, which reproduces the
   authors' fixture bit for bit (request ``attn_implementation={"vision_config": "sdpa"}`` for speed);
-* decoding: :meth:`~SpatialVLAForConditionalGeneration.predict_action` prefills once into a
-  ``StaticCache`` and runs exactly ``T*k`` greedy steps, step ``j`` computing logits only over the rows
+* decoding: :meth:`~SpatialVLAForConditionalGeneration.predict_action` prefills once (keys / values then
+  held in a ``StaticCache``) and runs exactly ``T*k`` greedy steps, step ``j`` computing logits only over the rows
   of slot ``j % k`` of the output head (:class:`SlotHead`); ``generate()`` also works (image inputs only
   at prefill, positions always from the mask) and :class:`ActionSlotLogitsProcessor` gives it the same
   constraint and the same tokens;
@@ -732,7 +732,7 @@ class SpatialVLAForConditionalGeneration(SpatialVLAPreTrainedModel, GenerationMi
     ) -> SpatialVLAActionOutput:
         """Greedy, constrained, batched action decoding (the fast path).
 
-        Prefill once (static KV cache of prompt + ``T*k - 1`` slots), then exactly ``T*k`` greedy tokens
+        Prefill once (then a static KV cache of prompt + ``T*k - 1`` slots), then exactly ``T*k`` greedy tokens
         (``T = num_steps or config.action_chunk_size``, ``k = layout.tokens_per_step``); new token ``j`` is
         the argmax over the rows of slot ``j % k`` of the output head only (same tokens, ties included, as
         full-vocabulary logits with the other ids masked: first maximum). No host sync inside the loop.
