@@ -137,8 +137,7 @@ def evaluate_task(
                             progress.update(1)
     finally:
         for env in envs:
-            env.close()
-        envs[0].renderer.close()
+            env.close()  # the first one owns the shared renderer and frees it
     for e in range(episodes):
         ok, steps, ret_e = outcomes[e]
         result.success.append(ok)

@@ -375,7 +375,7 @@ class MetaWorldEnv(_gym().Env):
         self.instruction = task_instruction(self.task)
         self.seed_value, self.split = int(seed), split
         self.configurations = task_configurations(self.task, num_configurations, seed, split)
-        metaworld, _ = _require_metaworld()
+        _require_metaworld()
         from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 
         self._env = ALL_V3_ENVIRONMENTS[self.env_name]()
@@ -458,15 +458,11 @@ class MetaWorldEnv(_gym().Env):
 
     def expert_action(self) -> np.ndarray:
         """The scripted expert's action for the current state, as our 7-D action (clipped to the box)."""
-        import warnings
-
-        from metaworld.policies import ENV_POLICY_MAP
+        from .policies import ExpertPolicy
 
         if not hasattr(self, "_expert"):
-            self._expert = ENV_POLICY_MAP[self.env_name]()
-        with warnings.catch_warnings():
-            warnings.filterwarnings("ignore", message="Constant")  # experts' gains exceed the box: clipped
-            return from_metaworld_action(self._expert.get_action(self._raw_obs))
+            self._expert = ExpertPolicy(self.task)
+        return self._expert.select_action({"state": self._raw_obs})  # the full-precision state
 
     def render(self) -> np.ndarray:
         rgb, _ = self.renderer.render(self._env.data)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import fractions
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -34,29 +33,17 @@ def annotate(
 def write_mp4(path: str | Path, frames: Sequence[np.ndarray], fps: int = 20) -> Path:
     """Encode (H, W, 3) uint8 frames as an MP4: H.264 where PyAV has it (plays in every browser), else
     the encoder LeRobot datasets use here. Odd sizes lose their last row / column."""
-    import os
-
     import av
 
-    from ..train.lerobot_dataset import pick_video_codec, restore_normal_scheduling
+    from ..train.lerobot_dataset import _VideoEncoder, pick_video_codec
 
-    os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its banner otherwise
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     encoder = "libx264" if "libx264" in av.codecs_available else pick_video_codec()[0]
     h, w = frames[0].shape[:2]
-    with av.open(str(path), "w") as container:
-        stream = container.add_stream(encoder, rate=fps)
-        stream.width, stream.height, stream.pix_fmt = w - w % 2, h - h % 2, "yuv420p"
-        stream.time_base = fractions.Fraction(1, fps)
-        for k, f in enumerate(frames):
-            vf = av.VideoFrame.from_ndarray(np.ascontiguousarray(f[: h - h % 2, : w - w % 2]), format="rgb24")
-            vf.pts = k
-            for packet in stream.encode(vf):
-                container.mux(packet)
-        for packet in stream.encode():
-            container.mux(packet)
-    restore_normal_scheduling()
+    h, w = h - h % 2, w - w % 2
+    video = _VideoEncoder(path, fps, h, w, encoder, crf=23)  # libx264's default quality
+    video.add(np.stack([f[:h, :w] for f in frames]))
+    video.close()
     return path
 
 
