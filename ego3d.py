@@ -493,22 +493,27 @@ def zoedepth_domain_logits(zoe_model, head_inputs: dict) -> torch.Tensor:
 
 
 def _metric_depth_grouped(zoe_model, head_inputs: dict) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """Metric head for a batch with every image on its own head: one run per group of images whose own
-    vote agrees (the library's summed vote then equals each member's). A group whose summed vote still
-    disagrees (margins of a few ulps) runs image by image."""
+    """Metric head for a batch with every image on its own head, and the per-image domain logits.
+
+    The library's multi-head runs one head for the whole batch (the argmax of its summed vote) and returns
+    each image's own logits. One run therefore suffices whenever every image's own vote agrees with the
+    summed one (always for a single image); only the images that disagree run again, grouped by their own
+    head (a group whose summed vote still disagrees, by a few ulps, runs image by image). The classifier is
+    never run outside the library's head.
+    """
+    depth, logits = zoe_model.metric_head(**head_inputs)
     if len(getattr(zoe_model.config, "bin_configurations", [])) <= 1:
-        return zoe_model.metric_head(**head_inputs)[0], None
-    logits = zoedepth_domain_logits(zoe_model, head_inputs)
+        return depth, None
     own_choice = torch.argmax(torch.softmax(logits, dim=-1), dim=-1)
-    depth = None
-    for domain in torch.unique(own_choice).tolist():
-        index = torch.nonzero(own_choice == domain).flatten()
+    disagree = torch.nonzero(own_choice != _domain_choice(logits)).flatten()
+    if disagree.numel() == 0:
+        return depth, logits
+    depth = depth.clone()
+    for domain in torch.unique(own_choice[disagree]).tolist():
+        index = disagree[own_choice[disagree] == domain]
         groups = [index] if int(_domain_choice(logits[index])) == domain else list(index[:, None])
         for group in groups:
-            group_depth, _ = zoe_model.metric_head(**_head_inputs_subset(head_inputs, group))
-            if depth is None:
-                depth = group_depth.new_empty((own_choice.shape[0], *group_depth.shape[1:]))
-            depth[group] = group_depth
+            depth[group] = zoe_model.metric_head(**_head_inputs_subset(head_inputs, group))[0]
     return depth, logits
 
 

@@ -1,6 +1,7 @@
 """Benchmark Ego3D: back-projection + frequency encoding + MLP, and ZoeDepth per image (tiny config).
 
-Run ``python bench/bench_ego3d.py``; prints one JSON object. ZoeDepth uses the fixture's
+Run ``python bench/bench_ego3d.py``; prints one JSON object (``zoedepth_metric_head``: the depth head's
+domain classifier once vs the earlier classifier-twice implementation, same run). ZoeDepth uses the fixture's
 ``vision_zoe_config`` when ``$SPATIALVLA_SHARED/fixtures/official_a`` exists, else the same tiny
 two-head config written out here (random weights: timing only).
 """
@@ -135,6 +136,51 @@ def bench_zoedepth(batch: int, repeats: int) -> dict:
     return out
 
 
+def bench_metric_head(repeats: int) -> dict:
+    """The metric-head stage of one image (the default per-image path), inputs precomputed:
+
+    ``single_pass``: what ``estimate_depth`` runs (the library's head, whose classifier gives the logits);
+    ``two_pass``: the earlier implementation (the domain classifier run first, then the library's head,
+    which runs it again). Interleaved, same inputs; ``ratio`` = single / two.
+    """
+    from spatialvla.ego3d import (
+        _metric_depth_grouped,
+        _zoedepth_feature_maps,
+        _zoedepth_head_inputs,
+        zoedepth_domain_logits,
+        zoedepth_preprocess,
+    )
+
+    cfg, source = _zoe_config_dict()
+    torch.manual_seed(0)
+    model = ZoeDepthEstimator.from_config_dict(cfg).vision_zoe_model
+    x = zoedepth_preprocess(torch.rand(1, 3, 224, 224, generator=torch.Generator().manual_seed(1)))
+    with torch.no_grad():
+        inputs = _zoedepth_head_inputs(model, _zoedepth_feature_maps(model, x), tuple(x.shape[-2:]))
+
+        def single_pass():
+            return _metric_depth_grouped(model, inputs)
+
+        def two_pass():
+            zoedepth_domain_logits(model, inputs)
+            return model.metric_head(**inputs)
+
+        assert torch.equal(single_pass()[0], two_pass()[0])
+        times: dict[str, list[float]] = {"single_pass": [], "two_pass": []}
+        for _ in range(repeats):  # interleaved so load drifts hit both
+            for name, fn in (("single_pass", single_pass), ("two_pass", two_pass)):
+                times[name] += _time(fn, 1, warmup=0)
+        full = statistics.median(_time(lambda: estimate_depth(model, torch.rand(1, 3, 224, 224)), repeats))
+    med = {k: statistics.median(v) for k, v in times.items()}
+    return {
+        "config": source,
+        "median_ms": {k: round(v * 1e3, 3) for k, v in med.items()},
+        "ratio_single_over_two_pass": round(med["single_pass"] / med["two_pass"], 3),
+        "saved_share_of_estimate_depth": round((med["two_pass"] - med["single_pass"]) / full, 4),
+        "estimate_depth_ms": round(full * 1e3, 2),
+    }
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch", type=int, default=32)
@@ -157,6 +203,7 @@ def main(argv=None) -> None:
         "ego3d_float32": bench_encoding(args.batch, args.hidden, args.repeats, torch.float32),
         "ego3d_bfloat16_mlp": bench_encoding(args.batch, args.hidden, args.repeats, torch.bfloat16),
         "zoedepth_tiny": bench_zoedepth(args.zoe_batch, args.zoe_repeats),
+        "zoedepth_metric_head": bench_metric_head(max(args.zoe_repeats, 15)),
     }
     print(json.dumps(result, indent=1))
 

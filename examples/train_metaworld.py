@@ -32,7 +32,11 @@ DEFAULT_EXPORT = HERE / "metaworld_policy"
 
 TASKS = ["reach", "push", "button-press-topdown", "drawer-close", "window-open"]
 COLLECT = {
-    "episodes": 80,
+    # more configurations for the tasks whose targets move most (session-2 run with 80 each: the policy
+    # memorised configurations; reach 10%, push 0%)
+    "episodes": ["140", "reach=220", "push=220", "window-open=100"],
+    "action_noise_m": 0.002,
+    "workers": 2,
     "seed": 0,
     "image_size": 128,
     "camera": "corner4",
@@ -103,7 +107,11 @@ def stage_collect(work: Path) -> Path:
             "--tasks",
             *TASKS,
             "--episodes",
-            str(c["episodes"]),
+            *c["episodes"],
+            "--action-noise-m",
+            str(c["action_noise_m"]),
+            "--workers",
+            str(c["workers"]),
             "--seed",
             str(c["seed"]),
             "--image-size",
@@ -134,6 +142,13 @@ def stage_train(work: Path, data: Path, max_steps: int, seed: int, threads: int)
 def checkpoints(train_dir: Path) -> list[Path]:
     found = [p for p in train_dir.glob("checkpoint-*") if re.fullmatch(r"checkpoint-\d+", p.name)]
     return sorted(found, key=lambda p: int(p.name.split("-")[1]))
+
+
+def demo_counts() -> dict[str, int]:
+    """{task: successful demos} the collect stage asks for."""
+    from ..sim.collect import parse_episodes
+
+    return parse_episodes(COLLECT["episodes"], TASKS)
 
 
 def write_camera(folder: Path) -> None:
@@ -306,7 +321,8 @@ def stage_export(work: Path, policy: Path, final: dict, export: Path, budget: di
     provenance = (
         "Trained from scratch on CPU by this repository's own scripts on MetaWorld scripted-expert demos:\n\n"
         "```bash\npython -m spatialvla.examples.train_metaworld --workdir runs/metaworld\n```\n\n"
-        f"Data: {COLLECT['episodes']} successful demos per task ({', '.join(TASKS)}), MT1 train configurations "
+        f"Data: successful demos per task {demo_counts()} with {COLLECT['action_noise_m'] * 1000:g} mm/step "
+        "executed-action noise (clean expert labels), MT1 train configurations "
         f"of seed {COLLECT['seed']}, {COLLECT['camera']} camera, workspace crop {COLLECT['crop']} resized to "
         f"{COLLECT['image_size']} px, metric depth + per-frame K. Budget: {json.dumps(budget)}.\n\n"
         f"Held-out success (MT1 held-out configurations of seed {FINAL_SEED}, {COLLECT['max_steps']} steps, "

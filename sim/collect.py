@@ -1,6 +1,7 @@
 """``spatialvla-collect``: MetaWorld scripted-expert demonstrations -> a LeRobot v3 dataset.
 
-    spatialvla-collect --tasks reach push --episodes 50 --seed 0 --image-size 224 --camera corner4 --out data/mw
+    spatialvla-collect --tasks reach push --episodes 50 push=80 --seed 0 --image-size 224 --camera corner4 \
+        --workers 2 --action-noise-m 0.002 --out data/mw
 
 Features (one dataset frame per environment step, no action repeat):
 
@@ -26,14 +27,14 @@ import shutil
 import sys
 import time
 import warnings
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
 
 from .metaworld_env import CameraSpec, MetaWorldEnv
 
-__all__ = ["collect", "main", "dataset_features", "rollout_expert", "parse_crop"]
+__all__ = ["collect", "main", "dataset_features", "rollout_expert", "parse_crop", "parse_episodes"]
 
 
 def dataset_features(image_size: int) -> dict[str, dict]:
@@ -64,9 +65,24 @@ def depth_to_mm(depth_m: np.ndarray) -> np.ndarray:
 
 
 def rollout_expert(
-    env: MetaWorldEnv, config_index: int, max_steps: int
+    env: MetaWorldEnv,
+    config_index: int,
+    max_steps: int,
+    action_noise_m: float = 0.0,
+    rng: np.random.Generator | None = None,
 ) -> tuple[dict[str, np.ndarray], bool]:
-    """One expert episode from configuration ``config_index``: (frames by feature, success)."""
+    """One expert episode from configuration ``config_index``: (frames by feature, success).
+
+    ``action_noise_m`` > 0 executes the expert's action plus N(0, action_noise_m^2) metres per step on xyz
+    (clipped to the action box) while recording the expert's clean action (DART-style noise injection: the
+    demos then cover the small drifts a learned policy makes, each labelled with the expert's correction).
+    """
+    from .metaworld_env import ACTION_SCALE_M
+
+    if action_noise_m < 0:
+        raise ValueError(f"action_noise_m must be >= 0 metres, got {action_noise_m}")
+    if action_noise_m > 0 and rng is None:
+        raise ValueError("action_noise_m > 0 needs an rng (seeded per episode for reproducible demos)")
     obs, _ = env.reset(options={"config_index": config_index})
     frames: dict[str, list] = {k: [] for k in dataset_features(env.renderer.spec.image_size)}
     success = False
@@ -77,13 +93,94 @@ def rollout_expert(
         frames["observation.intrinsic"].append(obs["intrinsic"])
         frames["observation.state"].append(obs["state"])
         frames["action"].append(action)
-        obs, _, terminated, truncated, info = env.step(action)
+        executed = action
+        if action_noise_m > 0:
+            executed = action.copy()
+            noise = rng.normal(0.0, action_noise_m, size=3)
+            executed[:3] = np.clip(action[:3] + noise, -ACTION_SCALE_M, ACTION_SCALE_M)
+        obs, _, terminated, truncated, info = env.step(executed)
         if info["success"]:
             success = True
             break
         if terminated or truncated:
             break
     return {k: np.stack(v) for k, v in frames.items()}, success
+
+
+def _collect_task(job: dict) -> tuple[list[dict[str, np.ndarray]], dict]:
+    """Successful demos of one task (runs in a worker process when ``workers`` > 1).
+
+    Returns (episodes' frames, the task's summary). Each episode's noise generator is seeded by
+    (seed, task, configuration) so a dataset does not depend on the number of workers.
+    """
+    import zlib
+
+    from .metaworld_env import CameraSpec as _Spec
+
+    task, episodes, attempts = job["task"], job["episodes"], job["attempts"]
+    env = MetaWorldEnv(
+        task,
+        job["seed"],
+        "train",
+        _Spec(**job["spec"]),
+        max_episode_steps=job["max_steps"],
+        num_configurations=attempts,
+    )
+    kept: list[dict[str, np.ndarray]] = []
+    dropped: list[int] = []
+    task_key = zlib.crc32(task.encode())
+    for i in range(attempts):
+        if len(kept) == episodes:
+            break
+        rng = np.random.default_rng([job["seed"], task_key, i])
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the experts warn that their gains exceed the action box
+            frames, success = rollout_expert(env, i, job["max_steps"], job["action_noise_m"], rng)
+        if success:
+            kept.append(frames)
+        else:
+            dropped.append(i)
+    instruction = env.instruction
+    env.close()
+    lengths = [len(f["action"]) for f in kept]
+    summary = {
+        "instruction": instruction,
+        "episodes": len(kept),
+        "dropped": len(dropped),
+        "dropped_config_indices": dropped,
+        "frames": int(sum(lengths)),
+        "mean_length": float(np.mean(lengths)) if lengths else None,
+    }
+    return kept, summary
+
+
+def parse_episodes(items: Sequence[str] | int, tasks: Sequence[str]) -> dict[str, int]:
+    """``--episodes`` values -> {task: demos}: a bare integer is the default, ``TASK=N`` overrides one task.
+
+    ``["150", "reach=300"]`` with tasks (reach, push) -> {reach: 300, push: 150}.
+    """
+    if isinstance(items, int):
+        items = [str(items)]
+    default: int | None = None
+    per_task: dict[str, int] = {}
+    for item in items:
+        name, sep, value = str(item).rpartition("=")
+        try:
+            n = int(value)
+        except ValueError:
+            raise ValueError(f"--episodes: {item!r} is neither N nor TASK=N") from None
+        if n < 1:
+            raise ValueError(f"--episodes: {item!r} asks for {n} demos; give at least 1")
+        if not sep:
+            default = n
+        elif name not in tasks:
+            raise ValueError(f"--episodes: {name!r} is not one of --tasks {list(tasks)}")
+        else:
+            per_task[name] = n
+    missing = [t for t in tasks if t not in per_task and default is None]
+    if missing:
+        raise ValueError(f"--episodes: no count for {missing}; give a default N or TASK=N for each")
+    return {t: per_task.get(t, default) for t in tasks}  # type: ignore[misc]
 
 
 def parse_crop(text: str | None) -> tuple[float, float, float, float] | None:
@@ -100,7 +197,7 @@ def parse_crop(text: str | None) -> tuple[float, float, float, float] | None:
 
 def collect(
     tasks: Sequence[str],
-    episodes: int,
+    episodes: int | Mapping[str, int] | Sequence[str],
     out: str | Path,
     seed: int = 0,
     image_size: int = 224,
@@ -110,22 +207,41 @@ def collect(
     max_attempts: int | None = None,
     overwrite: bool = False,
     progress: bool = True,
+    action_noise_m: float = 0.0,
+    workers: int = 1,
 ) -> dict:
-    """Collect ``episodes`` successful expert demos per task into a LeRobot v3 dataset at ``out``.
+    """Collect successful expert demos per task into a LeRobot v3 dataset at ``out``.
 
+    ``episodes``: one count for every task, {task: count}, or ``--episodes`` strings (see
+    ``parse_episodes``). ``workers`` > 1 rolls tasks out in that many processes (rendering and the expert
+    run there; the writer, video encoding included, stays here), the dataset identical to ``workers=1``.
     Returns the summary written to ``meta/collect.json`` (kept / dropped per task, frames, seconds).
     """
     from tqdm.auto import tqdm
 
     from ..train.lerobot_dataset import LeRobotWriter
 
+    counts = dict(episodes) if isinstance(episodes, Mapping) else parse_episodes(episodes, tasks)
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
     out = Path(out)
     if (out / "meta" / "info.json").exists() and not overwrite:
         raise FileExistsError(f"{out} already holds a dataset; pass --overwrite to replace it")
     if out.exists():
         shutil.rmtree(out)
-    attempts = int(max_attempts or 2 * episodes)
     spec = CameraSpec(name=camera, image_size=int(image_size), crop=crop)
+    jobs = [
+        {
+            "task": task,
+            "episodes": counts[task],
+            "attempts": int(max_attempts or 2 * counts[task]),
+            "seed": seed,
+            "spec": {"name": spec.name, "image_size": spec.image_size, "crop": spec.crop},
+            "max_steps": max_steps,
+            "action_noise_m": float(action_noise_m),
+        }
+        for task in tasks
+    ]
     writer = LeRobotWriter(out, fps=80, features=dataset_features(image_size), robot_type="sawyer_metaworld")
     summary: dict = {
         "tasks": {},
@@ -134,41 +250,36 @@ def collect(
         "camera": camera,
         "crop": crop,
         "max_steps": max_steps,
+        "action_noise_m": float(action_noise_m),
         "split": "train",
     }
     t0 = time.perf_counter()
-    bar = tqdm(total=episodes * len(tasks), desc="collect", unit="ep", disable=not progress)
-    for task in tasks:
-        env = MetaWorldEnv(
-            task, seed, "train", spec, max_episode_steps=max_steps, num_configurations=attempts
-        )
-        kept, dropped, frames_n, lengths = 0, [], 0, []
-        for i in range(attempts):
-            if kept == episodes:
-                break
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")  # the experts warn that their gains exceed the action box
-                frames, success = rollout_expert(env, i, max_steps)
-            if not success:
-                dropped.append(i)
-                continue
-            writer.add_episode(frames, env.instruction)
-            kept += 1
-            frames_n += len(frames["action"])
-            lengths.append(len(frames["action"]))
+    bar = tqdm(total=len(tasks), desc="collect", unit="task", disable=not progress)
+    pool = None
+    if workers > 1:
+        import multiprocessing as mp
+
+        pool = mp.get_context("spawn").Pool(min(workers, len(jobs)))
+        results = pool.imap(_collect_task, jobs)  # ordered: episodes are written in task order
+    else:
+        results = map(_collect_task, jobs)
+    try:
+        for job, (kept, task_summary) in zip(jobs, results):
+            for frames in kept:
+                writer.add_episode(frames, task_summary["instruction"])
+            summary["tasks"][job["task"]] = task_summary
+            if task_summary["episodes"] < job["episodes"]:
+                warnings.warn(
+                    f"{job['task']}: only {task_summary['episodes']} successful demos in "
+                    f"{job['attempts']} configurations",
+                    stacklevel=2,
+                )
             bar.update(1)
-            bar.set_postfix(task=task, dropped=len(dropped))
-        env.close()
-        summary["tasks"][task] = {
-            "instruction": env.instruction,
-            "episodes": kept,
-            "dropped": len(dropped),
-            "dropped_config_indices": dropped,
-            "frames": frames_n,
-            "mean_length": float(np.mean(lengths)) if lengths else None,
-        }
-        if kept < episodes:
-            warnings.warn(f"{task}: only {kept} successful demos in {attempts} configurations", stacklevel=2)
+            bar.set_postfix(task=job["task"], episodes=task_summary["episodes"])
+    finally:
+        if pool is not None:
+            pool.close()
+            pool.join()
     bar.close()
     writer.finalize()
     seconds = time.perf_counter() - t0
@@ -181,7 +292,12 @@ def collect(
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="spatialvla-collect", description=__doc__.split("\n\n")[0])
     p.add_argument("--tasks", nargs="+", required=True, help="MetaWorld task names (reach push ...)")
-    p.add_argument("--episodes", type=int, default=50, help="successful demos per task")
+    p.add_argument(
+        "--episodes",
+        nargs="+",
+        default=["50"],
+        help="successful demos per task: N for every task and/or TASK=N overrides (150 reach=300)",
+    )
     p.add_argument("--seed", type=int, default=0, help="configuration seed (train split)")
     p.add_argument("--image-size", type=int, default=224, help="stored image side in pixels")
     p.add_argument("--camera", default="corner4", help="MetaWorld camera name")
@@ -195,6 +311,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--max-attempts", type=int, default=None, help="configurations tried per task (2x episodes)"
     )
+    p.add_argument(
+        "--action-noise-m",
+        type=float,
+        default=0.0,
+        help="std (metres/step) of Gaussian noise added to the executed xyz; the clean expert action is stored",
+    )
+    p.add_argument("--workers", type=int, default=1, help="processes rolling tasks out in parallel")
     p.add_argument("--out", required=True, help="output dataset folder")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --out")
     return p
@@ -213,6 +336,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         max_steps=args.max_steps,
         max_attempts=args.max_attempts,
         overwrite=args.overwrite,
+        action_noise_m=args.action_noise_m,
+        workers=args.workers,
     )
     print(json.dumps(summary))
     return 0

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import os
 
 import numpy as np
@@ -227,3 +228,46 @@ def test_wilson_interval_matches_closed_form():
             if 0 < x < 1:
                 assert abs((p - x) ** 2 - z * z * x * (1 - x) / n) < 1e-12
         assert lo <= p <= hi
+
+
+# ------------------------------------------------------------------------------------------- collection
+def test_parse_episodes_defaults_overrides_and_errors():
+    from spatialvla.sim.collect import parse_episodes
+
+    tasks = ["reach", "push", "window-open"]
+    assert parse_episodes(["5"], tasks) == {"reach": 5, "push": 5, "window-open": 5}
+    assert parse_episodes(["5", "push=9"], tasks) == {"reach": 5, "push": 9, "window-open": 5}
+    assert parse_episodes(["reach=1", "push=2", "window-open=3"], tasks) == {
+        "reach": 1,
+        "push": 2,
+        "window-open": 3,
+    }
+    for bad, needle in [
+        (["pick=3"], "not one of --tasks"),
+        (["push=x"], "neither N nor TASK=N"),
+        (["0"], "at least 1"),
+        (["push=4"], "no count for ['reach', 'window-open']"),
+    ]:
+        with pytest.raises(ValueError, match=re.escape(needle)):
+            parse_episodes(bad, tasks)
+
+
+def test_noisy_rollout_labels_each_visited_state_with_the_clean_expert_action():
+    """DART-style collection: the executed action is perturbed, the stored one is the expert's own action
+    at the stored state (checked against a fresh expert), and the visited states differ from a clean run."""
+    from spatialvla.sim.collect import rollout_expert
+    from spatialvla.sim.policies import ExpertPolicy
+
+    env = MetaWorldEnv("reach", 0, "train", CameraSpec("corner4", 32), max_episode_steps=60)
+    noisy, _ = rollout_expert(env, 0, 40, action_noise_m=0.003, rng=np.random.default_rng(0))
+    clean, _ = rollout_expert(env, 0, 40)
+    env.close()
+    expert = ExpertPolicy("reach")
+    relabelled = np.stack([expert.select_action({"state": s}) for s in noisy["observation.state"]])
+    # the stored state is float32, the expert acted on the simulator's float64 one: ~1e-9 m apart
+    np.testing.assert_allclose(noisy["action"], relabelled, rtol=0, atol=1e-8)
+    n = min(len(noisy["action"]), len(clean["action"]))
+    assert np.abs(noisy["observation.state"][1:n, :3] - clean["observation.state"][1:n, :3]).max() > 1e-3
+    assert np.abs(noisy["action"][:, :3]).max() <= ACTION_SCALE_M
+    with pytest.raises(ValueError, match="needs an rng"):
+        rollout_expert(MetaWorldEnv("reach", 0, "train", CameraSpec("corner4", 32)), 0, 5, 0.003)
