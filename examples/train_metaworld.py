@@ -373,7 +373,7 @@ def stage_export(work: Path, policy: Path, final: dict, export: Path, budget: di
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--workdir", default="runs/metaworld", help="data, checkpoints and evaluations go here")
-    p.add_argument("--max-steps", type=int, default=7000, help="training steps (batch 32)")
+    p.add_argument("--max-steps", type=int, default=9000, help="training steps (batch 32)")
     p.add_argument("--seed", type=int, default=0, help="training seed")
     p.add_argument("--threads", type=int, default=1, help="OMP threads of the training process")
     p.add_argument("--curve-episodes", type=int, default=6, help="held-out episodes per task and checkpoint")

@@ -7,6 +7,7 @@ import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -66,6 +67,13 @@ class DataArguments:
         default=None,
         metadata={"help": "intrinsics.json ({KEY: {intrinsic, height, width}}) for fixed cameras"},
     )
+    statistics: str | None = field(
+        default=None,
+        metadata={
+            "help": "statistics.json written by spatialvla-stats ({KEY: statistics}); every --dataset KEY must "
+            "be in it (default: computed from each dataset)"
+        },
+    )
     action_key: str = field(default="action")
     augment: bool = field(default=True, metadata={"help": "random-resized crop + colour jitter"})
     preload_frames: bool = field(
@@ -107,6 +115,17 @@ class ModelArguments:
         },
     )
     attention_mode: str = field(default="causal", metadata={"help": "causal | prefix"})
+    grid: str = field(
+        default="gaussian",
+        metadata={
+            "help": "action tokenizer of a new model: gaussian (adaptive grids fitted on the data, the paper's) | "
+            "uniform | quantile (equal-mass bins of the data) | linear256 (256 bins per dimension, 7 tokens/step)"
+        },
+    )
+    grids: str | None = field(
+        default=None,
+        metadata={"help": "bin_policy.json written by spatialvla-grids: use these grids instead of fitting (--grid)"},
+    )
 
 
 def parse_dataset_spec(spec: str) -> tuple[str, Path]:
@@ -122,9 +141,15 @@ def build_frame_datasets(args: DataArguments, horizon: int, seed: int, train: bo
     if not args.dataset:
         raise ValueError("give at least one --dataset ROOT (or KEY=ROOT)")
     cameras = json.loads(Path(args.intrinsics_json).read_text()) if args.intrinsics_json else {}
+    statistics = load_statistics_file(args.statistics) if args.statistics else None
     out = {}
     for spec in args.dataset:
         key, root = parse_dataset_spec(spec)
+        if statistics is not None and key not in statistics:
+            raise ValueError(
+                f"--statistics {args.statistics} has no entry for dataset key {key!r} (it has {sorted(statistics)}); "
+                "name the dataset KEY=ROOT with one of those keys or run spatialvla-stats --key KEY"
+            )
         out[key] = SpatialVLAFrameDataset(
             LeRobotDataset(root),
             dataset_key=key,
@@ -133,6 +158,7 @@ def build_frame_datasets(args: DataArguments, horizon: int, seed: int, train: bo
             intrinsic_feature=args.intrinsic_feature,
             intrinsic=cameras.get(key, cameras.get("default")),
             action_key=args.action_key,
+            statistics=None if statistics is None else statistics[key],
             horizon=horizon,
             train=train and args.augment,
             seed=seed,
@@ -164,7 +190,7 @@ def fit_grids(actions_norm: np.ndarray, num_bins: dict | None, min_sigma: float)
     return SpatialActionTokenizer.from_gaussians(gaussians, num_bins=num_bins, min_sigma=min_sigma)
 
 
-GRID_KINDS = ("gaussian", "uniform", "linear")
+GRID_KINDS = ("gaussian", "uniform", "quantile", "linear", "linear256")
 
 
 def build_action_grids(
@@ -177,9 +203,51 @@ def build_action_grids(
         return fit_grids(actions_norm, num_bins, min_sigma)
     if grid == "uniform":
         return SpatialActionTokenizer.uniform(num_bins)
-    if grid == "linear":
-        return LinearActionTokenizer(linear_bins)
+    if grid == "quantile":
+        return SpatialActionTokenizer.from_quantiles(actions_norm, num_bins)
+    if grid in ("linear", "linear256"):
+        return LinearActionTokenizer(256 if grid == "linear256" else linear_bins)
     raise ValueError(f"grid must be one of {list(GRID_KINDS)}, got {grid!r}")
+
+
+def load_statistics_file(path: str | os.PathLike) -> dict[str, Any]:
+    """``statistics.json`` of ``spatialvla-stats`` -> {key: statistics}; clear errors for other files."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"--statistics: {path} does not exist")
+    data = json.loads(path.read_text())
+    if not isinstance(data, dict) or not data or "action" in data:
+        raise ValueError(
+            f"--statistics {path}: expected {{KEY: {{'action': ...}}}} as written by spatialvla-stats "
+            "(statistics.json, not gaussians.json or a single statistics dict)"
+        )
+    for key, st in data.items():
+        if not isinstance(st, dict) or "action" not in st or not {"q01", "q99"} <= set(st["action"]):
+            raise ValueError(
+                f"--statistics {path}: entry {key!r} lacks action q01/q99 statistics; expected statistics.json "
+                "as written by spatialvla-stats"
+            )
+    return data
+
+
+def load_grids_file(path: str | os.PathLike) -> SpatialActionTokenizer:
+    """``bin_policy.json`` of ``spatialvla-grids`` -> its ``SpatialActionTokenizer``."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"--grids: {path} does not exist")
+    record = json.loads(path.read_text())
+    if not isinstance(record, dict) or "bin_policy" not in record:
+        raise ValueError(f"--grids {path}: expected bin_policy.json as written by spatialvla-grids (a 'bin_policy' entry)")
+    return SpatialActionTokenizer.from_bin_policy(
+        record["bin_policy"], use_spherical=bool(record.get("use_spherical", True))
+    )
+
+
+def run_action_tokenizer(model_args, actions_norm: np.ndarray, num_bins: dict | None):
+    """The action tokenizer of a new model: ``--grids FILE`` if given, else ``--grid`` built on the data."""
+    if model_args.grids:
+        return load_grids_file(model_args.grids)
+    return build_action_grids(model_args.grid, actions_norm, num_bins, model_args.min_sigma)
 
 
 def set_processor_grids(processor, action_tokenizer: SpatialActionTokenizer, min_sigma: float) -> None:

@@ -26,6 +26,7 @@ from .common import (
     build_frame_datasets,
     build_train_dataset,
     fit_grids,
+    load_grids_file,
     load_model_and_processor,
     make_trainer,
     pooled_actions_norm,
@@ -52,6 +53,10 @@ class FinetuneArguments:
     lora_dropout: float = field(default=0.0)
     adapt_grids: bool = field(default=False, metadata={"help": "spatial embedding adaptation (SPEC 5)"})
     min_sigma: float = field(default=0.0, metadata={"help": "sigma floor of the re-fitted grids"})
+    grids: str | None = field(
+        default=None,
+        metadata={"help": "with --adapt_grids: adapt to this spatialvla-grids bin_policy.json instead of re-fitting"},
+    )
 
 
 def regrid_action_rows(model, old, new, action_token_begin_idx: int) -> None:
@@ -69,13 +74,15 @@ def regrid_action_rows(model, old, new, action_token_begin_idx: int) -> None:
         head[rows] = old.adapt_embeddings(new, head[rows])
 
 
-def adapt_action_grids(model, processor, actions_norm, min_sigma: float = 0.0):
-    """Re-fit the grids on ``actions_norm`` (N,7), re-grid both action-token tables, update the processor.
+def adapt_action_grids(model, processor, actions_norm, min_sigma: float = 0.0, new=None):
+    """Re-fit the grids on ``actions_norm`` (N,7) (or take ``new``, e.g. a ``spatialvla-grids`` file's),
+    re-grid both action-token tables, update the processor.
 
     Returns the new tokenizer.
     """
     old = processor.action_tokenizer
-    new = fit_grids(actions_norm, old.num_bins, min_sigma)
+    if new is None:
+        new = fit_grids(actions_norm, old.num_bins, min_sigma)
     regrid_action_rows(model, old, new, processor.action_token_begin_idx)
     set_processor_grids(processor, new, min_sigma)
     return new
@@ -107,8 +114,11 @@ def build(ft_args: FinetuneArguments, data_args: DataArguments, training_args: T
     chunk = processor.action_chunk_size
     frames = build_frame_datasets(data_args, horizon=chunk, seed=training_args.seed)
     register_datasets(processor, frames)
+    if ft_args.grids and not ft_args.adapt_grids:
+        raise ValueError("--grids FILE needs --adapt_grids (spatial embedding adaptation onto those grids)")
     if ft_args.adapt_grids:
-        adapt_action_grids(model, processor, pooled_actions_norm(frames), ft_args.min_sigma)
+        new = load_grids_file(ft_args.grids) if ft_args.grids else None
+        adapt_action_grids(model, processor, pooled_actions_norm(frames), ft_args.min_sigma, new=new)
     model.freeze_text_embeddings()
     model.freeze_depth_model()
     if not ft_args.full:

@@ -26,11 +26,12 @@ from .common import (
     ModelArguments,
     build_frame_datasets,
     build_train_dataset,
-    fit_grids,
+    load_grids_file,
     load_model_and_processor,
     make_trainer,
     pooled_actions_norm,
     register_datasets,
+    run_action_tokenizer,
     tiny_model_and_processor,
     train_and_save,
 )
@@ -48,11 +49,16 @@ def build(model_args: ModelArguments, data_args: DataArguments, training_args: T
             f"--preset {preset} has no depth model: give --depth_key (sensor depth) or add --tiny_depth_model "
             "(tiny ZoeDepth)"
         )
+    if model_args.model and model_args.grid != "gaussian":
+        raise ValueError(
+            f"--grid {model_args.grid} picks the tokenizer of a new model (--preset / --tiny / --base_vlm); "
+            "a --model checkpoint keeps its grids (change them with --refit_grids or --grids FILE)"
+        )
     set_seed(training_args.seed)  # the tiny model's random init is part of the run's seed
     frames = build_frame_datasets(data_args, horizon=chunk, seed=training_args.seed)
     actions_norm = pooled_actions_norm(frames)
     if preset:
-        grids = fit_grids(actions_norm, get_preset(preset).num_bins, model_args.min_sigma)
+        grids = run_action_tokenizer(model_args, actions_norm, get_preset(preset).num_bins)
         model, processor = tiny_model_and_processor(
             frames, grids, model_args.tiny_depth_model, model_args.attention_mode, chunk, preset=preset
         )
@@ -65,7 +71,7 @@ def build(model_args: ModelArguments, data_args: DataArguments, training_args: T
             raise ValueError(
                 "--base_vlm without --depth_model (ZoeDepth folder) needs --depth_key (sensor depth)"
             )
-        grids = fit_grids(actions_norm, None, model_args.min_sigma)  # the released 8194-token layout
+        grids = run_action_tokenizer(model_args, actions_norm, None)  # the released 8194-token layout
         model, processor = spatialvla_from_paligemma(
             model_args.base_vlm,
             grids,
@@ -78,10 +84,11 @@ def build(model_args: ModelArguments, data_args: DataArguments, training_args: T
         register_datasets(processor, frames)
     elif model_args.model:
         model, processor = load_model_and_processor(model_args.model)
-        if model_args.refit_grids:  # new grids: re-grid the trained action rows too (SPEC 5)
+        if model_args.refit_grids or model_args.grids:  # new grids: re-grid the trained rows too (SPEC 5)
             from .finetune import adapt_action_grids
 
-            adapt_action_grids(model, processor, actions_norm, model_args.min_sigma)
+            new = load_grids_file(model_args.grids) if model_args.grids else None
+            adapt_action_grids(model, processor, actions_norm, model_args.min_sigma, new=new)
         register_datasets(processor, frames)
     else:
         raise ValueError("give --model CHECKPOINT_DIR, --base_vlm PALIGEMMA_DIR, --preset NAME or --tiny")
