@@ -224,3 +224,60 @@ def grids_main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     sys.exit(grids_main())
+
+
+# ------------------------------------------------------------------------------------------ spatialvla-config
+CONFIG_DESCRIPTION = """Print the path of an installed launch config (train/configs), usable from any directory:
+
+    accelerate launch --config_file $(spatialvla-config accelerate_cpu_ddp) -m spatialvla.train.pretrain ...
+
+A config that names another packaged file (the DeepSpeed accelerate config names ds_zero1.json) is written
+resolved to --out (default: the user cache) and that copy's path is printed."""
+
+
+def packaged_configs() -> dict[str, Path]:
+    """{name without suffix: path} of the launch configs shipped in ``spatialvla.train``'s ``configs/``."""
+    from importlib.resources import files
+
+    folder = Path(str(files("spatialvla.train") / "configs"))
+    return {p.stem: p for p in sorted(folder.iterdir()) if p.suffix in (".yaml", ".json")}
+
+
+def resolve_config(name: str, out_dir: Path | None = None) -> Path:
+    """Path of config ``name`` (``accelerate_cpu_ddp`` or ``accelerate_cpu_ddp.yaml``) with references to other
+    packaged configs made absolute (a resolved copy in ``out_dir`` when it has any)."""
+    configs = packaged_configs()
+    stem = Path(name).stem
+    if stem not in configs:
+        raise SystemExit(f"spatialvla-config: unknown config {name!r}; available: {sorted(configs)}")
+    path = configs[stem]
+    text = path.read_text()
+    resolved = text
+    for other, other_path in configs.items():
+        for ref in (f"train/configs/{other_path.name}", f"configs/{other_path.name}"):
+            resolved = resolved.replace(f": {ref}", f": {other_path}")
+    if resolved == text:
+        return path
+    import os
+
+    out_dir = Path(out_dir or Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "spatialvla" / "configs")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    target = out_dir / path.name
+    target.write_text(resolved)
+    return target
+
+
+def config_main(argv: list[str] | None = None) -> int:
+    """Entry point of ``spatialvla-config``."""
+    parser = argparse.ArgumentParser(
+        prog="spatialvla-config", description=CONFIG_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("name", nargs="?", help="config name (omit to list them)")
+    parser.add_argument("--out", default=None, help="folder for resolved copies (default: ~/.cache/spatialvla/configs)")
+    args = parser.parse_args(argv)
+    if args.name is None:
+        for stem, path in packaged_configs().items():
+            print(f"{stem}\t{path}")
+        return 0
+    print(resolve_config(args.name, Path(args.out) if args.out else None))
+    return 0

@@ -100,3 +100,54 @@ def test_statistics_file_must_be_the_stats_output_with_every_key(files, tmp_path
         _build(files, "--statistics", str(other))
     with pytest.raises(ValueError, match="as written by spatialvla-grids"):
         _build(files, "--grids", str(files["stats"]))
+
+
+def test_help_begins_with_our_grouped_options():
+    import subprocess
+    import sys
+
+    for module, first_group in [("pretrain", "model (spatialvla):"), ("finetune", "fine-tuning (spatialvla):")]:
+        text = subprocess.run(
+            [sys.executable, "-m", f"spatialvla.train.{module}", "--help"], capture_output=True, text=True, check=True
+        ).stdout
+        ours = [text.index(first_group), text.index("data (spatialvla):")]
+        trainer = text.index("Trainer (transformers.TrainingArguments):")
+        assert max(ours) < trainer < text.index("--learning_rate")
+        assert text.index("--dataset") < trainer and text.index("--statistics") < trainer
+        assert len(text.splitlines()[0]) < 120  # a one-line usage, not every Trainer option
+
+
+def test_logging_default_and_explicit_value():
+    from spatialvla.train.common import DEFAULT_LOGGING_STEPS, parse_training_cli
+
+    types = (ModelArguments, DataArguments, TrainingArguments)
+    *_, args = parse_training_cli(types, ["--output_dir", "x", "--dataset", "d"], "p")
+    assert args.logging_steps == DEFAULT_LOGGING_STEPS
+    *_, args = parse_training_cli(types, ["--output_dir", "x", "--dataset", "d", "--logging_steps", "3"], "p")
+    assert args.logging_steps == 3
+
+
+def test_missing_intrinsics_is_an_error_listing_the_features(files):
+    argv = ["--preset", "tiny", "--dataset", f"robot={files['root']}", "--depth_key", "observation.depth",
+            "--output_dir", str(files["tmp"] / "run_noK"), "--use_cpu", "--report_to", "none"]  # fmt: skip
+    parser = HfArgumentParser((ModelArguments, DataArguments, TrainingArguments))
+    with pytest.raises(ValueError) as err:
+        pretrain.build(*parser.parse_args_into_dataclasses(args=argv))
+    msg = str(err.value)
+    assert "no camera intrinsics" in msg and "['observation.intrinsic']" in msg and "--default_camera" in msg
+    _, processor = pretrain.build(*parser.parse_args_into_dataclasses(args=[*argv, "--default_camera"]))
+    assert "robot" in processor.statistics
+
+
+def test_resume_honours_new_logging_and_saving_steps(files):
+    out = files["tmp"] / "resume"
+    base = ["--preset", "tiny", "--dataset", f"robot={files['root']}", "--depth_key", "observation.depth",
+            "--intrinsic_feature", "observation.intrinsic", "--output_dir", str(out), "--use_cpu",
+            "--report_to", "none", "--per_device_train_batch_size", "2", "--resume_from_checkpoint", "last",
+            "--disable_tqdm", "true"]  # fmt: skip
+    assert pretrain.main([*base, "--max_steps", "4", "--save_steps", "4", "--logging_steps", "4"]) == 0
+    assert pretrain.main([*base, "--max_steps", "8", "--save_steps", "2", "--logging_steps", "1"]) == 0
+    state = json.loads((out / "checkpoint-8" / "trainer_state.json").read_text())
+    logged = [r["step"] for r in state["log_history"] if "loss" in r]
+    assert logged == [4, 5, 6, 7, 8]  # every step after the resume, as the new command line says
+    assert sorted(p.name for p in out.glob("checkpoint-*")) == ["checkpoint-4", "checkpoint-6", "checkpoint-8"]

@@ -5,13 +5,14 @@ from __future__ import annotations
 import json
 import os
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-from transformers import TrainingArguments
+from transformers import HfArgumentParser, TrainerCallback, TrainingArguments
 from transformers.trainer_utils import get_last_checkpoint
 
 from ..action_tokenizer import LinearActionTokenizer, SpatialActionTokenizer
@@ -46,6 +47,8 @@ __all__ = [
 class DataArguments:
     """Where the training data is and how samples are made."""
 
+    _argument_group_name = "data (spatialvla)"
+
     dataset: list[str] = field(
         default_factory=list,
         metadata={
@@ -74,17 +77,28 @@ class DataArguments:
             "be in it (default: computed from each dataset)"
         },
     )
-    action_key: str = field(default="action")
+    default_camera: bool = field(
+        default=False,
+        metadata={
+            "help": "allow a dataset without intrinsics (no --intrinsic_feature / --intrinsics_json entry): Ego3D then "
+            "uses the processor's default camera, a guess"
+        },
+    )
+    action_key: str = field(default="action", metadata={"help": "the 7-D action feature"})
     augment: bool = field(default=True, metadata={"help": "random-resized crop + colour jitter"})
     preload_frames: bool = field(
         default=False, metadata={"help": "decode all video frames into memory once (small datasets: faster)"}
     )
-    samples_per_epoch: int | None = field(default=None)
+    samples_per_epoch: int | None = field(
+        default=None, metadata={"help": "mixture: samples per epoch (default: the datasets' total frames)"}
+    )
 
 
 @dataclass
 class ModelArguments:
     """Which model to start from."""
+
+    _argument_group_name = "model (spatialvla)"
 
     model: str | None = field(
         default=None, metadata={"help": "SpatialVLA checkpoint folder to start from (omit with --tiny)"}
@@ -145,13 +159,16 @@ def build_frame_datasets(args: DataArguments, horizon: int, seed: int, train: bo
     out = {}
     for spec in args.dataset:
         key, root = parse_dataset_spec(spec)
+        dataset = LeRobotDataset(root)
+        if args.intrinsic_feature is None and key not in cameras and "default" not in cameras:
+            _require_camera(key, dataset, args.default_camera)
         if statistics is not None and key not in statistics:
             raise ValueError(
                 f"--statistics {args.statistics} has no entry for dataset key {key!r} (it has {sorted(statistics)}); "
                 "name the dataset KEY=ROOT with one of those keys or run spatialvla-stats --key KEY"
             )
         out[key] = SpatialVLAFrameDataset(
-            LeRobotDataset(root),
+            dataset,
             dataset_key=key,
             image_key=args.image_key,
             depth_key=args.depth_key,
@@ -165,6 +182,20 @@ def build_frame_datasets(args: DataArguments, horizon: int, seed: int, train: bo
             preload_frames=args.preload_frames,
         )
     return out
+
+
+def _require_camera(key: str, dataset: LeRobotDataset, allow_default: bool) -> None:
+    """Ego3D needs the camera: no K for ``key`` is an error naming the features that could hold it."""
+    if allow_default:
+        return
+    features = dataset.features
+    k_like = [n for n, f in features.items() if list(f.get("shape", [])) == [3, 3]]
+    hint = f"its (3, 3) features: {k_like}" if k_like else "it has no (3, 3) feature"
+    raise ValueError(
+        f"dataset {key!r} has no camera intrinsics for Ego3D: give --intrinsic_feature NAME ({hint}; all features: "
+        f"{sorted(features)}), or --intrinsics_json FILE with a {key!r} or 'default' entry, or --default_camera to "
+        "accept the processor's default camera (a guess)"
+    )
 
 
 def build_train_dataset(frames: dict[str, SpatialVLAFrameDataset], args: DataArguments, seed: int):
@@ -354,6 +385,48 @@ def finalize_training_args(args: TrainingArguments) -> TrainingArguments:
     return args
 
 
+class RunArgumentsCallback(TrainerCallback):
+    """Resuming restores the checkpoint's logging / eval / save intervals into the Trainer's state; this
+    re-applies the command line's, so a resumed run logs and saves as it is told."""
+
+    def on_train_begin(self, args, state, control, **kwargs):
+        state.compute_steps(args, state.max_steps)
+
+
+DEFAULT_LOGGING_STEPS = 10
+
+
+def parse_training_cli(dataclass_types: tuple, argv: Sequence[str] | None, prog: str, description: str | None = None):
+    """Parse (our dataclasses..., TrainingArguments) with our groups first in ``--help``.
+
+    Our dataclasses carry ``_argument_group_name``; the Trainer's options follow in their own group. A run
+    that does not set ``--logging_steps`` logs every ``DEFAULT_LOGGING_STEPS`` steps (the Trainer's 500
+    would print nothing in a short run).
+    """
+    import sys
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    types = tuple(t if t is not TrainingArguments else GroupedTrainingArguments for t in dataclass_types)
+    parser = HfArgumentParser(
+        types,
+        prog=prog,
+        usage=f"{prog} [our options, grouped below] [any transformers.TrainingArguments option]",
+        description=description,
+    )
+    parsed = parser.parse_args_into_dataclasses(args=argv)
+    training_args = parsed[-1]
+    if not any(a == "--logging_steps" or a.startswith("--logging_steps=") for a in argv):
+        training_args.logging_steps = DEFAULT_LOGGING_STEPS
+    return parsed
+
+
+@dataclass
+class GroupedTrainingArguments(TrainingArguments):
+    """``TrainingArguments`` under their own heading in ``--help`` (after ours); nothing else changes."""
+
+    _argument_group_name = "Trainer (transformers.TrainingArguments)"
+
+
 def make_trainer(
     model, processor, train_dataset, training_args: TrainingArguments, **kwargs
 ) -> SpatialVLATrainer:
@@ -366,6 +439,7 @@ def make_trainer(
         train_dataset=train_dataset,
         processing_class=processor,
         record_sample_index=record,
+        callbacks=[RunArgumentsCallback(), *kwargs.pop("callbacks", [])],
         **kwargs,
     )
 

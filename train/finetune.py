@@ -19,7 +19,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import torch
-from transformers import HfArgumentParser, TrainingArguments, set_seed
+from transformers import TrainingArguments, set_seed
 
 from .common import (
     DataArguments,
@@ -27,6 +27,7 @@ from .common import (
     build_train_dataset,
     fit_grids,
     load_grids_file,
+    parse_training_cli,
     load_model_and_processor,
     make_trainer,
     pooled_actions_norm,
@@ -46,11 +47,14 @@ LORA_TARGET_REGEX = (
 
 @dataclass
 class FinetuneArguments:
+    """Which checkpoint to fine-tune and how (LoRA + spatial embedding adaptation, or full)."""
+
+    _argument_group_name = "fine-tuning (spatialvla)"
     model: str = field(metadata={"help": "SpatialVLA checkpoint folder to fine-tune"})
     full: bool = field(default=False, metadata={"help": "full fine-tuning instead of LoRA"})
-    lora_r: int = field(default=32)
-    lora_alpha: int = field(default=32)
-    lora_dropout: float = field(default=0.0)
+    lora_r: int = field(default=32, metadata={"help": "LoRA rank of the SigLIP / projector / Gemma2 linear layers"})
+    lora_alpha: int = field(default=32, metadata={"help": "LoRA scaling alpha (update scale alpha / r)"})
+    lora_dropout: float = field(default=0.0, metadata={"help": "dropout on the LoRA branch"})
     adapt_grids: bool = field(default=False, metadata={"help": "spatial embedding adaptation (SPEC 5)"})
     min_sigma: float = field(default=0.0, metadata={"help": "sigma floor of the re-fitted grids"})
     grids: str | None = field(
@@ -131,10 +135,10 @@ def build(ft_args: FinetuneArguments, data_args: DataArguments, training_args: T
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = HfArgumentParser((FinetuneArguments, DataArguments, TrainingArguments))
-    ft_args, data_args, training_args = parser.parse_args_into_dataclasses(
-        args=list(argv) if argv is not None else None
-    )
+    ft_args, data_args, training_args = parse_training_cli(
+        (FinetuneArguments, DataArguments, TrainingArguments), argv, "python -m spatialvla.train.finetune",
+        description=__doc__.split("\n\n")[0],
+    )  # fmt: skip
     trainer, processor = build(ft_args, data_args, training_args)
     print({"parameters": count_parameters(trainer.model)}, flush=True)
     train_and_save(trainer, processor, training_args)

@@ -19,7 +19,7 @@ from __future__ import annotations
 import sys
 from collections.abc import Sequence
 
-from transformers import HfArgumentParser, TrainingArguments, set_seed
+from transformers import TrainingArguments, set_seed
 
 from .common import (
     DataArguments,
@@ -29,6 +29,7 @@ from .common import (
     load_grids_file,
     load_model_and_processor,
     make_trainer,
+    parse_training_cli,
     pooled_actions_norm,
     register_datasets,
     run_action_tokenizer,
@@ -101,10 +102,10 @@ def build(model_args: ModelArguments, data_args: DataArguments, training_args: T
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = HfArgumentParser((ModelArguments, DataArguments, TrainingArguments))
-    model_args, data_args, training_args = parser.parse_args_into_dataclasses(
-        args=list(argv) if argv is not None else None
-    )
+    model_args, data_args, training_args = parse_training_cli(
+        (ModelArguments, DataArguments, TrainingArguments), argv, "python -m spatialvla.train.pretrain",
+        description=__doc__.split("\n\n")[0],
+    )  # fmt: skip
     trainer, processor = build(model_args, data_args, training_args)
     print(trainer.model.trainable_parameter_summary(), flush=True)
     train_and_save(trainer, processor, training_args)
