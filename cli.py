@@ -56,8 +56,8 @@ def _grids_parser() -> argparse.ArgumentParser:
         "--num-bins",
         metavar="JSON",
         default=None,
-        help="action_config['num_bins'] as JSON text or a path to a JSON file "
-        "(default: released 16/32/8 + 16/16/16 + 2 = 8194 tokens)",
+        help="action_config['num_bins'] as JSON text, a path to a JSON file, or a pretrain --preset name "
+        "(tiny, metaworld) (default: released 16/32/8 + 16/16/16 + 2 = 8194 tokens)",
     )
     parser.add_argument(
         "--min-sigma",
@@ -83,6 +83,10 @@ def _grids_parser() -> argparse.ArgumentParser:
 def _parse_num_bins_arg(text: str | None) -> dict[str, Any] | None:
     if text is None:
         return None
+    from .train.presets import PRESETS
+
+    if text in PRESETS:  # the grid sizes of a --preset (tiny, metaworld)
+        return PRESETS[text].num_bins
     path = Path(text)
     if not text.lstrip().startswith("{") and path.exists():
         text = path.read_text()
