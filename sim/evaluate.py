@@ -2,6 +2,7 @@
 
     spatialvla-eval --policy examples/metaworld_policy --tasks reach push --episodes 50 --seed 0 --out runs/eval
     spatialvla-eval --policy expert --tasks reach --episodes 50 --out runs/eval_expert
+    spatialvla-eval --policy examples/metaworld_policy --server ws://127.0.0.1:8000 --tasks reach --out runs/eval_ws
 
 ``--policy`` is ``expert`` (MetaWorld's scripted expert), ``random`` or a SpatialVLA checkpoint folder
 (loaded with ``AutoModel`` / ``AutoProcessor.from_pretrained(..., trust_remote_code=True)``). Episode ``e``
@@ -170,7 +171,23 @@ def camera_for_policy(policy: str, camera: str, image_size: int, crop) -> Camera
 
 
 def make_policy(args) -> object:
-    """``expert`` | ``random`` | checkpoint folder -> a batch policy."""
+    """``expert`` | ``random`` | checkpoint folder -> a batch policy; with ``--server`` the chunks come
+    from that policy server (``--policy`` then only names the checkpoint for the camera and the report)."""
+    if getattr(args, "server", None):
+        import os
+
+        from ..serve.sim_client import ServerBatchPolicy
+
+        return ServerBatchPolicy(
+            args.server,
+            api_key=os.environ.get("SPATIALVLA_API_KEY"),
+            unnorm_key=args.unnorm_key,
+            execution=args.execution,
+            replan_every=args.replan_every,
+            ensemble_decay=args.ensemble_decay,
+            sticky_gripper=args.sticky_gripper,
+            blank_images=args.blank_image,
+        )
     if args.policy == "expert":
         return None  # built per task
     if args.policy == "random":
@@ -261,6 +278,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sticky-gripper", type=int, default=0, help="hold a gripper change this many steps")
     p.add_argument("--blank-image", action="store_true", help="replace every image by a constant one")
     p.add_argument("--unnorm-key", default=None, help="statistics key (default: the checkpoint's only one)")
+    p.add_argument(
+        "--server",
+        default=None,
+        help="ws://HOST:PORT of spatialvla-serve: chunks come from it (API key: $SPATIALVLA_API_KEY)",
+    )
     p.add_argument("--max-steps", type=int, default=200, help="episode length limit")
     p.add_argument("--camera", default="corner4")
     p.add_argument("--image-size", type=int, default=224)

@@ -1,0 +1,47 @@
+"""``spatialvla.serve``: a websocket policy server (openpi's protocol) with dynamic batching, and clients.
+
+- :mod:`.codec`: msgpack-numpy, byte-compatible with ``openpi_client.msgpack_numpy``, strict decoding;
+- :mod:`.engine`: request validation and batched ``predict_action`` (:class:`PolicyEngine`);
+- :mod:`.batcher`: :class:`DynamicBatcher` (max batch, max wait, bounded queue, worker thread);
+- :mod:`.server`: :class:`PolicyServer` and the ``spatialvla-serve`` command;
+- :mod:`.client`: :class:`PolicyClient`, :func:`connect_openpi`, :class:`RemotePolicy` (chunk queue,
+  temporal ensembling, asynchronous prefetch);
+- :mod:`.sim_client`: :class:`ServerBatchPolicy` for ``spatialvla-eval --server``.
+
+Needs the ``[serve]`` extra (``websockets``, ``msgpack``). Importing this package is cheap: names load on
+first use.
+"""
+
+from importlib import import_module
+
+_EXPORTS = {
+    "packb": "codec",
+    "unpackb": "codec",
+    "CodecError": "codec",
+    "ObservationKeys": "engine",
+    "PolicyEngine": "engine",
+    "PolicyRequest": "engine",
+    "RequestError": "engine",
+    "DynamicBatcher": "batcher",
+    "PolicyServer": "server",
+    "RunningServer": "server",
+    "PolicyClient": "client",
+    "ServerError": "client",
+    "RemotePolicy": "client",
+    "OpenpiClientAdapter": "client",
+    "connect_openpi": "client",
+    "make_observation": "client",
+    "ServerBatchPolicy": "sim_client",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name):
+    if name in _EXPORTS:
+        return getattr(import_module(f".{_EXPORTS[name]}", __name__), name)
+    raise AttributeError(f"module 'spatialvla.serve' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(list(globals()) + __all__)
