@@ -151,6 +151,9 @@ def plot_grids(
     tok: SpatialActionTokenizer, gaussians: dict | None, path: Path, min_sigma: float = 0.0, title: str = ""
 ) -> None:
     """Write a PNG: per-variable densities with cell edges, the translation grid in xyz, rotation grid."""
+    from .extras import require_extra
+
+    require_extra("plot", "spatialvla-grids' grids.png (or pass --no-plot)")
     import matplotlib
 
     matplotlib.use("Agg")

@@ -14,6 +14,10 @@ first use.
 
 from importlib import import_module
 
+from ..extras import require_extra
+
+require_extra("serve", "spatialvla.serve")
+
 _EXPORTS = {
     "packb": "codec",
     "unpackb": "codec",

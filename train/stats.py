@@ -20,10 +20,12 @@ from typing import Any
 
 import numpy as np
 
+from ..validation import check_finite, check_statistics
 from .lerobot_dataset import LeRobotDataset, array_stats
 
 ACTION_DIM_NAMES = ("x", "y", "z", "roll", "pitch", "yaw", "gripper")
 STAT_NAMES = ("mean", "std", "min", "max", "q01", "q99")
+_NUMERIC = ("float32", "float64", "int64", "int32", "int16", "uint8", "uint16", "bool")
 
 
 def default_action_mask(action_dim: int) -> list[bool]:
@@ -51,13 +53,19 @@ def compute_statistics(
     """
     ds = getattr(dataset, "ds", dataset)  # a SpatialVLAFrameDataset holds its LeRobotDataset as .ds
     ds = ds if isinstance(ds, LeRobotDataset) else LeRobotDataset(ds)
+    if ds.num_frames == 0:
+        raise ValueError(f"the dataset {ds.root} has no frames: no statistics can be computed")
+    ds._check_key(action_key, kinds=_NUMERIC, what="action feature")
     actions = ds.column(action_key).reshape(ds.num_frames, -1)
+    ds.check_finite(action_key, actions)  # NaN / inf: named by file, episode, frame and dimension
     mask = default_action_mask(actions.shape[1]) if mask is None else [bool(m) for m in mask]
     if len(mask) != actions.shape[1]:
         raise ValueError(f"mask has {len(mask)} entries for {actions.shape[1]} action dims")
     out: dict[str, Any] = {"action": array_statistics(actions) | {"mask": mask}}
     if proprio_key is not None and proprio_key in ds.features:
-        out["proprio"] = array_statistics(ds.column(proprio_key).reshape(ds.num_frames, -1))
+        proprio = ds.column(proprio_key).reshape(ds.num_frames, -1)
+        ds.check_finite(proprio_key, proprio)
+        out["proprio"] = array_statistics(proprio)
     out["num_transitions"] = int(ds.num_frames)
     out["num_trajectories"] = int(ds.num_episodes)
     return out
@@ -70,6 +78,12 @@ def normalize_actions(actions: np.ndarray, action_stats: Mapping[str, Any]) -> n
     Unmasked dims (gripper): not normalised, binarised (>= 0.5 -> 1 else 0).
     """
     a = np.asarray(actions, dtype=np.float64)
+    if a.ndim == 0 or a.shape[-1] == 0:
+        raise ValueError(f"actions must be (..., D) with D >= 1, got shape {a.shape}")
+    if not isinstance(action_stats, Mapping) or not {"q01", "q99"} <= set(action_stats):
+        raise ValueError("action_stats must be the 'action' entry of the statistics: {'q01', 'q99', 'mask'}")
+    check_statistics("(given)", {"action": action_stats}, action_dim=a.shape[-1])
+    check_finite("actions", a, axis_names=("frame", "dimension") if a.ndim == 2 else None)
     q01 = np.asarray(action_stats["q01"], dtype=np.float64)
     q99 = np.asarray(action_stats["q99"], dtype=np.float64)
     mask = np.asarray(action_stats.get("mask", default_action_mask(a.shape[-1])), dtype=bool)
@@ -102,6 +116,9 @@ def plot_action_distributions(
     title: str = "",
 ) -> None:
     """Histograms of normalised actions (x..gripper) and polar theta/phi/r with fitted N(mu, sigma)."""
+    from ..extras import require_extra
+
+    require_extra("plot", "spatialvla-stats' action_distributions.png")
     import matplotlib
 
     matplotlib.use("Agg")
@@ -142,10 +159,19 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     from tqdm.auto import tqdm
 
+    try:  # bad input: a one-line error and exit status 2, before anything is written
+        ds = LeRobotDataset(args.dataset)
+        stats = compute_statistics(ds, action_key=args.action_key, proprio_key=args.proprio_key)
+        dim = len(stats["action"]["q01"])
+        if dim != 7:
+            raise ValueError(
+                f"feature {args.action_key!r} has {dim} dimensions; SpatialVLA's grids need 7 "
+                "(x, y, z, roll, pitch, yaw, gripper)"
+            )
+    except (FileNotFoundError, KeyError, ValueError, TypeError) as err:
+        p.error(str(err.args[0]) if isinstance(err, KeyError) and err.args else str(err))
     steps = tqdm(total=4, desc="spatialvla-stats", disable=None)
-    ds = LeRobotDataset(args.dataset)
     key = args.key or Path(args.dataset).resolve().name
-    stats = compute_statistics(ds, action_key=args.action_key, proprio_key=args.proprio_key)
     steps.update()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
