@@ -293,6 +293,48 @@ def results_table(final: dict) -> str:
     return "\n".join(lines)
 
 
+def summary_text(final: dict, target: float = 0.8) -> str:
+    """Plain sentences from the measured reports: which tasks reach ``target``, what the blank image
+    costs, and how the chunk executions compare on the shared episodes."""
+    main = final["main"]["tasks"]
+    good = [t for t, r in main.items() if r["success_rate"] >= target]
+    below = {t: r["success_rate"] for t, r in main.items() if r["success_rate"] < target}
+    lines = [
+        f"Tasks at >= {target:.0%} held-out success: {', '.join(good) or 'none'}"
+        + (f"; below: {', '.join(f'{t} {v:.2f}' for t, v in below.items())}." if below else ".")
+    ]
+    blank = final.get("blank")
+    if blank:
+        n = next(iter(blank["tasks"].values()))["episodes"]
+        pairs = []
+        for t, r in blank["tasks"].items():
+            first = _first_n_successes(final["main"], t, n)
+            pairs.append(f"{t} {first}/{n} -> {r['successes']}/{n}")
+        lines.append(
+            "Vision check (a constant image, depth and instruction kept; first "
+            f"{n} episodes of each task, real image -> blank): " + ", ".join(pairs) + "."
+        )
+    totals = {
+        name: sum(r["successes"] for r in rep["tasks"].values())
+        for name, rep in final.items()
+        if name in ("receding", "ensemble") and rep
+    }
+    if totals:
+        n = next(iter(final["receding" if "receding" in totals else "ensemble"]["tasks"].values()))["episodes"]
+        chunk = sum(_first_n_successes(final["main"], t, n) for t in main)
+        others = ", ".join(f"{name} {v}" for name, v in totals.items())
+        lines.append(
+            f"Chunk execution (all 4 actions, then re-plan) on the same first {n} episodes per task: chunk {chunk} "
+            f"successes of {n * len(main)}, {others} (receding re-plans every 2 steps, ensemble every step)."
+        )
+    return " ".join(lines)
+
+
+def _first_n_successes(report: dict, task: str, n: int) -> int:
+    """Successes among the first ``n`` episodes of ``task`` in a report (episode records in order)."""
+    return int(sum(bool(s) for s in report["tasks"][task]["episode_success"][:n]))
+
+
 def measured_budget(work: Path, train_dir: Path) -> dict:
     """Seconds spent collecting (``meta/collect.json``) and training (the Trainer's ``train_runtime``)."""
     out = {}
@@ -327,10 +369,7 @@ def stage_export(work: Path, policy: Path, final: dict, export: Path, budget: di
         f"{COLLECT['image_size']} px, metric depth + per-frame K. Budget: {json.dumps(budget)}.\n\n"
         f"Held-out success (MT1 held-out configurations of seed {FINAL_SEED}, {COLLECT['max_steps']} steps, "
         "Wilson 95% intervals; `spatialvla-eval --policy examples/metaworld_policy --tasks ... --episodes 50`):\n\n"
-        f"{table}\n\nThe blank-image column replaces every image by a constant one (depth and instruction kept). "
-        "At this scale the policy solves window-open and partly button-press / drawer-close from the scene "
-        "layout the camera and depth give, but has not learned to localise the small goal markers of reach "
-        "and push (see the repository README for the analysis).\n\n![learning curve](learning_curve.png)\n"
+        f"{table}\n\n{summary_text(final)}\n\n![learning curve](learning_curve.png)\n"
     )
     save_hub_folder(
         model,
