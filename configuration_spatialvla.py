@@ -25,6 +25,7 @@ from typing import Any, ClassVar
 from transformers import Gemma2Config, PretrainedConfig, SiglipVisionConfig, ZoeDepthConfig
 
 from .action_tokenizer import ActionTokenLayout
+from .validation import folder_listing, local_folder, positive_int
 
 ATTENTION_MODES = ("causal", "prefix")
 
@@ -175,10 +176,26 @@ class SpatialVLAConfig(PretrainedConfig):
                 zoe = {k: v for k, v in zoe.items() if k not in _DROP_KEYS}
             self.vision_zoe_config = _as_config(zoe, ZoeDepthConfig)
         elif self.use_vision_zoe:
-            raise ValueError("use_vision_zoe=True needs a vision_zoe_config")
+            raise ValueError(
+                "use_vision_zoe=True needs a vision_zoe_config (the ZoeDepth config dict of the checkpoint); "
+                "pass use_vision_zoe=False for a model that only takes sensor depth"
+            )
+        for name in ("action_chunk_size", "ego3d_patch_reso", "n_freqs", "spatial_token_num"):
+            setattr(self, name, positive_int(name, getattr(self, name)))
         self.set_action_token_layout(self._layout_from_fields(self.action_token_layout, legacy_slot_sizes))
         super().__post_init__(**kwargs)
         self.text_config.tie_word_embeddings = False
+
+    @classmethod
+    def from_pretrained(cls, pretrained_model_name_or_path, *args, **kwargs):
+        """``PretrainedConfig.from_pretrained``; a local folder that does not exist, or has no ``config.json``,
+        raises ``FileNotFoundError`` naming it at once (no Hub retries)."""
+        folder = local_folder(pretrained_model_name_or_path, "SpatialVLAConfig.from_pretrained", kwargs)
+        if folder is not None:
+            folder = folder / (kwargs.get("subfolder") or "")
+            if not (folder / "config.json").is_file():
+                raise FileNotFoundError(f"{folder} has no config.json; it holds: {folder_listing(folder)}")
+        return super().from_pretrained(pretrained_model_name_or_path, *args, **kwargs)
 
     # ------------------------------------------------------------------ action-token layout
     def _layout_from_fields(self, layout, legacy_slot_sizes) -> ActionTokenLayout | None:

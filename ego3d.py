@@ -93,42 +93,67 @@ def _to_numpy64(K) -> np.ndarray:
     return np.asarray(K, dtype=np.float64)
 
 
-def validate_intrinsics(K, height: int | None = None, width: int | None = None):
+def validate_intrinsics(K, height=None, width=None, name: str = "intrinsics K"):
     """Check pinhole intrinsics; return K unchanged.
 
-    K: ``(3, 3)`` or ``(B, 3, 3)``, numpy or torch, pixels. Raises ``ValueError`` naming the problem when
-    K has another shape, a non-finite entry, ``fx <= 0`` or ``fy <= 0``, or a bottom row other than
-    ``[0, 0, 1]``. Warns (``UserWarning``) when ``height``/``width`` are given and the principal point lies
-    outside ``[0, width] x [0, height]``.
+    K: ``(3, 3)`` or ``(B, 3, 3)``, numpy or torch, pixels. Raises ``ValueError`` naming the problem (and
+    the batch indices) when K has another shape, a non-numeric or non-finite entry, ``fx <= 0`` or
+    ``fy <= 0``, ``K[1, 0] != 0`` (a pinhole K is upper triangular; this also rules out a singular K), or
+    a bottom row other than ``[0, 0, 1]``. Warns (``UserWarning``) when ``height``/``width`` (numbers, or
+    one per matrix of a batch) are given and the principal point lies outside ``[0, width] x [0, height]``.
+    ``name`` is how the messages call K (e.g. the argument name).
     """
-    K_np = _to_numpy64(K)
+    try:
+        K_np = _to_numpy64(K)
+    except (TypeError, ValueError) as err:
+        raise TypeError(
+            f"{name} must be a numeric (3, 3) or (B, 3, 3) array, got {type(K).__name__}"
+        ) from err
     if K_np.ndim not in (2, 3) or K_np.shape[-2:] != (3, 3):
-        raise ValueError(f"intrinsics K must have shape (3, 3) or (B, 3, 3); got {tuple(K_np.shape)}")
+        raise ValueError(f"{name} must have shape (3, 3) or (B, 3, 3); got {tuple(K_np.shape)}")
     K_b = K_np.reshape(-1, 3, 3)
+
+    def _where(bad: np.ndarray) -> str:
+        return f" (batch indices {np.flatnonzero(bad).tolist()})" if K_np.ndim == 3 else ""
+
     bad = ~np.isfinite(K_b).all(axis=(1, 2))
     if bad.any():
-        raise ValueError(
-            f"intrinsics K has non-finite entries (batch indices {np.flatnonzero(bad).tolist()})"
-        )
-    for name, vals in (("fx = K[0, 0]", K_b[:, 0, 0]), ("fy = K[1, 1]", K_b[:, 1, 1])):
+        raise ValueError(f"{name} has non-finite entries{_where(bad)}: {K_b[bad][0].tolist()}")
+    for label, vals in (("fx = K[0, 0]", K_b[:, 0, 0]), ("fy = K[1, 1]", K_b[:, 1, 1])):
         if (vals <= 0).any():
-            raise ValueError(f"intrinsics {name} must be > 0; got {vals[vals <= 0].tolist()}")
+            raise ValueError(
+                f"{name}: {label} must be > 0 (focal length in pixels); got {vals[vals <= 0].tolist()}"
+                f"{_where(vals <= 0)}"
+            )
+    lower = np.abs(K_b[:, 1, 0]) > 1e-6 * np.maximum(np.abs(K_b[:, 1, 1]), 1.0)
+    if lower.any():
+        raise ValueError(
+            f"{name}: K[1, 0] must be 0 (pinhole K = [[fx, s, cx], [0, fy, cy], [0, 0, 1]]); got "
+            f"{K_b[lower][:, 1, 0].tolist()}{_where(lower)}"
+        )
     bottom_ok = np.abs(K_b[:, 2, :] - np.array([0.0, 0.0, 1.0])).max(axis=1) <= 1e-6
     if not bottom_ok.all():
         raise ValueError(
-            f"intrinsics bottom row must be [0, 0, 1]; got {K_b[~bottom_ok][:, 2, :].tolist()} "
-            f"(batch indices {np.flatnonzero(~bottom_ok).tolist()})"
+            f"{name}: bottom row must be [0, 0, 1]; got {K_b[~bottom_ok][:, 2, :].tolist()}{_where(~bottom_ok)}"
         )
     cx, cy = K_b[:, 0, 2], K_b[:, 1, 2]
     outside = np.zeros(len(K_b), dtype=bool)
     if width is not None:
-        outside |= (cx < 0) | (cx > width)
+        outside |= (cx < 0) | (cx > np.asarray(width, dtype=np.float64))
     if height is not None:
-        outside |= (cy < 0) | (cy > height)
+        outside |= (cy < 0) | (cy > np.asarray(height, dtype=np.float64))
     if outside.any():
+        hw = np.broadcast_to(
+            np.stack(
+                np.broadcast_arrays(np.asarray(height, dtype=object), np.asarray(width, dtype=object)), -1
+            ),
+            (len(K_b), 2),
+        )
+        sizes = [f"{h} x {w}" for h, w in hw[outside].tolist()]
         warnings.warn(
-            f"principal point (cx, cy) = {np.stack([cx, cy], -1)[outside].tolist()} lies outside the "
-            f"{height} x {width} image: are these intrinsics for another resolution?",
+            f"{name}: principal point (cx, cy) = {np.stack([cx, cy], -1)[outside].tolist()} lies outside the "
+            f"image (height x width {sorted(set(sizes))}){_where(outside)}: are these intrinsics for "
+            "another resolution?",
             UserWarning,
             stacklevel=2,
         )
@@ -145,9 +170,12 @@ def scale_intrinsics(K, from_hw: Sequence, to_hw: Sequence):
     released processor's float32 values bit for bit). Returns a new array of the same kind.
     """
     (h0, w0), (h1, w1) = from_hw, to_hw
-    sizes = [np.asarray(v, dtype=np.float64) for v in (h0, w0, h1, w1)]
-    if min(float(v.min()) for v in sizes) <= 0:
-        raise ValueError(f"image sizes must be positive; got from_hw={from_hw}, to_hw={to_hw}")
+    try:
+        sizes = [np.asarray(v, dtype=np.float64) for v in (h0, w0, h1, w1)]
+    except (TypeError, ValueError) as err:
+        raise TypeError(f"image sizes must be numbers; got from_hw={from_hw}, to_hw={to_hw}") from err
+    if any(v.size == 0 or not (np.isfinite(v).all() and (v > 0).all()) for v in sizes):
+        raise ValueError(f"image sizes must be finite and positive; got from_hw={from_hw}, to_hw={to_hw}")
     K_out = _float_copy(K)
     for row, factor in ((0, sizes[3] / sizes[1]), (1, sizes[2] / sizes[0])):
         if _is_torch(K_out):
@@ -160,6 +188,8 @@ def scale_intrinsics(K, from_hw: Sequence, to_hw: Sequence):
 
 def crop_intrinsics(K, top: float, left: float):
     """Intrinsics after cropping an image at row ``top`` / column ``left`` (pixels): cx -= left, cy -= top."""
+    if not all(np.isfinite(np.asarray(v, dtype=np.float64)).all() for v in (top, left)):
+        raise ValueError(f"crop offsets must be finite; got top={top}, left={left}")
     K_out = _float_copy(K)
     K_out[..., 0, :] -= left * K_out[..., 2, :]
     K_out[..., 1, :] -= top * K_out[..., 2, :]
@@ -296,7 +326,13 @@ def backproject_patches(
     pix = torch.stack(
         [u.expand(hs, ws), v[:, None].expand(hs, ws), torch.ones(hs, ws, device=u.device)], dim=-1
     )  # (Hs, Ws, 3)
-    rays = torch.einsum("bij,hwj->bhwi", torch.linalg.inv(K_b), pix)  # (B, Hs, Ws, 3), z = 1
+    try:
+        K_inv = torch.linalg.inv(K_b)
+    except RuntimeError as err:  # singular K: name the argument (validate_intrinsics explains why)
+        raise ValueError(
+            f"K is singular and cannot be inverted: {K_b.tolist()}; see validate_intrinsics"
+        ) from err
+    rays = torch.einsum("bij,hwj->bhwi", K_inv, pix)  # (B, Hs, Ws, 3), z = 1
     points = rays * d_sub[..., None]
     hp, wp = h // patch_size, w // patch_size
     points = points.reshape(b, hp, reso, wp, reso, 3).permute(0, 1, 3, 2, 4, 5)
@@ -634,7 +670,9 @@ def plot_depth_and_points(
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure  # no pyplot: no global backend / figure state
     except ImportError as err:
-        raise ImportError("plot_depth_and_points needs matplotlib: pip install matplotlib") from err
+        raise ImportError(
+            "plot_depth_and_points needs matplotlib: pip install matplotlib (the [plot] extra)"
+        ) from err
 
     img = _to_numpy64(image)
     if img.ndim == 3 and img.shape[0] == 3 and img.shape[-1] != 3:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -154,7 +155,14 @@ def build_frame_datasets(args: DataArguments, horizon: int, seed: int, train: bo
     """{key: SpatialVLAFrameDataset} for every ``--dataset`` (statistics computed per dataset)."""
     if not args.dataset:
         raise ValueError("give at least one --dataset ROOT (or KEY=ROOT)")
-    cameras = json.loads(Path(args.intrinsics_json).read_text()) if args.intrinsics_json else {}
+    cameras = _read_json(args.intrinsics_json, "--intrinsics_json") if args.intrinsics_json else {}
+    keys = [parse_dataset_spec(spec)[0] for spec in args.dataset]
+    repeated = sorted({k for k in keys if keys.count(k) > 1})
+    if repeated:
+        raise ValueError(
+            f"--dataset keys {repeated} are given more than once (a key defaults to the folder name): name "
+            "each dataset KEY=ROOT with a distinct KEY"
+        )
     statistics = load_statistics_file(args.statistics) if args.statistics else None
     out = {}
     for spec in args.dataset:
@@ -198,12 +206,36 @@ def _require_camera(key: str, dataset: LeRobotDataset, allow_default: bool) -> N
     )
 
 
+def _read_json(path: str | os.PathLike, option: str) -> Any:
+    """A JSON file given on the command line; errors name the option and the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{option}: {path} does not exist")
+    try:
+        return json.loads(path.read_text())
+    except ValueError as err:
+        raise ValueError(f"{option} {path} is not valid JSON: {err}") from None
+
+
 def build_train_dataset(frames: dict[str, SpatialVLAFrameDataset], args: DataArguments, seed: int):
     """The one dataset, or the weighted mixture (weights from ``--mixture``, else uniform)."""
     if len(frames) == 1 and args.mixture is None:
         return next(iter(frames.values()))
     if args.mixture:
-        weights = load_mixture_weights(json.loads(Path(args.mixture).read_text()), args.mixture_name)
+        weights = load_mixture_weights(_read_json(args.mixture, "--mixture"), args.mixture_name)
+        unweighted = sorted(set(frames) - set(weights))
+        if unweighted:
+            raise ValueError(
+                f"--mixture {args.mixture} gives no weight to the --dataset key(s) {unweighted} (it names "
+                f"{sorted(weights)}): add them to the mixture or drop those datasets"
+            )
+        extra = sorted(set(weights) - set(frames))
+        if extra:
+            warnings.warn(
+                f"--mixture {args.mixture}: {len(extra)} key(s) name no --dataset and are left out: {extra}",
+                UserWarning,
+                stacklevel=2,
+            )
         weights = {k: w for k, w in weights.items() if k in frames}
     else:
         weights = dict.fromkeys(frames, 1.0)
@@ -452,8 +484,65 @@ def resolve_resume(training_args: TrainingArguments) -> str | None:
     resume = training_args.resume_from_checkpoint
     if resume in ("last", "latest", "True", "true"):
         out = Path(training_args.output_dir)
-        return get_last_checkpoint(str(out)) if out.is_dir() else None
+        return last_good_checkpoint(out) if out.is_dir() else None
+    if resume:
+        problem = checkpoint_problem(Path(resume))
+        if problem:
+            raise ValueError(f"--resume_from_checkpoint {resume}: {problem}")
     return resume
+
+
+def checkpoint_problem(folder: Path) -> str | None:
+    """Why a ``checkpoint-N`` folder cannot be resumed from (missing / corrupt files), or None.
+
+    Cheap: JSON files parse and the safetensors headers match the file sizes (nothing is unpickled)."""
+    from ..validation import check_safetensors_file, check_weights_folder
+
+    if not folder.is_dir():
+        return f"{folder} does not exist"
+    state = folder / "trainer_state.json"
+    if not state.is_file():
+        return f"{folder} has no trainer_state.json"
+    try:
+        json.loads(state.read_text())
+        for name in ("config.json", "adapter_config.json"):
+            if (folder / name).is_file():
+                json.loads((folder / name).read_text())
+        adapter = folder / "adapter_model.safetensors"  # a LoRA run saves the adapter only
+        if adapter.is_file():
+            check_safetensors_file(adapter)
+        else:
+            check_weights_folder(folder)
+    except (OSError, ValueError) as err:
+        return str(err)
+    return None
+
+
+def last_good_checkpoint(out: Path) -> str | None:
+    """The newest ``checkpoint-N`` of ``out`` that :func:`checkpoint_problem` accepts; each newer corrupt one
+    (e.g. a save interrupted by a kill) is skipped with a warning naming the problem."""
+    newest = get_last_checkpoint(str(out))
+    if newest is None:
+        return None
+    pattern = re.compile(r"^checkpoint-(\d+)$")
+    folders = sorted(
+        (p for p in out.iterdir() if p.is_dir() and pattern.match(p.name)),
+        key=lambda p: int(pattern.match(p.name).group(1)),
+        reverse=True,
+    )
+    for folder in folders:
+        problem = checkpoint_problem(folder)
+        if problem is None:
+            return str(folder)
+        warnings.warn(
+            f"skipping the corrupt checkpoint {folder} ({problem}); resuming from an earlier one",
+            UserWarning,
+            stacklevel=3,
+        )
+    raise ValueError(
+        f"every checkpoint in {out} is corrupt (see the warnings); move them away to start afresh, or pass "
+        "--resume_from_checkpoint with a good one"
+    )
 
 
 def train_and_save(trainer, processor, training_args: TrainingArguments) -> None:

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import math
 import os
+import warnings
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -42,9 +43,13 @@ import numpy as np
 import torch
 from PIL import Image
 
-from ..ego3d import random_resized_crop_intrinsics, scale_intrinsics
+from ..ego3d import random_resized_crop_intrinsics, scale_intrinsics, validate_intrinsics
+from ..validation import check_statistics, describe, positive_int
 from .lerobot_dataset import LeRobotDataset
 from .stats import compute_statistics, normalize_actions
+
+_VISUAL = ("video", "image")
+_NUMERIC = ("float32", "float64", "int64", "int32", "int16", "uint8", "uint16", "bool")
 
 
 # ---------------------------------------------------------------------------------------------- intrinsics
@@ -73,16 +78,27 @@ def fixed_intrinsic(spec: Any, image_hw: tuple[int, int], key: str | None = None
         else:
             raise KeyError(f"intrinsics table has no entry {key!r} and no 'default'; keys: {sorted(spec)}")
     if isinstance(spec, Mapping):
-        K = np.asarray(spec["intrinsic"], dtype=np.float32)
+        missing = {"intrinsic", "height", "width"} - set(spec)
+        if missing:
+            raise ValueError(
+                f"intrinsics entry {key!r} lacks {sorted(missing)}: need {{intrinsic: 3x3, height, width}}"
+            )
+        K = validate_intrinsics(np.asarray(spec["intrinsic"], dtype=np.float32), spec["height"], spec["width"],
+                                name=f"intrinsics entry {key!r}")  # fmt: skip
         sh, sw = float(spec["height"]), float(spec["width"])
         h, w = image_hw
         if (sh, sw) != (h, w):
             K = np.asarray(scale_intrinsics(K, (sh, sw), (h, w)), dtype=np.float32)
         return K
-    K = np.asarray(spec, dtype=np.float32)
+    try:
+        K = np.asarray(spec, dtype=np.float32)
+    except (TypeError, ValueError):
+        raise TypeError(
+            f"intrinsic must be a 3x3 matrix or an intrinsics.json entry, got {describe(spec)}"
+        ) from None
     if K.shape != (3, 3):
         raise ValueError(f"intrinsic must be 3x3, got {K.shape}")
-    return K
+    return validate_intrinsics(K, image_hw[0], image_hw[1], name="intrinsic")
 
 
 # ---------------------------------------------------------------------------------------------- augmentation
@@ -238,35 +254,92 @@ class SpatialVLAFrameDataset(torch.utils.data.Dataset):
         self.ds = dataset if isinstance(dataset, LeRobotDataset) else LeRobotDataset(dataset)
         self.dataset_key = dataset_key or self.ds.root.name
         self.intrinsics_key = intrinsics_key or self.dataset_key
-        visual = [k for k, f in self.ds.features.items() if f["dtype"] in ("video", "image")]
+        visual = [k for k, f in self.ds.features.items() if f["dtype"] in _VISUAL]
         self.image_key = image_key or (visual[0] if visual else None)
         if self.image_key is None:
-            raise ValueError("dataset has no video/image feature")
+            raise ValueError(
+                f"the dataset {self.ds.root} has no video/image feature; features: {list(self.ds.features)}"
+            )
+        self._check_features(self.image_key, depth_key, intrinsic_feature, action_key)
         self.depth_key = depth_key
         self.intrinsic_feature = intrinsic_feature
         self.action_key = action_key
-        self.horizon = int(horizon)
+        self.horizon = positive_int("horizon", horizon)
         self.train = train
         self.augment = augment or AugmentConfig()
         self.seed = int(seed)
         self.epoch = 0
+        if statistics is not None and not isinstance(statistics, Mapping):
+            raise TypeError(f"statistics must be a dict, got {describe(statistics)}")
         if statistics is not None and "action" not in statistics:  # a {key: statistics} file
+            if self.dataset_key not in statistics:
+                raise KeyError(
+                    f"statistics has no entry for dataset_key {self.dataset_key!r}; keys: {sorted(statistics)}"
+                )
             statistics = statistics[self.dataset_key]
         self.statistics = (
             dict(statistics) if statistics is not None else compute_statistics(self.ds, action_key)
         )
+        check_statistics(self.dataset_key, self.statistics)
         image_hw = tuple(self.ds.features[self.image_key]["shape"][:2])
         self.fixed_K = (
             None if intrinsic is None else fixed_intrinsic(intrinsic, image_hw, self.intrinsics_key)
         )
         # Convert the needed columns now (main process) so fork workers never call into pyarrow.
         self.actions = self.ds.column(action_key).astype(np.float32).reshape(len(self.ds), -1)
+        self.ds.check_finite(action_key, self.actions)
         self.actions_norm = normalize_actions(self.actions, self.statistics["action"])
         for key in (depth_key, intrinsic_feature, "task_index", "episode_index"):
             if key is not None:
                 self.ds.column(key)
+        if intrinsic_feature is not None:
+            self._check_intrinsic_column(intrinsic_feature, image_hw)
         if preload_frames:
             self._preload()
+
+    def _check_features(self, image_key, depth_key, intrinsic_feature, action_key) -> None:
+        """Each configured feature exists with a usable dtype and shape (errors list the candidates)."""
+        ds, features = self.ds, self.ds.features
+        ds._check_key(image_key, kinds=_VISUAL, what="image_key")
+        ds._check_key(action_key, kinds=_NUMERIC, what="action_key")
+        shape = list(features[action_key]["shape"])
+        if shape != [7]:
+            raise ValueError(
+                f"action_key {action_key!r} has shape {shape}; SpatialVLA needs 7-D actions "
+                "(x, y, z, roll, pitch, yaw, gripper)"
+            )
+        if depth_key is not None:
+            ds._check_key(depth_key, kinds=_NUMERIC, what="depth_key")
+            if len(features[depth_key]["shape"]) != 2:
+                maps = [k for k, f in features.items() if f["dtype"] in _NUMERIC and len(f["shape"]) == 2]
+                raise ValueError(
+                    f"depth_key {depth_key!r} has shape {features[depth_key]['shape']}, expected a 2-D (H, W) "
+                    f"map; 2-D features: {maps}"
+                )
+        if intrinsic_feature is not None:
+            ds._check_key(intrinsic_feature, kinds=_NUMERIC, what="intrinsic_feature")
+            if list(features[intrinsic_feature]["shape"]) != [3, 3]:
+                raise ValueError(
+                    f"intrinsic_feature {intrinsic_feature!r} has shape {features[intrinsic_feature]['shape']}, "
+                    "expected [3, 3]"
+                )
+
+    def _check_intrinsic_column(self, key: str, image_hw: tuple[int, int]) -> None:
+        """Every frame's K valid (vectorised); the error names the first bad frame's file, episode, frame."""
+        K = np.asarray(self.ds.column(key), dtype=np.float64).reshape(-1, 3, 3)
+        ok = (
+            np.isfinite(K).all(axis=(1, 2))
+            & (K[:, 0, 0] > 0)
+            & (K[:, 1, 1] > 0)
+            & (np.abs(K[:, 1, 0]) <= 1e-6 * np.maximum(np.abs(K[:, 1, 1]), 1.0))
+            & (np.abs(K[:, 2] - [0.0, 0.0, 1.0]).max(axis=1) <= 1e-6)
+        )
+        if not ok.all():
+            first = int(np.argmax(~ok))
+            try:
+                validate_intrinsics(K[first], name=f"{key!r} at {self.ds.locate(first)}")
+            except ValueError as err:
+                raise ValueError(f"{err} ({int((~ok).sum())} bad frame(s) in {self.ds.root})") from None
 
     def _preload(self) -> None:
         """Decode all episodes of ``image_key`` into the dataset's episode cache (kept, never evicted)."""
@@ -286,7 +359,13 @@ class SpatialVLAFrameDataset(torch.utils.data.Dataset):
         self.epoch = int(epoch)
 
     def __getitem__(self, index: int) -> dict[str, Any]:
-        return self.sample(int(index), (self.seed, self.epoch, int(index)))
+        n = len(self)
+        if isinstance(index, bool) or not isinstance(index, (int, np.integer)):
+            raise TypeError(f"index must be an integer frame index, got {describe(index)}")
+        index = int(index) + n if int(index) < 0 else int(index)  # Python semantics: -1 = the last frame
+        if not 0 <= index < n:
+            raise IndexError(f"frame index out of range for {n} frames of {self.dataset_key!r}")
+        return self.sample(index, (self.seed, self.epoch, index))
 
     def sample(self, index: int, rng_key: Sequence[int]) -> dict[str, Any]:
         """Sample of global frame ``index``; augmentation draws from ``default_rng(rng_key)``."""
@@ -305,6 +384,11 @@ class SpatialVLAFrameDataset(torch.utils.data.Dataset):
             depth = self.ds.column(self.depth_key)[index]
             scale = 1e-3 if np.issubdtype(depth.dtype, np.integer) else 1.0
             out["depth_m"] = depth.astype(np.float32) * np.float32(scale)
+            if scale == 1.0 and not (out["depth_m"] >= 0).all():  # float metres: NaN / negative are errors
+                raise ValueError(
+                    f"depth feature {self.depth_key!r} holds NaN or negative values at {self.ds.locate(index)} of "
+                    f"{self.ds.root}; depth must be metres >= 0 with 0 = no reading"
+                )
         if self.intrinsic_feature is not None:
             out["intrinsic"] = np.array(self.ds.column(self.intrinsic_feature)[index], dtype=np.float32)
         elif self.fixed_K is not None:
@@ -318,12 +402,52 @@ class SpatialVLAFrameDataset(torch.utils.data.Dataset):
 def load_mixture_weights(
     spec: Mapping[str, Any] | Sequence[Any], name: str | None = None
 ) -> dict[str, float]:
-    """Weights {key: w} from ``pretrain_mixture.json``-style content ({name: [[key, w], ...]}) or pairs."""
+    """Weights {key: w} from ``pretrain_mixture.json``-style content ({name: [[key, w], ...]}), a flat
+    {key: w} or pairs.
+
+    A file with several mixtures needs ``name`` (``ValueError`` listing them; non-list entries such as a
+    ``"note"`` string are not mixtures); an unknown ``name`` raises ``KeyError`` listing them. Weights must
+    be finite and >= 0, at least one > 0, each key once.
+    """
     if isinstance(spec, Mapping):
-        if name is None and all(isinstance(v, (int, float)) for v in spec.values()):
-            return {str(k): float(v) for k, v in spec.items()}
-        spec = spec[name if name is not None else next(iter(spec))]
-    return {str(k): float(w) for k, w in spec}
+        if (
+            name is None
+            and spec
+            and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in spec.values())
+        ):
+            return _checked_weights(list(spec.items()), "the mixture")
+        mixtures = [k for k, v in spec.items() if isinstance(v, (list, tuple))]
+        if name is None:
+            if len(mixtures) != 1:
+                raise ValueError(
+                    f"the mixture file holds {len(mixtures)} mixtures {mixtures}: choose one with --mixture_name"
+                )
+            name = mixtures[0]
+        if name not in mixtures:
+            raise KeyError(f"no mixture named {name!r}; the file holds {mixtures}")
+        spec = spec[name]
+    try:
+        pairs = [(k, w) for k, w in spec]
+    except (TypeError, ValueError):
+        raise ValueError(f"a mixture must be a list of [key, weight] pairs, got {describe(spec)}") from None
+    return _checked_weights(pairs, f"mixture {name!r}" if name else "the mixture")
+
+
+def _checked_weights(pairs: list, where: str) -> dict[str, float]:
+    out: dict[str, float] = {}
+    for k, w in pairs:
+        if (
+            isinstance(w, bool)
+            or not isinstance(w, (int, float, np.number))
+            or not (np.isfinite(w) and w >= 0)
+        ):
+            raise ValueError(f"{where}: the weight of {k!r} must be a finite number >= 0, got {w!r}")
+        if str(k) in out:
+            raise ValueError(f"{where}: {k!r} appears twice")
+        out[str(k)] = float(w)
+    if not any(w > 0 for w in out.values()):
+        raise ValueError(f"{where}: no weight is > 0 ({out})")
+    return out
 
 
 class MixtureDataset(torch.utils.data.Dataset):
@@ -343,10 +467,25 @@ class MixtureDataset(torch.utils.data.Dataset):
         balance_by_size: bool = False,
         block_size: int = 4096,
     ) -> None:
-        self.keys = [k for k in weights if k in datasets and weights[k] > 0]
         missing = set(weights) - set(datasets)
-        if missing or not self.keys:
-            raise KeyError(f"weights name datasets that were not given: {sorted(missing)}")
+        if missing:
+            raise KeyError(
+                f"weights name datasets that were not given: {sorted(missing)}; given datasets: {sorted(datasets)}"
+            )
+        for k, w in weights.items():
+            if (
+                isinstance(w, bool)
+                or not isinstance(w, (int, float, np.number))
+                or not (np.isfinite(w) and w >= 0)
+            ):
+                raise ValueError(f"the mixture weight of {k!r} must be a finite number >= 0, got {w!r}")
+        self.keys = [k for k in weights if weights[k] > 0]
+        if not self.keys:
+            raise ValueError(f"no mixture weight is > 0: {dict(weights)}")
+        unused = sorted(set(datasets) - set(self.keys))
+        if unused:
+            warnings.warn(f"datasets {unused} have no (or a zero) mixture weight and are not used", UserWarning,
+                          stacklevel=2)  # fmt: skip
         self.datasets = [datasets[k] for k in self.keys]
         w = np.array([weights[k] for k in self.keys], dtype=np.float64)
         if balance_by_size:
@@ -385,6 +524,8 @@ class MixtureDataset(torch.utils.data.Dataset):
         return out
 
     def __getitem__(self, position: int) -> dict[str, Any]:
+        if isinstance(position, bool) or not isinstance(position, (int, np.integer)) or position < 0:
+            raise IndexError(f"mixture positions are integers >= 0 (a stream position), got {position!r}")
         d, frame = self.locate(int(position))
         sample = self.datasets[d].sample(frame, (self.seed, int(position)))
         sample["position"] = int(position)

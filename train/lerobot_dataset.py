@@ -518,7 +518,18 @@ class LeRobotDataset:
 
     def __init__(self, root: str | os.PathLike, cache_episodes: int = 4, decode_threads: int = 1) -> None:
         self.root = Path(root)
-        self.info: dict[str, Any] = json.loads((self.root / "meta" / "info.json").read_text())
+        info_path = self.root / "meta" / "info.json"
+        if not self.root.is_dir():
+            raise FileNotFoundError(f"LeRobot dataset root {self.root} does not exist (or is not a folder)")
+        if not info_path.is_file():
+            raise FileNotFoundError(
+                f"{self.root} is not a LeRobot v3.0 dataset: it has no meta/info.json (it holds: "
+                f"{sorted(p.name for p in self.root.iterdir())[:20]})"
+            )
+        try:
+            self.info: dict[str, Any] = json.loads(info_path.read_text())
+        except ValueError as err:
+            raise ValueError(f"corrupt {info_path}: {err}") from None
         self.fps = int(self.info["fps"])
         self.features: dict[str, dict[str, Any]] = self.info["features"]
         self.video_keys = [k for k, f in self.features.items() if f["dtype"] == "video"]
@@ -543,7 +554,9 @@ class LeRobotDataset:
         self._data_files = [
             self.root / self.info["data_path"].format(chunk_index=c, file_index=f) for c, f in files
         ]
-        self.num_frames = sum(pq.ParquetFile(f).metadata.num_rows for f in self._data_files)
+        rows = [pq.ParquetFile(f).metadata.num_rows for f in self._data_files]
+        self._file_starts = np.cumsum([0, *rows])[:-1].astype(np.int64)
+        self.num_frames = int(sum(rows))
         self._columns: dict[str, np.ndarray] = {}
         order = self.column("index")
         if not np.array_equal(order, np.arange(self.num_frames)):
@@ -563,8 +576,70 @@ class LeRobotDataset:
             chunks.extend(pq.read_table(f, columns=[key]).column(0).chunks)
         return pa.chunked_array(chunks)
 
+    def _check_key(self, key: str, kinds: Sequence[str] | None = None, what: str = "feature") -> None:
+        """``KeyError`` listing the features when ``key`` is not one (of dtype ``kinds``, when given)."""
+        ft = self.features.get(key) if isinstance(key, str) else None
+        if ft is not None and (kinds is None or ft["dtype"] in kinds):
+            return
+        if not isinstance(key, str):
+            raise TypeError(f"{what} must be a feature name (str), got {type(key).__name__} {key!r}")
+        candidates = [k for k, f in self.features.items() if kinds is None or f["dtype"] in kinds]
+        if key not in self.features:
+            raise KeyError(
+                f"{what} {key!r} is not a feature of the dataset {self.root}; features: {candidates}"
+            )
+        if kinds is not None and self.features[key]["dtype"] not in kinds:
+            raise ValueError(
+                f"{what} {key!r} of {self.root} has dtype {self.features[key]['dtype']!r}, expected one of "
+                f"{list(kinds)}; such features: {candidates}"
+            )
+
+    def locate(self, index: int) -> str:
+        """``"data/chunk-000/file-000.parquet, episode 3, frame 17 (global index 123)"`` for messages."""
+        index = int(index)
+        file = self._data_files[int(np.searchsorted(self._file_starts, index, side="right")) - 1]
+        e = self.episode_of(index)
+        return (
+            f"{file.relative_to(self.root)}, episode {e}, frame {index - self.episode_bounds(e)[0]} "
+            f"(global index {index})"
+        )
+
+    def check_finite(self, key: str, values: np.ndarray | None = None) -> None:
+        """Raise ``ValueError`` when a numeric feature holds NaN/inf, naming the dataset, file, episode,
+        frame, feature and dimension of the first bad value and how many frames are affected."""
+        v = self.column(key) if values is None else values
+        v = np.asarray(v)
+        if v.dtype.kind not in "fc":
+            return
+        flat = v.reshape(len(v), -1)
+        finite = np.isfinite(flat)
+        if finite.all():
+            return
+        bad_rows = ~finite.all(axis=1)
+        first = int(np.argmax(bad_rows))
+        dim = int(np.argmax(~finite[first]))
+        names = self.features.get(key, {}).get("names")
+        dim_text = f"dimension {dim}"
+        if isinstance(names, (list, tuple)) and len(names) == flat.shape[1] and isinstance(names[dim], str):
+            dim_text += f" ({names[dim]})"
+        raise ValueError(
+            f"feature {key!r} of the dataset {self.root} holds NaN/inf in {int(bad_rows.sum())} frame(s); the "
+            f"first: {self.locate(first)}, {dim_text} = {flat[first, dim]}. Fix or drop those frames (nothing "
+            "is computed from non-finite data)"
+        )
+
+    def _check_index(self, index: int) -> int:
+        index = int(index)
+        if not 0 <= index < self.num_frames:
+            raise IndexError(f"frame index {index} out of range [0, {self.num_frames}) of {self.root}")
+        return index
+
     def column(self, key: str) -> np.ndarray:
         """Whole column as (N, *shape) numpy (cached); image features: (N,) object array of PNG bytes."""
+        if key not in self._columns and key not in self.features:
+            columns = pq.read_schema(self._data_files[0]).names if self._data_files else []
+            if key not in columns:
+                self._check_key(key)
         if key not in self._columns:
             col = self._read_column(key)
             if key in self.features and self.features[key]["dtype"] == "image":
@@ -576,6 +651,8 @@ class LeRobotDataset:
 
     def episode_bounds(self, episode_index: int) -> tuple[int, int]:
         """Global [from, to) frame indices of an episode."""
+        if not 0 <= int(episode_index) < self.num_episodes:
+            raise IndexError(f"episode {episode_index} out of range [0, {self.num_episodes}) of {self.root}")
         return int(self._ep_from[episode_index]), int(self._ep_to[episode_index])
 
     def episode_of(self, index: int) -> int:
@@ -644,6 +721,8 @@ class LeRobotDataset:
         """One feature of one frame (video frames (H,W,3) uint8)."""
         if key == "task":
             return self.task_of(index)
+        self._check_key(key)
+        index = self._check_index(index)
         if self.features[key]["dtype"] == "video":
             e = self.episode_of(index)
             k = index - self.episode_bounds(e)[0]
@@ -656,8 +735,7 @@ class LeRobotDataset:
 
     def get_frame(self, index: int, keys: Iterable[str] | None = None) -> dict[str, Any]:
         """All (or ``keys``) features of global frame ``index`` plus ``task`` (str)."""
-        if not 0 <= index < self.num_frames:
-            raise IndexError(index)
+        index = self._check_index(index)
         keys = list(self.features) if keys is None else list(keys)
         out: dict[str, Any] = {k: self.get_value(k, index) for k in keys}
         out["task"] = self.task_of(index)
@@ -670,6 +748,9 @@ class LeRobotDataset:
             indices (horizon,) int64: past the episode end the last frame is repeated.
             mask (horizon,) bool: False where the index was clamped (padding).
         """
+        index = self._check_index(index)
+        if isinstance(horizon, bool) or int(horizon) < 1:
+            raise ValueError(f"horizon must be an integer >= 1, got {horizon!r}")
         _, stop = self.episode_bounds(self.episode_of(index))
         raw = index + np.arange(horizon, dtype=np.int64)
         mask = raw < stop

@@ -2,14 +2,26 @@
 
 Accuracy and L1 are summed into device tensors every step and read back (one host sync, reduced across
 processes) only when the Trainer logs, so the training loop never waits on ``.item()``.
+
+A NaN or inf training loss stops the run (``NonFiniteLossError`` naming the step and the last checkpoint)
+before the optimizer applies that step, so the weights and every saved checkpoint stay good. (The HF
+Trainer's own ``logging_nan_inf_filter`` would silently replace the loss in the logs and train on.)
 """
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import torch
 from transformers import Trainer
+from transformers.trainer_utils import get_last_checkpoint
 
-__all__ = ["SpatialVLATrainer", "action_token_metrics"]
+__all__ = ["NonFiniteLossError", "SpatialVLATrainer", "action_token_metrics"]
+
+
+class NonFiniteLossError(FloatingPointError):
+    """The training loss was NaN or inf: training stopped before that optimizer step."""
+
 
 IGNORE_INDEX = -100
 
@@ -59,8 +71,11 @@ class SpatialVLATrainer(Trainer):
     in order, for data-order checks).
     """
 
-    def __init__(self, *args, record_sample_index: bool = False, **kwargs) -> None:
+    def __init__(
+        self, *args, record_sample_index: bool = False, stop_on_nonfinite_loss: bool = True, **kwargs
+    ) -> None:
         super().__init__(*args, **kwargs)
+        self.stop_on_nonfinite_loss = stop_on_nonfinite_loss
         self.record_sample_index = record_sample_index
         self.seen_sample_index: list[int] = []
         self._metric_sums = {"train": None, "eval": None}
@@ -80,6 +95,20 @@ class SpatialVLATrainer(Trainer):
         if isinstance(dataset, MixtureDataset):
             return MixtureSampler(dataset, rank=0, world_size=1)
         return super()._get_train_sampler(dataset)
+
+    def training_step(self, model, inputs, num_items_in_batch=None):
+        """``Trainer.training_step``, then stop on a NaN / inf loss (before the optimizer step)."""
+        loss = super().training_step(model, inputs, num_items_in_batch)
+        if self.stop_on_nonfinite_loss and not bool(torch.isfinite(loss.detach()).all()):
+            out = Path(self.args.output_dir) if self.args.output_dir else None
+            last = get_last_checkpoint(str(out)) if out is not None and out.is_dir() else None
+            raise NonFiniteLossError(
+                f"training loss is {float(loss.detach().float().sum())} at step {self.state.global_step + 1} "
+                f"(epoch {self.state.epoch or 0:.2f}): training stopped before that optimizer step; last good "
+                f"checkpoint: {last or 'none saved yet'}. Check the data and statistics for NaN "
+                "(spatialvla-stats refuses them), lower the learning rate, or use bf16 instead of fp16"
+            )
+        return loss
 
     def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
         sample_index = inputs.pop("sample_index", None)
