@@ -260,14 +260,16 @@ def resolve_config(name: str, out_dir: Path | None = None) -> Path:
     path = configs[stem]
     text = path.read_text()
     resolved = text
-    for other, other_path in configs.items():
+    for other_path in configs.values():
         for ref in (f"train/configs/{other_path.name}", f"configs/{other_path.name}"):
             resolved = resolved.replace(f": {ref}", f": {other_path}")
     if resolved == text:
         return path
     import os
 
-    out_dir = Path(out_dir or Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "spatialvla" / "configs")
+    out_dir = Path(
+        out_dir or Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "spatialvla" / "configs"
+    )
     out_dir.mkdir(parents=True, exist_ok=True)
     target = out_dir / path.name
     target.write_text(resolved)
@@ -277,10 +279,14 @@ def resolve_config(name: str, out_dir: Path | None = None) -> Path:
 def config_main(argv: list[str] | None = None) -> int:
     """Entry point of ``spatialvla-config``."""
     parser = argparse.ArgumentParser(
-        prog="spatialvla-config", description=CONFIG_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog="spatialvla-config",
+        description=CONFIG_DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("name", nargs="?", help="config name (omit to list them)")
-    parser.add_argument("--out", default=None, help="folder for resolved copies (default: ~/.cache/spatialvla/configs)")
+    parser.add_argument(
+        "--out", default=None, help="folder for resolved copies (default: ~/.cache/spatialvla/configs)"
+    )
     args = parser.parse_args(argv)
     if args.name is None:
         for stem, path in packaged_configs().items():

@@ -320,7 +320,9 @@ def summary_text(final: dict, target: float = 0.8) -> str:
         if name in ("receding", "ensemble") and rep
     }
     if totals:
-        n = next(iter(final["receding" if "receding" in totals else "ensemble"]["tasks"].values()))["episodes"]
+        n = next(iter(final["receding" if "receding" in totals else "ensemble"]["tasks"].values()))[
+            "episodes"
+        ]
         chunk = sum(_first_n_successes(final["main"], t, n) for t in main)
         others = ", ".join(f"{name} {v}" for name, v in totals.items())
         lines.append(

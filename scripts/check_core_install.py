@@ -62,8 +62,15 @@ def main(argv=None) -> int:
         run([str(py), "-m", "pip", "install", "-q", args.torch])
         run([str(py), "-m", "pip", "install", "-q", str(ROOT)])
     installed = sorted(run([str(py), "-m", "pip", "list", "--format=freeze"]).split())
-    probe = json.loads(run([str(py), "-c", PROBE, args.checkpoint, json.dumps(EXTRA_MODULES)]).splitlines()[-1])
-    result = {"venv": args.venv, "installed": installed, **probe, "seconds": round(time.perf_counter() - t0, 1)}
+    probe = json.loads(
+        run([str(py), "-c", PROBE, args.checkpoint, json.dumps(EXTRA_MODULES)]).splitlines()[-1]
+    )
+    result = {
+        "venv": args.venv,
+        "installed": installed,
+        **probe,
+        "seconds": round(time.perf_counter() - t0, 1),
+    }
     print(json.dumps(result, indent=1))
     ok = probe["finite"] and not probe["extra_modules_present"]
     return 0 if ok else 1

@@ -57,7 +57,9 @@ def test_convert_round_trips_every_feature(tmp_path):
     assert depth_mm[0, 0, 0] == 0  # NaN -> invalid
     K = ds.column("observation.intrinsic")
     assert K.shape == (13, 3, 3) and np.all(K == episodes[0]["intrinsic"])
-    np.testing.assert_array_equal(ds.column("observation.state"), np.concatenate([e["state"] for e in episodes]))
+    np.testing.assert_array_equal(
+        ds.column("observation.state"), np.concatenate([e["state"] for e in episodes])
+    )
     frame = ds.get_frame(6, ["observation.images.image"])["observation.images.image"]
     assert frame.shape == (24, 32, 3)
     # lossy video: the decoded frame is close to the source on average (random pixels are the worst case)
@@ -135,6 +137,10 @@ def test_cli_synthetic_then_info_json(tmp_path, capsys):
     with pytest.raises(FileNotFoundError, match="is not a LeRobot v3 dataset"):
         dataset_info(tmp_path)
     text = subprocess.run(
-        [sys.executable, "-m", "spatialvla.train.dataset_cli", "info", str(out)], capture_output=True, text=True
+        [sys.executable, "-m", "spatialvla.train.dataset_cli", "info", str(out)],
+        capture_output=True,
+        text=True,
     )
-    assert text.returncode == 0 and "<- depth" in text.stdout and "--depth_key observation.depth" in text.stdout
+    assert (
+        text.returncode == 0 and "<- depth" in text.stdout and "--depth_key observation.depth" in text.stdout
+    )

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import re
-import tomllib
 from pathlib import Path
 
 import pytest
+import tomllib
 
 from spatialvla import extras
 
@@ -18,7 +18,11 @@ def test_require_extra_names_the_extra_and_the_missing_modules(monkeypatch):
     with pytest.raises(ImportError) as err:
         extras.require_extra("plot", "spatialvla-grids' grids.png")
     msg = str(err.value)
-    assert "[plot] extra" in msg and "missing: no_such_module_xyz" in msg and "pip install 'spatialvla[plot]'" in msg
+    assert (
+        "[plot] extra" in msg
+        and "missing: no_such_module_xyz" in msg
+        and "pip install 'spatialvla[plot]'" in msg
+    )
     assert "matplotlib" not in msg.split("missing:")[1]  # installed modules are not listed as missing
     with pytest.raises(ValueError, match="unknown extra 'gpu'"):
         extras.missing_modules("gpu")

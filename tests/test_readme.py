@@ -15,7 +15,9 @@ from pathlib import Path
 import pytest
 
 README = Path(__file__).resolve().parents[1] / "README.md"
-BLOCK = re.compile(r"(?:<!-- readme-test: (?P<marker>[^\n]*?) -->\n)?```(?P<lang>bash|python)\n(?P<body>.*?)```", re.S)
+BLOCK = re.compile(
+    r"(?:<!-- readme-test: (?P<marker>[^\n]*?) -->\n)?```(?P<lang>bash|python)\n(?P<body>.*?)```", re.S
+)
 
 
 def readme_blocks() -> list[tuple[str | None, str, str]]:
@@ -45,7 +47,12 @@ def test_readme_pipeline_then_python_snippets(tmp_path):
     assert "--depth_key observation.depth" in run.stdout  # spatialvla-dataset info's advice
     for path in ("stats/statistics.json", "grids/bin_policy.json", "runs/tiny/checkpoint-20", "runs/merged"):
         assert (tmp_path / path).exists(), path
-    code = block("predict") + "\n" + block("policy") + "\nprint('ACTION', action.shape, bool(np.isfinite(action).all()))\n"
+    code = (
+        block("predict")
+        + "\n"
+        + block("policy")
+        + "\nprint('ACTION', action.shape, bool(np.isfinite(action).all()))\n"
+    )
     run = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True,
                          timeout=300)  # fmt: skip
     assert run.returncode == 0, run.stderr[-3000:]

@@ -54,7 +54,9 @@ def test_pretrain_takes_the_statistics_and_grids_files(files, tmp_path):
     assert processor.action_tokenizer == expected
     # without the files: statistics computed from the data, grids fitted with --min_sigma (default 0.5)
     _, fresh = _build(files)
-    assert fresh.statistics["robot"]["action"]["q99"][0] == pytest.approx(stats["robot"]["action"]["q99"][0] - 0.25)
+    assert fresh.statistics["robot"]["action"]["q99"][0] == pytest.approx(
+        stats["robot"]["action"]["q99"][0] - 0.25
+    )
     assert fresh.action_tokenizer != expected
 
 
@@ -65,9 +67,10 @@ def test_grid_choice_builds_that_tokenizer(files, grid):
     if grid == "linear256":
         assert isinstance(tok, LinearActionTokenizer) and tok.tokens_per_step == 7 and tok.vocab_size == 256
     else:
-        assert isinstance(tok, SpatialActionTokenizer) and tok.num_bins == SpatialActionTokenizer.uniform(
-            TINY_NUM_BINS
-        ).num_bins
+        assert (
+            isinstance(tok, SpatialActionTokenizer)
+            and tok.num_bins == SpatialActionTokenizer.uniform(TINY_NUM_BINS).num_bins
+        )
         if grid == "uniform":
             assert tok == SpatialActionTokenizer.uniform(TINY_NUM_BINS)
         else:  # equal-mass bins: roll's inner edges are the quartiles of the data's normalised roll
@@ -106,9 +109,15 @@ def test_help_begins_with_our_grouped_options():
     import subprocess
     import sys
 
-    for module, first_group in [("pretrain", "model (spatialvla):"), ("finetune", "fine-tuning (spatialvla):")]:
+    for module, first_group in [
+        ("pretrain", "model (spatialvla):"),
+        ("finetune", "fine-tuning (spatialvla):"),
+    ]:
         text = subprocess.run(
-            [sys.executable, "-m", f"spatialvla.train.{module}", "--help"], capture_output=True, text=True, check=True
+            [sys.executable, "-m", f"spatialvla.train.{module}", "--help"],
+            capture_output=True,
+            text=True,
+            check=True,
         ).stdout
         ours = [text.index(first_group), text.index("data (spatialvla):")]
         trainer = text.index("Trainer (transformers.TrainingArguments):")
@@ -150,4 +159,8 @@ def test_resume_honours_new_logging_and_saving_steps(files):
     state = json.loads((out / "checkpoint-8" / "trainer_state.json").read_text())
     logged = [r["step"] for r in state["log_history"] if "loss" in r]
     assert logged == [4, 5, 6, 7, 8]  # every step after the resume, as the new command line says
-    assert sorted(p.name for p in out.glob("checkpoint-*")) == ["checkpoint-4", "checkpoint-6", "checkpoint-8"]
+    assert sorted(p.name for p in out.glob("checkpoint-*")) == [
+        "checkpoint-4",
+        "checkpoint-6",
+        "checkpoint-8",
+    ]

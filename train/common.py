@@ -139,7 +139,9 @@ class ModelArguments:
     )
     grids: str | None = field(
         default=None,
-        metadata={"help": "bin_policy.json written by spatialvla-grids: use these grids instead of fitting (--grid)"},
+        metadata={
+            "help": "bin_policy.json written by spatialvla-grids: use these grids instead of fitting (--grid)"
+        },
     )
 
 
@@ -300,7 +302,9 @@ def load_grids_file(path: str | os.PathLike) -> SpatialActionTokenizer:
         raise FileNotFoundError(f"--grids: {path} does not exist")
     record = json.loads(path.read_text())
     if not isinstance(record, dict) or "bin_policy" not in record:
-        raise ValueError(f"--grids {path}: expected bin_policy.json as written by spatialvla-grids (a 'bin_policy' entry)")
+        raise ValueError(
+            f"--grids {path}: expected bin_policy.json as written by spatialvla-grids (a 'bin_policy' entry)"
+        )
     return SpatialActionTokenizer.from_bin_policy(
         record["bin_policy"], use_spherical=bool(record.get("use_spherical", True))
     )
@@ -428,7 +432,9 @@ class RunArgumentsCallback(TrainerCallback):
 DEFAULT_LOGGING_STEPS = 10
 
 
-def parse_training_cli(dataclass_types: tuple, argv: Sequence[str] | None, prog: str, description: str | None = None):
+def parse_training_cli(
+    dataclass_types: tuple, argv: Sequence[str] | None, prog: str, description: str | None = None
+):
     """Parse (our dataclasses..., TrainingArguments) with our groups first in ``--help``.
 
     Our dataclasses carry ``_argument_group_name``; the Trainer's options follow in their own group. A run

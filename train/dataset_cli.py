@@ -79,12 +79,18 @@ def load_npz_episode(path: str | Path) -> dict[str, Any]:
     if length == 0:
         raise ValueError(f"{path.name}: empty episode (0 frames)")
     if action.shape != (length, 7) or not np.issubdtype(action.dtype, np.floating):
-        raise ValueError(f"{path.name}: action must be ({length}, 7) float, got {action.shape} {action.dtype}")
+        raise ValueError(
+            f"{path.name}: action must be ({length}, 7) float, got {action.shape} {action.dtype}"
+        )
     _finite_or_raise(action, f"{path.name}: action")
     instruction = data["instruction"]
     if instruction.ndim != 0 or instruction.dtype.kind != "U" or not str(instruction).strip():
         raise ValueError(f"{path.name}: instruction must be a non-empty string, got {instruction!r}")
-    out: dict[str, Any] = {"image": image, "action": action.astype(np.float32), "instruction": str(instruction)}
+    out: dict[str, Any] = {
+        "image": image,
+        "action": action.astype(np.float32),
+        "instruction": str(instruction),
+    }
     if "depth_m" in data and "depth_mm" in data:
         raise ValueError(f"{path.name}: give depth_m (metres) or depth_mm (uint16 millimetres), not both")
     if "depth_m" in data or "depth_mm" in data:
@@ -107,10 +113,14 @@ def _depth_mm(data: dict[str, np.ndarray], name: str, shape: tuple[int, int, int
         raise ValueError(f"{name}: {key} must be {shape} like the image, got {depth.shape}")
     if key == "depth_mm":
         if depth.dtype != np.uint16:
-            raise ValueError(f"{name}: depth_mm must be uint16 millimetres, got {depth.dtype}; use depth_m for metres")
+            raise ValueError(
+                f"{name}: depth_mm must be uint16 millimetres, got {depth.dtype}; use depth_m for metres"
+            )
         return depth
     if not np.issubdtype(depth.dtype, np.floating):
-        raise ValueError(f"{name}: depth_m must be float metres, got {depth.dtype}; use depth_mm for uint16 mm")
+        raise ValueError(
+            f"{name}: depth_m must be float metres, got {depth.dtype}; use depth_mm for uint16 mm"
+        )
     if np.isinf(depth).any() or (depth < 0).any():
         raise ValueError(f"{name}: depth_m has negative or infinite values (0 or NaN mark invalid pixels)")
     if np.nanmax(depth, initial=0.0) > 65.535:
@@ -134,7 +144,11 @@ def _features(first: dict[str, Any]) -> dict[str, dict]:
     h, w = first["image"].shape[1:3]
     features: dict[str, dict] = {
         IMAGE_KEY: {"dtype": "video", "shape": [h, w, 3], "names": ["height", "width", "channels"]},
-        "action": {"dtype": "float32", "shape": [7], "names": ["x", "y", "z", "roll", "pitch", "yaw", "gripper"]},
+        "action": {
+            "dtype": "float32",
+            "shape": [7],
+            "names": ["x", "y", "z", "roll", "pitch", "yaw", "gripper"],
+        },
     }
     if "depth_mm" in first:
         features[DEPTH_KEY] = {"dtype": "uint16", "shape": [h, w], "names": ["height", "width"]}
@@ -154,16 +168,27 @@ def _frames(episode: dict[str, Any]) -> dict[str, np.ndarray]:
 
 
 def _same_layout(first: dict[str, Any], ep: dict[str, Any], name: str) -> None:
-    keys_a, keys_b = sorted(k for k in first if k != "instruction"), sorted(k for k in ep if k != "instruction")
+    keys_a, keys_b = (
+        sorted(k for k in first if k != "instruction"),
+        sorted(k for k in ep if k != "instruction"),
+    )
     if keys_a != keys_b:
-        raise ValueError(f"{name}: keys {keys_b} differ from the first episode's {keys_a}; every episode needs the same")
+        raise ValueError(
+            f"{name}: keys {keys_b} differ from the first episode's {keys_a}; every episode needs the same"
+        )
     for k in keys_a:
         if first[k].shape[1:] != ep[k].shape[1:]:
-            raise ValueError(f"{name}: {k} frame shape {ep[k].shape[1:]} differs from the first episode's {first[k].shape[1:]}")
+            raise ValueError(
+                f"{name}: {k} frame shape {ep[k].shape[1:]} differs from the first episode's {first[k].shape[1:]}"
+            )
 
 
 def convert_npz_folder(
-    src: str | Path, out: str | Path, fps: int | None = None, robot_type: str | None = None, overwrite: bool = False,
+    src: str | Path,
+    out: str | Path,
+    fps: int | None = None,
+    robot_type: str | None = None,
+    overwrite: bool = False,
     progress: bool = True,
 ) -> Path:
     """Convert ``src/*.npz`` (layout in the module docstring) to a LeRobot v3 dataset at ``out``."""
@@ -178,13 +203,15 @@ def convert_npz_folder(
     meta = json.loads((src / "meta.json").read_text()) if (src / "meta.json").exists() else {}
     fps = int(fps or meta.get("fps") or 0)
     if fps <= 0:
-        raise ValueError("convert: the frame rate is unknown; pass --fps or put {\"fps\": N} in SRC/meta.json")
+        raise ValueError('convert: the frame rate is unknown; pass --fps or put {"fps": N} in SRC/meta.json')
     if (out / "meta" / "info.json").exists() and not overwrite:
         raise FileExistsError(f"{out} already holds a dataset; pass --overwrite to replace it")
     if out.exists():
         shutil.rmtree(out)
     first = load_npz_episode(files[0])
-    writer = LeRobotWriter(out, fps, _features(first), robot_type=robot_type or meta.get("robot_type", "unknown"))
+    writer = LeRobotWriter(
+        out, fps, _features(first), robot_type=robot_type or meta.get("robot_type", "unknown")
+    )
     for path in tqdm(files, desc="convert", unit="ep", disable=not progress):
         episode = first if path == files[0] else load_npz_episode(path)
         _same_layout(first, episode, path.name)
@@ -196,8 +223,10 @@ def convert_npz_folder(
 def _looks_like_depth(name: str, ft: dict, image_hw: list[tuple[int, int]]) -> bool:
     shape = tuple(ft.get("shape", ()))
     two_d = len(shape) == 2 and ft.get("dtype") in ("uint16", "float32", "float16", "float64")
-    return "depth" in name.lower() and (two_d or ft.get("dtype") in ("video", "image")) or (
-        two_d and shape in image_hw and ft.get("dtype") == "uint16"
+    return (
+        "depth" in name.lower()
+        and (two_d or ft.get("dtype") in ("video", "image"))
+        or (two_d and shape in image_hw and ft.get("dtype") == "uint16")
     )
 
 
@@ -216,7 +245,9 @@ def dataset_info(root: str | Path) -> dict[str, Any]:
     image_hw = [tuple(features[k]["shape"][:2]) for k in images]
     depth = [k for k, f in features.items() if _looks_like_depth(k, f, image_hw)]
     intrinsics = [
-        k for k, f in features.items() if tuple(f.get("shape", ())) == (3, 3) and "float" in str(f.get("dtype"))
+        k
+        for k, f in features.items()
+        if tuple(f.get("shape", ())) == (3, 3) and "float" in str(f.get("dtype"))
     ]
     rgb = [k for k in images if k not in depth]
     stats_path = root / "meta" / "stats.json"

@@ -52,14 +52,18 @@ class FinetuneArguments:
     _argument_group_name = "fine-tuning (spatialvla)"
     model: str = field(metadata={"help": "SpatialVLA checkpoint folder to fine-tune"})
     full: bool = field(default=False, metadata={"help": "full fine-tuning instead of LoRA"})
-    lora_r: int = field(default=32, metadata={"help": "LoRA rank of the SigLIP / projector / Gemma2 linear layers"})
+    lora_r: int = field(
+        default=32, metadata={"help": "LoRA rank of the SigLIP / projector / Gemma2 linear layers"}
+    )
     lora_alpha: int = field(default=32, metadata={"help": "LoRA scaling alpha (update scale alpha / r)"})
     lora_dropout: float = field(default=0.0, metadata={"help": "dropout on the LoRA branch"})
     adapt_grids: bool = field(default=False, metadata={"help": "spatial embedding adaptation (SPEC 5)"})
     min_sigma: float = field(default=0.0, metadata={"help": "sigma floor of the re-fitted grids"})
     grids: str | None = field(
         default=None,
-        metadata={"help": "with --adapt_grids: adapt to this spatialvla-grids bin_policy.json instead of re-fitting"},
+        metadata={
+            "help": "with --adapt_grids: adapt to this spatialvla-grids bin_policy.json instead of re-fitting"
+        },
     )
 
 
