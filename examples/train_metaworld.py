@@ -43,6 +43,7 @@ COLLECT = {
     "crop": (0.14, 0.28, 0.68, 0.68),
     "max_steps": 200,
 }
+VISION_CHECK_TASKS = ["reach", "push"]
 CURVE_SEED, FINAL_SEED = 1, 0
 FINAL_FOLDERS = {"main": "chunk", "blank": "blank", "receding": "receding", "ensemble": "ensemble"}
 DATASET_KEY = "metaworld"
@@ -214,19 +215,20 @@ def stage_curve(work: Path, train_dir: Path, episodes: int, every: int) -> list[
 def stage_final(work: Path, policy: Path, episodes: int, compare_episodes: int, names: list[str]) -> dict:
     """The shipped setting (chunk execution) on ``episodes`` per task; the vision check (``--blank-image``)
     and the other chunk executions on ``compare_episodes`` per task (the first configurations of the same
-    held-out list). ``names``: which of main / blank / receding / ensemble to run (cached per run)."""
+    held-out list). ``names``: which of main / blank / receding / ensemble to run (cached per run). The
+    vision check runs on the tasks whose goal or object moves in the image (reach, push)."""
     write_camera(policy)
     final = work / "final"
     runs = {
-        "main": (episodes, ["--videos", "2"]),
-        "blank": (compare_episodes, ["--blank-image", "--videos", "1"]),
-        "receding": (compare_episodes, ["--execution", "receding", "--videos", "0"]),
-        "ensemble": (compare_episodes, ["--execution", "ensemble", "--videos", "0"]),
+        "main": (TASKS, episodes, ["--videos", "2"]),
+        "blank": (VISION_CHECK_TASKS, compare_episodes, ["--blank-image", "--videos", "1"]),
+        "receding": (TASKS, compare_episodes, ["--execution", "receding", "--videos", "0"]),
+        "ensemble": (TASKS, compare_episodes, ["--execution", "ensemble", "--videos", "0"]),
     }
     out = {}
     for name in names:
-        n, extra = runs[name]
-        out[name] = cached_eval(policy, TASKS, n, FINAL_SEED, final / FINAL_FOLDERS[name], *extra)
+        tasks, n, extra = runs[name]
+        out[name] = cached_eval(policy, tasks, n, FINAL_SEED, final / FINAL_FOLDERS[name], *extra)
     return out
 
 
@@ -418,12 +420,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0, help="training seed")
     p.add_argument("--threads", type=int, default=1, help="OMP threads of the training process")
     p.add_argument("--curve-episodes", type=int, default=6, help="held-out episodes per task and checkpoint")
-    p.add_argument("--curve-every", type=int, default=2000, help="evaluate checkpoints at multiples of this")
+    p.add_argument("--curve-every", type=int, default=3000, help="evaluate checkpoints at multiples of this")
     p.add_argument("--final-episodes", type=int, default=50, help="held-out episodes per task, final model")
     p.add_argument(
         "--compare-episodes", type=int, default=20, help="per task, for the other chunk executions"
     )
-    p.add_argument("--final-runs", nargs="+", default=list(FINAL_FOLDERS), choices=list(FINAL_FOLDERS))
+    p.add_argument(
+        "--final-runs",
+        nargs="+",
+        default=["main", "blank", "receding"],
+        choices=list(FINAL_FOLDERS),
+        help="main: the shipped setting; blank: the vision check; receding / ensemble: chunk-execution comparisons",
+    )
     p.add_argument("--export", default=str(DEFAULT_EXPORT), help="Hub folder to write")
     p.add_argument(
         "--stages",
