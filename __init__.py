@@ -17,7 +17,6 @@ _EXPORTS = {
     "ActionSlotLogitsProcessor": "modeling_spatialvla",
     "backproject_patches": "ego3d",
     "Ego3DPositionEncoding": "ego3d",
-    "ZoeDepthEstimator": "ego3d",
     "scale_intrinsics": "ego3d",
     "crop_intrinsics": "ego3d",
     "random_resized_crop_intrinsics": "ego3d",

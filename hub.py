@@ -11,7 +11,19 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-__all__ = ["render_model_card", "save_hub_folder", "slot_summary"]
+__all__ = ["HUB_FILES", "render_model_card", "save_hub_folder", "slot_summary"]
+
+#: The ``trust_remote_code`` files a saved checkpoint folder holds. ``save_pretrained`` copies each defining
+#: module and, recursively, its relative imports; these import each other only relatively.
+HUB_FILES = (
+    "configuration_spatialvla.py",
+    "modeling_spatialvla.py",
+    "processing_spatialvla.py",
+    "action_tokenizer.py",
+    "ego3d.py",
+    "depth_zoe.py",
+    "validation.py",
+)
 
 _CARD_TEMPLATE = """---
 library_name: transformers
@@ -58,6 +70,23 @@ actions = out.actions  # (1, {chunk}, 7) un-normalised; out.action_token_ids: (1
 
 With an RGB-D camera pass `depth=[depth_m]` (metres, same size as the image) and `intrinsic=[K]`
 (3x3 for the original image size) to the processor: the built-in ZoeDepth is then not run.
+
+## transformers conventions and the deviations from them
+
+The model composes transformers' own `SiglipVisionModel`, `Gemma2ForCausalLM` and `ZoeDepthForDepthEstimation`.
+Outputs follow the 5.x multimodal convention (`attentions`, `hidden_states`, `image_outputs`, `cache`; flags and
+`return_dict` from the keyword or the config) and `get_image_features(pixel_values, intrinsic, depth)` returns a
+`BaseModelOutputWithPooling`. Three deliberate deviations, each for the released numerics or files:
+
+- **Action-token rows of `inputs_embeds`** come from the separate `spatial_embed_tokens` table (the text table
+  is frozen in pre-training), so build `inputs_embeds` with `model.embed_inputs(input_ids, image_features)`,
+  not `model.get_input_embeddings()(input_ids)`. The output head is never tied to the text embedding.
+- **Eager attention by default**: Gemma2 softcaps its attention logits and the model passes explicit 4D masks
+  (one causal mask for training and inference); SigLIP and ZoeDepth default to eager as well, which
+  reproduces the released numbers bit for bit (`attn_implementation={{"vision_config": "sdpa"}}` for speed).
+- **Flat weight layout** (`vision_tower.*`, `multi_modal_projector.*`, `language_model.model.*`,
+  `language_model.lm_head.*`, `vision_zoe_model.*`, ...) as in the released checkpoints, which therefore load
+  unchanged (the 4.47 ZoeDepth names are mapped on load and written back on save).
 
 ## Provenance
 
@@ -164,6 +193,6 @@ def _check_auto_maps(folder: Path) -> None:
         missing.append("AutoProcessor")
     if missing:
         raise RuntimeError(f"saved folder {folder} lacks auto_map entries {missing}")
-    for name in ("configuration_spatialvla.py", "modeling_spatialvla.py", "processing_spatialvla.py"):
-        if not (folder / name).exists():
-            raise RuntimeError(f"saved folder {folder} lacks the Hub file {name}")
+    missing_files = [name for name in HUB_FILES if not (folder / name).exists()]
+    if missing_files:
+        raise RuntimeError(f"saved folder {folder} lacks the Hub file(s) {missing_files}")

@@ -16,7 +16,7 @@ Composed of transformers' own ``SiglipVisionModel``, ``Gemma2ForCausalLM`` and
 
 Decisions:
 
-* weights: the 4.47 ZoeDepth/BEiT names (``ego3d.ZOEDEPTH_KEY_MAPPING``) are registered with
+* weights: the 4.47 ZoeDepth/BEiT names (``depth_zoe.ZOEDEPTH_KEY_MAPPING``) are registered with
   ``register_checkpoint_conversion_mapping`` for this class; ``save_pretrained`` applies the reverse, so
   checkpoints are written in the released layout (and ``auto_map`` + the Hub files are written/copied);
 * attention: Gemma2 eager (softcapping); SigLIP and BEiT default to eager too, which reproduces the
@@ -26,6 +26,11 @@ Decisions:
   of slot ``j % k`` of the output head (:class:`SlotHead`); ``generate()`` also works (image inputs only
   at prefill, positions always from the mask) and :class:`ActionSlotLogitsProcessor` gives it the same
   constraint and the same tokens;
+* transformers conventions: ``forward`` returns the library's multimodal causal-LM output (``attentions``,
+  ``hidden_states``, ``image_outputs``, ``cache``; flags and ``return_dict`` from the keyword or the config),
+  ``get_image_features`` a ``BaseModelOutputWithPooling``; the deliberate deviations (action-token rows of
+  ``inputs_embeds``, eager default, flat released weight layout) are in docs/ARCHITECTURE.md and every model
+  card;
 * action-token layout: one :class:`~action_tokenizer.ActionTokenLayout`, from ``predict_action(layout=)``,
   else the processor (passed or attached; checked against the config), else ``config.action_token_layout``
   (released files: taken at load from the folder's ``processor_config.json``), else the released split
@@ -60,17 +65,18 @@ from transformers import (
     ZoeDepthForDepthEstimation,
 )
 from transformers import initialization as hf_init
-from transformers.modeling_outputs import ModelOutput
+from transformers.modeling_outputs import (
+    BaseModelOutputWithPooling,
+    ModelOutput,
+    MultimodalCausalLMOutputWithPast,
+)
+from transformers.utils import can_return_tuple
+from transformers.utils.deprecation import deprecate_kwarg
 
 from .action_tokenizer import ActionTokenLayout, build_action_tokenizer
 from .configuration_spatialvla import SpatialVLAConfig
-from .ego3d import (
-    ZOEDEPTH_KEY_MAPPING,
-    Ego3DPositionEncoding,
-    backproject_patches,
-    estimate_depth,
-    validate_intrinsics,
-)
+from .depth_zoe import ZOEDEPTH_KEY_MAPPING, estimate_depth
+from .ego3d import Ego3DPositionEncoding, backproject_patches, validate_intrinsics
 from .validation import check_weights_folder, describe, folder_listing, local_folder, positive_int
 
 #: tolerance of the [0, 1] pixel range check (bf16 rounding of the processor's values stays inside)
@@ -83,6 +89,7 @@ __all__ = [
     "SlotHead",
     "SpatialVLAActionOutput",
     "SpatialVLACausalLMOutputWithPast",
+    "SpatialVLAImageOutput",
     "SpatialVLAForConditionalGeneration",
     "SpatialVLAMultiModalProjector",
     "SpatialVLAPreTrainedModel",
@@ -115,26 +122,45 @@ _register_key_mapping()
 
 
 @dataclass
-class SpatialVLACausalLMOutputWithPast(ModelOutput):
-    """Output of :meth:`SpatialVLAForConditionalGeneration.forward`.
+class SpatialVLAImageOutput(BaseModelOutputWithPooling):
+    """Output of :meth:`SpatialVLAForConditionalGeneration.get_image_features` (the 5.x VLM convention:
+    the vision tower's output, with the projected features as ``pooler_output``).
+
+    Attributes:
+        last_hidden_state: ``(B, N, vision hidden)`` SigLIP output (before the Ego3D position embedding).
+        pooler_output: ``(B, N, projection_dim)`` image features as they enter the language model:
+            ``projector(SigLIP + Ego3D) / sqrt(text hidden)`` (the released 4.47 PaliGemma scaling; the
+            embedding normaliser multiplies it back in :meth:`~SpatialVLAForConditionalGeneration.embed_inputs`).
+        hidden_states / attentions: SigLIP's, with ``output_hidden_states`` / ``output_attentions``.
+        depth: ``(B, 1, S, S)`` float32 metres used for the Ego3D encoding (the sensor's, or ZoeDepth's).
+    """
+
+    depth: torch.FloatTensor | None = None
+
+
+@dataclass
+class SpatialVLACausalLMOutputWithPast(MultimodalCausalLMOutputWithPast):
+    """Output of :meth:`SpatialVLAForConditionalGeneration.forward` (transformers' multimodal causal-LM output).
 
     Attributes:
         loss: scalar CE over the supervised (``labels != -100``, shifted) positions.
         logits: ``(B, L_kept, V)`` softcapped logits; with ``labels`` and ``logits_to_keep=None`` only the
             supervised positions, packed ``(N_supervised, V)`` in batch-major order.
-        cache / past_key_values: the KV cache (same object; ``cache`` is the transformers 5 name).
-        hidden_states: per-layer hidden states when requested.
-        image_features: ``(B, 256, hidden)`` projected image features divided by sqrt(hidden) (released).
-        depth: ``(B, 1, 224, 224)`` depth in metres used for the Ego3D encoding.
+        cache: the KV cache (``past_key_values`` is the library's deprecated alias, with its warning).
+        hidden_states / attentions: Gemma2's per-layer hidden states / attention weights, with
+            ``output_hidden_states`` / ``output_attentions`` (keyword, else the config's flag).
+        image_outputs: :class:`SpatialVLAImageOutput` of the images (None without ``pixel_values``).
     """
 
-    loss: torch.FloatTensor | None = None
-    logits: torch.FloatTensor | None = None
-    cache: Any | None = None
-    past_key_values: Any | None = None
-    hidden_states: tuple[torch.FloatTensor, ...] | None = None
-    image_features: torch.FloatTensor | None = None
-    depth: torch.FloatTensor | None = None
+    @property
+    def image_features(self) -> torch.FloatTensor | None:
+        """``image_outputs.pooler_output``: ``(B, N, projection_dim)`` image features / sqrt(hidden) (released)."""
+        return None if self.image_outputs is None else self.image_outputs.pooler_output
+
+    @property
+    def depth(self) -> torch.FloatTensor | None:
+        """``image_outputs.depth``: ``(B, 1, S, S)`` metres used for the Ego3D encoding."""
+        return None if self.image_outputs is None else self.image_outputs.depth
 
 
 @dataclass
@@ -292,11 +318,13 @@ class SpatialVLAPreTrainedModel(PreTrainedModel):
     _supports_flex_attn = False
 
     def _init_weights(self, module: nn.Module) -> None:
-        """Init of our own leaf modules (sub-models init themselves): N(0, 0.02) spatial table and projector,
-        Ego3D MLP xavier-uniform with gain 0.01 and zero biases (the released init).
+        """Init of the modules that belong to no sub-model (SigLIP, Gemma2 and ZoeDepth init their own, see
+        :meth:`initialize_weights`): N(0, ``text_config.initializer_range``) spatial table and projector (zero
+        bias), Ego3D MLP xavier-uniform with gain 0.01 and zero biases, LayerNorm 1 / 0 (the released init);
+        any other module (e.g. a new table made by ``resize_token_embeddings``) the library's generic init.
 
-        Matched on the leaf modules themselves: for remote code, transformers skips parameter-less
-        container modules."""
+        Only ``transformers.initialization`` functions are used: they skip parameters already loaded or
+        initialised (``_is_hf_initialized``)."""
         std = self.config.text_config.initializer_range
         ego3d = getattr(self, "position_embedding_3d", None)
         ego3d_layers = list(ego3d.position_embedding_head) if ego3d is not None else []
@@ -313,6 +341,62 @@ class SpatialVLAPreTrainedModel(PreTrainedModel):
             hf_init.zeros_(module.bias)
         elif module is getattr(self, "spatial_embed_tokens", None):
             hf_init.normal_(module.weight, mean=0.0, std=std)
+        else:
+            super()._init_weights(module)
+
+    @torch.no_grad()
+    def initialize_weights(self) -> None:
+        """Give every module the init of the model that owns it, whether its weights are new or missing from a
+        checkpoint: sub-models (SigLIP, Gemma2, ZoeDepth and its BEiT backbone) their own ``_init_weights``,
+        everything else ours; parameters already loaded or initialised are kept.
+
+        This is the library's dispatch (``PreTrainedModel.initialize_weights``) with one difference: for a
+        custom-code class the library skips every parameter-less container module (a guard for remote code
+        whose ``_init_weights`` bypasses ``transformers.initialization``), which would drop e.g. SigLIP's
+        xavier init of its attention / MLP layers for missing weights (generic init instead: fc1 std 0.20 vs
+        0.14 at the tiny size). Our ``_init_weights`` only uses the flag-aware ``transformers.initialization``
+        functions, so the guard is not needed and a loaded model with missing weights is initialised exactly
+        as a new one.
+        """
+        with hf_init.guard_torch_init_functions():
+            _dispatch_init(self, self._initialize_weights)
+
+
+def _dispatch_init(module: nn.Module, init_fn) -> None:
+    """Children first, each sub-model (``PreTrainedModel``) with its own ``_initialize_weights``, then
+    ``init_fn(module)`` (``is_custom_code=False``: see ``SpatialVLAPreTrainedModel.initialize_weights``)."""
+    for child in module.children():
+        _dispatch_init(child, child._initialize_weights if isinstance(child, PreTrainedModel) else init_fn)
+    init_fn(module, False)
+
+
+def _output_cache(outputs):
+    """The KV cache of a decoder output: ``cache`` (transformers >= 5.2x) or ``past_key_values``, read
+    without the deprecated alias."""
+    fields = getattr(outputs, "__dataclass_fields__", {})
+    return getattr(outputs, "cache" if "cache" in fields else "past_key_values", None)
+
+
+def _read_json_file(path_or_repo, filename: str, hub_kwargs: dict | None = None) -> dict | None:
+    """``filename`` of a local folder or Hub repo parsed as JSON; None when it has no such file."""
+    if path_or_repo is None or str(path_or_repo) == "":
+        return None
+    folder = Path(path_or_repo)
+    if folder.is_dir():
+        path = folder / filename
+        resolved = str(path) if path.is_file() else None
+    else:
+        from transformers.utils import cached_file
+
+        resolved = cached_file(
+            str(path_or_repo), filename, _raise_exceptions_for_missing_entries=False, **(hub_kwargs or {})
+        )
+    if resolved is None:
+        return None
+    try:
+        return json.loads(Path(resolved).read_text())
+    except ValueError as err:
+        raise ValueError(f"corrupt {resolved}: {err}") from None
 
 
 _LM_CACHE_KW: str | None = None
@@ -336,6 +420,10 @@ class SpatialVLAForConditionalGeneration(SpatialVLAPreTrainedModel, GenerationMi
     _tied_weights_keys: dict[str, str] = {}
 
     def __init__(self, config: SpatialVLAConfig):
+        if config._attn_implementation is None:
+            # nothing requested: eager, the released numerics (see below); the top-level value is what the
+            # library reports and checks (e.g. config.output_attentions=True needs eager); sub-configs untouched
+            config._attn_implementation = {"": "eager"}
         super().__init__(config)
         text_cfg = config.text_config
         if text_cfg._attn_implementation == "sdpa":  # only an explicit request arrives here as "sdpa"
@@ -439,6 +527,81 @@ class SpatialVLAForConditionalGeneration(SpatialVLAPreTrainedModel, GenerationMi
             zoe.eval()  # a frozen depth model never runs in train mode (no dropout/BN updates)
         return self
 
+    # ------------------------------------------------------------------ action grids (post-training)
+    @torch.no_grad()
+    def regrid_action_tokens(self, old_tokenizer, new_tokenizer) -> None:
+        """Spatial embedding adaptation (SPEC 5), in place: both action-token tables from grids ``old_tokenizer``
+        to ``new_tokenizer`` (``SpatialActionTokenizer`` s with this model's ``spatial_token_num`` tokens).
+
+        The input rows (``spatial_embed_tokens`` ``(V, hidden)``) and the output-head rows of the action tokens
+        (``lm_head.weight[begin : begin + V]``) become ``old_tokenizer.adapt_embeddings(new_tokenizer, rows)``:
+        trilinear interpolation at the new cells' centroids. Deterministic, so a LoRA adapter stores only the
+        trained input table and the head rows are redone at load (:meth:`load_adapter`,
+        ``train/merge_lora.py``) exactly as ``train/finetune.py --adapt_grids`` did before training.
+        """
+        n = int(self.config.spatial_token_num)
+        for side, tokenizer in (("old", old_tokenizer), ("new", new_tokenizer)):
+            if int(tokenizer.vocab_size) != n:
+                raise ValueError(
+                    f"the {side} grids have {tokenizer.vocab_size} action tokens, the model {n} "
+                    "(config.spatial_token_num): re-gridding keeps the number of action tokens"
+                )
+        table = self.spatial_embed_tokens.weight
+        table.copy_(old_tokenizer.adapt_embeddings(new_tokenizer, table))
+        head = self.get_output_embeddings().weight
+        rows = slice(self.config.action_token_begin_idx, self.config.action_token_begin_idx + n)
+        head[rows] = old_tokenizer.adapt_embeddings(new_tokenizer, head[rows])
+        self._action_row_grids = (new_tokenizer.bin_policy, dict(new_tokenizer.action_config))
+
+    def adopt_adapter_grids(self, adapter: str | os.PathLike, **hub_kwargs) -> bool:
+        """Before loading a LoRA ``adapter`` folder of ``train/finetune.py``: re-grid this model's action rows
+        (:meth:`regrid_action_tokens`) when the adapter was trained on other grids; returns whether it did.
+
+        The adapter's grids are the ``bin_policy`` of its ``processor_config.json``; this model's are those of
+        its last :meth:`regrid_action_tokens`, else those of the ``processor_config.json`` of the folder it was
+        loaded from (``name_or_path``). Raises ``ValueError`` (saying to merge the run instead) when the
+        adapter has other grids and this model's cannot be found; warns when the adapter folder has no grids.
+        """
+        adapter_proc = _read_json_file(adapter, "processor_config.json", hub_kwargs)
+        if adapter_proc is None or adapter_proc.get("bin_policy") is None:
+            warnings.warn(
+                f"{adapter} has no processor_config.json with a bin_policy: cannot check that this adapter was "
+                "trained on the base model's action grids (a spatialvla.train.finetune output folder has one)",
+                UserWarning,
+                stacklevel=3,
+            )
+            return False
+        current = self.__dict__.get("_action_row_grids")
+        if current is None:
+            base_proc = _read_json_file(self.name_or_path, "processor_config.json", hub_kwargs)
+            if base_proc is None or base_proc.get("bin_policy") is None:
+                raise ValueError(
+                    f"cannot tell which action grids the base model ({self.name_or_path!r}) was trained on (no "
+                    f"processor_config.json with a bin_policy there), so the adapter {adapter} cannot be loaded "
+                    "onto it safely: merge the run instead (python -m spatialvla.train.merge_lora --adapter "
+                    f"{adapter} --base BASE --out MERGED) and load the merged folder"
+                )
+            current = (base_proc["bin_policy"], base_proc.get("action_config"))
+        if current[0] == adapter_proc["bin_policy"]:
+            return False
+        self.regrid_action_tokens(
+            build_action_tokenizer(*current),
+            build_action_tokenizer(adapter_proc["bin_policy"], adapter_proc.get("action_config")),
+        )
+        return True
+
+    def load_adapter(self, peft_model_id: str | None = None, *args, **kwargs):
+        """transformers' ``load_adapter`` (peft) after :meth:`adopt_adapter_grids`.
+
+        ``AutoModel.from_pretrained(lora_dir, trust_remote_code=True)`` loads the base model named in the
+        adapter's ``adapter_config.json`` and calls this, so a run trained with ``--adapt_grids`` loads with its
+        re-gridded output-head rows (its logits equal the merged model's) instead of the base grids' rows.
+        """
+        if peft_model_id is not None:
+            hub = kwargs.get("adapter_kwargs") or {}
+            self.adopt_adapter_grids(peft_model_id, **{k: hub[k] for k in ("revision", "token") if k in hub})
+        return super().load_adapter(peft_model_id, *args, **kwargs)
+
     def trainable_parameter_summary(self) -> dict[str, dict[str, int]]:
         """``{top-level module: {"trainable": n, "total": n}}`` plus ``"all"``."""
         out: dict[str, dict[str, int]] = {}
@@ -460,32 +623,61 @@ class SpatialVLAForConditionalGeneration(SpatialVLAPreTrainedModel, GenerationMi
             raise ValueError("this model has no depth model (use_vision_zoe=False): pass depth= in metres")
         return estimate_depth(self.vision_zoe_model, pixel_values)
 
+    @can_return_tuple
     def get_image_features(
         self,
         pixel_values: torch.Tensor,
-        intrinsic: torch.Tensor,
+        intrinsic: torch.Tensor | None = None,
         depth: torch.Tensor | None = None,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Projected image features and the depth used.
+        output_attentions: bool | None = None,
+        output_hidden_states: bool | None = None,
+        **kwargs,
+    ) -> SpatialVLAImageOutput | tuple:
+        """Image features as transformers 5 VLMs return them, with the camera and depth as extra inputs.
 
         Args:
-            pixel_values: ``(B, 3, 224, 224)`` RGB in [0, 1] (normalised here with mean = std = 0.5).
-            intrinsic: ``(B, 3, 3)`` or ``(3, 3)`` intrinsics scaled to the 224 x 224 input.
-            depth: optional ``(B, 1, 224, 224)`` metres (sensor); ZoeDepth runs only when it is None.
+            pixel_values: ``(B, 3, S, S)`` RGB in [0, 1] (normalised here with mean = std = 0.5).
+            intrinsic: ``(B, 3, 3)`` or ``(3, 3)`` intrinsics scaled to the S x S input (required).
+            depth: optional ``(B, 1, S, S)`` metres (sensor); ZoeDepth runs only when it is None.
+            output_attentions / output_hidden_states: SigLIP's attentions / hidden states (default: the
+                config's flags); ``return_dict=False`` (keyword or config) gives the tuple.
 
         Returns:
-            ``image_features`` ``(B, 256, projection_dim)`` (model dtype) as released:
-            ``projector(SigLIP + Ego3D) / sqrt(text hidden)`` (the 4.47 PaliGemma scaling; the embedding
-            normaliser multiplies it back in :meth:`embed_inputs`), and ``depth`` float32.
+            :class:`SpatialVLAImageOutput`: ``pooler_output`` ``(B, N, projection_dim)`` the features the
+            language model sees (``projector(SigLIP + Ego3D) / sqrt(text hidden)``, released scaling),
+            ``last_hidden_state`` SigLIP's, ``depth`` float32 metres.
         """
+        if kwargs:
+            raise TypeError(
+                f"get_image_features() got unexpected keyword argument(s) {sorted(kwargs)}; accepted: "
+                "pixel_values, intrinsic, depth, output_attentions, output_hidden_states, return_dict"
+            )
         self._check_image_inputs(pixel_values, intrinsic, depth)
-        return self._image_features(pixel_values, intrinsic, depth)
+        return self._image_outputs(
+            pixel_values, intrinsic, depth, *self._output_flags(output_attentions, output_hidden_states)
+        )
 
-    def _image_features(self, pixel_values, intrinsic, depth):
+    def _output_flags(self, output_attentions: bool | None, output_hidden_states: bool | None):
+        """``(output_attentions, output_hidden_states)``: the keywords, else ``config``'s flags."""
+        attentions = self.config.output_attentions if output_attentions is None else output_attentions
+        hidden = self.config.output_hidden_states if output_hidden_states is None else output_hidden_states
+        return bool(attentions), bool(hidden)
+
+    def _image_outputs(
+        self,
+        pixel_values,
+        intrinsic,
+        depth,
+        output_attentions: bool = False,
+        output_hidden_states: bool = False,
+    ) -> SpatialVLAImageOutput:
         """:meth:`get_image_features` after :meth:`_check_image_inputs` (callers that checked already)."""
         vis_dtype = self.vision_tower.get_input_embeddings().weight.dtype
         x = ((pixel_values.to(torch.float32) - 0.5) / 0.5).to(vis_dtype)
-        feats = self.vision_tower(pixel_values=x).last_hidden_state
+        vision = self.vision_tower(
+            pixel_values=x, output_attentions=output_attentions, output_hidden_states=output_hidden_states
+        )
+        feats = vision.last_hidden_state
         if depth is None:
             depth = self.estimate_depth(pixel_values)
         depth = depth.to(device=feats.device, dtype=torch.float32)
@@ -495,9 +687,14 @@ class SpatialVLAForConditionalGeneration(SpatialVLAPreTrainedModel, GenerationMi
             patch_size=self.config.vision_config.patch_size,
             reso=self.config.ego3d_patch_reso,
         )
-        feats = feats + self.position_embedding_3d(points).to(feats.dtype)
-        projected = self.multi_modal_projector(feats)
-        return projected / (self.config.text_config.hidden_size**0.5), depth
+        projected = self.multi_modal_projector(feats + self.position_embedding_3d(points).to(feats.dtype))
+        return SpatialVLAImageOutput(
+            last_hidden_state=feats,
+            pooler_output=projected / (self.config.text_config.hidden_size**0.5),
+            hidden_states=vision.hidden_states,
+            attentions=vision.attentions,
+            depth=depth,
+        )
 
     def _check_image_inputs(self, pixel_values, intrinsic, depth, input_ids=None) -> None:
         """Validate the image inputs (and ``input_ids``) where they enter the model, with one host sync.
@@ -662,8 +859,9 @@ class SpatialVLAForConditionalGeneration(SpatialVLAPreTrainedModel, GenerationMi
         """Released input embeddings ``(B, L, hidden)`` (already multiplied by sqrt(hidden)).
 
         Text rows: Gemma2's scaled embedding; action rows: ``spatial_embed_tokens`` * sqrt(hidden);
-        ``<image>`` rows: ``image_features * normaliser`` (features from :meth:`get_image_features`, already
-        divided by sqrt(hidden)) in order of appearance.
+        ``<image>`` rows: ``image_features * normaliser`` (``get_image_features(...).pooler_output``, already
+        divided by sqrt(hidden)) in order of appearance. The action rows are why ``inputs_embeds`` must come
+        from here rather than ``get_input_embeddings()(input_ids)`` (docs/ARCHITECTURE.md, "Deviations").
         """
         embed = self.get_input_embeddings()
         text = embed(input_ids)
@@ -689,6 +887,8 @@ class SpatialVLAForConditionalGeneration(SpatialVLAPreTrainedModel, GenerationMi
         return text
 
     # ------------------------------------------------------------------ forward
+    @can_return_tuple
+    @deprecate_kwarg("past_key_values", version="5.40.0", new_name="cache")
     def forward(
         self,
         input_ids: torch.LongTensor | None = None,
@@ -699,12 +899,11 @@ class SpatialVLAForConditionalGeneration(SpatialVLAPreTrainedModel, GenerationMi
         depth: torch.FloatTensor | None = None,
         labels: torch.LongTensor | None = None,
         position_ids: torch.LongTensor | None = None,
-        past_key_values: Any | None = None,
+        cache: Any | None = None,
         inputs_embeds: torch.FloatTensor | None = None,
         use_cache: bool | None = None,
         logits_to_keep: int | torch.Tensor | None = None,
-        return_dict: bool | None = None,
-        cache: Any | None = None,
+        output_attentions: bool | None = None,
         output_hidden_states: bool | None = None,
         **kwargs,
     ) -> SpatialVLACausalLMOutputWithPast | tuple:
@@ -715,17 +914,25 @@ class SpatialVLAForConditionalGeneration(SpatialVLAPreTrainedModel, GenerationMi
 
         ``logits_to_keep``: None -> all positions without ``labels``, supervised positions only with
         ``labels``; ``0`` -> all positions; ``k > 0`` -> the last k; a 1D tensor -> those indices.
+        ``inputs_embeds``: as :meth:`embed_inputs` makes them (the action-token rows come from
+        ``spatial_embed_tokens``, not from ``get_input_embeddings()``; see docs/ARCHITECTURE.md).
+
+        ``output_attentions`` / ``output_hidden_states`` / ``return_dict`` default to the config's flags
+        (``return_dict=False`` gives ``to_tuple()``); ``past_key_values=`` is the deprecated name of ``cache``
+        (the library's ``FutureWarning``).
         """
-        cache = cache if cache is not None else past_key_values
         num_items_in_batch = kwargs.pop("num_items_in_batch", None)  # Trainer gradient accumulation
         kwargs.pop("cache_position", None)  # transformers 4.x callers; positions come from the mask
+        output_attentions, output_hidden_states = self._output_flags(output_attentions, output_hidden_states)
         if (input_ids is None) == (inputs_embeds is None):
             raise ValueError("pass exactly one of input_ids or inputs_embeds")
         past_len = cache.get_seq_length() if cache is not None else 0
-        image_features = None
+        image_outputs = None
         if pixel_values is not None:
             self._check_image_inputs(pixel_values, intrinsic, depth, input_ids)
-            image_features, depth = self._image_features(pixel_values, intrinsic, depth)
+            image_outputs = self._image_outputs(
+                pixel_values, intrinsic, depth, output_attentions, output_hidden_states
+            )
         else:
             if depth is not None or intrinsic is not None:
                 raise ValueError(
@@ -734,6 +941,7 @@ class SpatialVLAForConditionalGeneration(SpatialVLAPreTrainedModel, GenerationMi
             if input_ids is not None and past_len == 0:
                 self._check_text_only_ids(input_ids)
         if inputs_embeds is None:
+            image_features = None if image_outputs is None else image_outputs.pooler_output
             inputs_embeds = self.embed_inputs(input_ids, image_features)
         bsz, q_len = inputs_embeds.shape[:2]
         if use_cache and cache is None:
@@ -759,23 +967,22 @@ class SpatialVLAForConditionalGeneration(SpatialVLAPreTrainedModel, GenerationMi
             attention_mask=masks,
             position_ids=position_ids,
             use_cache=use_cache,
+            output_attentions=output_attentions,
             output_hidden_states=output_hidden_states,
             **{_lm_cache_kwarg(lm): cache},
             **kwargs,
         )
-        hidden = outputs.last_hidden_state
-        new_cache = getattr(outputs, "cache", None) or getattr(outputs, "past_key_values", None)
-        loss, logits = self._loss_and_logits(hidden, labels, logits_to_keep, num_items_in_batch)
-        out = SpatialVLACausalLMOutputWithPast(
+        loss, logits = self._loss_and_logits(
+            outputs.last_hidden_state, labels, logits_to_keep, num_items_in_batch
+        )
+        return SpatialVLACausalLMOutputWithPast(
             loss=loss,
             logits=logits,
-            cache=new_cache,
-            past_key_values=new_cache,
+            cache=_output_cache(outputs),
             hidden_states=outputs.hidden_states if output_hidden_states else None,
-            image_features=image_features,
-            depth=depth,
+            attentions=outputs.attentions if output_attentions else None,
+            image_outputs=image_outputs,
         )
-        return out if return_dict is not False else out.to_tuple()
 
     def _check_text_only_ids(self, input_ids: torch.Tensor) -> None:
         """A prefill without pixel_values: ids in the vocabulary and no ``<image>`` token (it would be
@@ -1093,7 +1300,7 @@ class SpatialVLAForConditionalGeneration(SpatialVLAPreTrainedModel, GenerationMi
         keys = processor.resolve_unnorm_keys(unnorm_key, input_ids.shape[0]) if decode else None
         mask = self._prompt_mask(input_ids, attention_mask)
         self._check_image_inputs(pixel_values, intrinsic, depth, input_ids)
-        image_features, _ = self._image_features(pixel_values, intrinsic, depth)
+        image_features = self._image_outputs(pixel_values, intrinsic, depth).pooler_output
         embeds = self.embed_inputs(input_ids, image_features)
         pick = self._full_vocab_argmax if unconstrained else self._slot_picker(layout)
         action_ids = self._greedy_tokens(embeds, mask, token_type_ids, n_new, pick, compile)

@@ -2,9 +2,8 @@
 
 A ``trust_remote_code`` Hub file: it imports the rest of the package only relatively.
 
-Prompt (released layout, SPEC 6): ``"<image>" * 256 + "<bos>" + instruction.lower() + "\\n"``; in
-training the suffix is the ``k*T`` action tokens + ``<eos>`` (``k`` tokens per step: 3 for the adaptive
-grids, 7 for the linear baseline; see ``action_token_layout``). Batches are left padded by default.
+Prompt, suffix and token ids: the "Token layout" section of docs/ARCHITECTURE.md (``<image>`` x N, ``<bos>``,
+instruction, ``"\\n"``, in training ``k*T`` action tokens + ``<eos>``). Batches are left padded by default.
 
 Loading a released checkpoint folder unchanged (``SpatialVLAProcessor.from_pretrained(folder)``):
 
@@ -38,13 +37,12 @@ Conventions (decisions):
   ``action_token_layout`` (an ``ActionTokenLayout`` built by the action tokenizer).
 """
 
-from __future__ import annotations
-
 import copy
-import inspect
 import itertools
+import math
 import warnings
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -52,7 +50,8 @@ import torch
 import torch.nn.functional as F
 from PIL import Image
 from transformers import BatchFeature, PreTrainedTokenizerFast
-from transformers.processing_utils import ProcessorMixin
+from transformers.processing_utils import ImagesKwargs, ProcessingKwargs, ProcessorMixin, TextKwargs
+from transformers.utils import ModelOutput
 
 from .action_tokenizer import ActionTokenLayout, build_action_tokenizer
 from .ego3d import scale_intrinsics, validate_intrinsics
@@ -73,6 +72,65 @@ _ACCEPTED_IMAGES = (
     "a PIL image (8-bit mode: RGB, RGBA, L, LA, P, CMYK, YCbCr or 1) or a uint8 array / tensor of shape "
     "(H, W, 3), (H, W, 4) or (H, W)"
 )
+
+
+# ----------------------------------------------------------------------------------------------------
+# call keywords (ProcessorMixin's kwargs machinery) and the decoded-actions output
+# ----------------------------------------------------------------------------------------------------
+class SpatialVLATextKwargs(TextKwargs, total=False):
+    """``TextKwargs`` plus ``lowercase`` (bool, default True: lower-case the instruction, as the training data
+    was). Honoured: ``padding`` (True / "longest", "max_length", False / "do_not_pad"), ``max_length``,
+    ``pad_to_multiple_of``, ``padding_side``, ``return_tensors``, ``return_attention_mask``,
+    ``return_token_type_ids``; ``truncation`` and ``add_special_tokens`` only off (see ``__call__``)."""
+
+    lowercase: bool
+
+
+class SpatialVLAProcessorKwargs(ProcessingKwargs, total=False):
+    """Keyword arguments of :meth:`SpatialVLAProcessor.__call__` (the input contract is docs/INPUTS.md).
+
+    Per-sample inputs (never merged with defaults): ``unnorm_key`` (None, a key or B keys), ``intrinsic``
+    ((3, 3), (B, 3, 3) or B 3x3 at each image's size), ``depth`` (B maps (H, W)), ``suffix_actions``
+    ((B, T, 7) normalised), ``action_mask`` ((B, T) bool). Options: ``depth_unit`` ("m" default, "mm"),
+    ``text_kwargs`` (:class:`SpatialVLATextKwargs`), ``images_kwargs`` (the image processor's; those that
+    would break the model's pixel contract raise).
+    """
+
+    text_kwargs: SpatialVLATextKwargs
+    images_kwargs: ImagesKwargs
+    unnorm_key: Any
+    intrinsic: Any
+    depth: Any
+    suffix_actions: Any
+    action_mask: Any
+    depth_unit: str
+
+
+#: per-sample inputs among the keywords (validated by the processor itself, not merged with defaults)
+_SAMPLE_KWARGS = ("unnorm_key", "intrinsic", "depth", "suffix_actions", "action_mask")
+#: text keywords the processor honours; any other text keyword set to a value raises
+_HONOURED_TEXT_KWARGS = (
+    "padding", "max_length", "pad_to_multiple_of", "padding_side", "return_tensors", "return_attention_mask",
+    "return_token_type_ids", "truncation", "add_special_tokens", "lowercase", "verbose",
+)  # fmt: skip
+_PADDING = {True: "longest", None: "longest", "longest": "longest", False: "do_not_pad", "do_not_pad": "do_not_pad",
+            "max_length": "max_length"}  # fmt: skip
+
+
+@dataclass
+class SpatialVLADecodedActions(ModelOutput):
+    """Output of :meth:`SpatialVLAProcessor.decode_actions` (attribute or key access: ``out.actions`` or
+    ``out["actions"]``).
+
+    Attributes:
+        actions: ``(B, T, 7)`` un-normalised actions (float64 numpy for numpy ids, float32 torch for torch ids).
+        actions_norm: ``(B, T, 7)`` normalised actions in [-1, 1] (same types).
+        action_token_ids: ``(B, T, k)`` absolute ids (after the lenient length fix of ``on_invalid="clip"``).
+    """
+
+    actions: Any = None
+    actions_norm: Any = None
+    action_token_ids: Any = None
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -304,7 +362,9 @@ def _per_sample_keys(unnorm_key, batch_size: int) -> list:
     return keys
 
 
-def _place_rows(rows: list[list[int]], suffix: np.ndarray | None, pad_value: int, left: bool):
+def _place_rows(
+    rows: list[list[int]], suffix: np.ndarray | None, pad_value: int, left: bool, width: int | None = None
+):
     """Pack variable-length prompt rows (+ a fixed-length suffix) into a padded (B, L) matrix.
 
     Args:
@@ -312,6 +372,7 @@ def _place_rows(rows: list[list[int]], suffix: np.ndarray | None, pad_value: int
         suffix: (B, S) ids appended after each prompt, or None.
         pad_value: fill value.
         left: pad on the left (True) or right.
+        width: L (>= the longest row + S); None = the longest row + S.
 
     Returns:
         (out (B,L) int64, prompt_mask (B,L) bool, suffix_mask (B,L) bool)
@@ -319,7 +380,8 @@ def _place_rows(rows: list[list[int]], suffix: np.ndarray | None, pad_value: int
     lens = np.fromiter((len(r) for r in rows), dtype=np.int64, count=len(rows))
     s = 0 if suffix is None else suffix.shape[1]
     total = lens + s
-    width = int(total.max()) if len(rows) else 0
+    if width is None:
+        width = int(total.max()) if len(rows) else 0
     pos = np.arange(width)[None, :]
     start = (width - total)[:, None] if left else np.zeros_like(total)[:, None]
     prompt_mask = (pos >= start) & (pos < start + lens[:, None])
@@ -351,7 +413,18 @@ class SpatialVLAProcessor(ProcessorMixin):
         action_chunk_size: T, steps per chunk.
         min_sigma: Gaussian sigma floor used when the grids were fitted (stored).
         chat_template: unused, accepted for ``ProcessorMixin`` compatibility.
+
+    Call keywords follow ``ProcessorMixin``'s kwargs machinery (:class:`SpatialVLAProcessorKwargs`, merged by
+    ``_merge_kwargs``): the defaults below (class attributes) < the tokenizer's own settings (e.g. its
+    ``padding_side``, from its files or ``from_pretrained(..., padding_side=...)``) < ``text_kwargs`` /
+    ``images_kwargs`` < flat keywords.
     """
+
+    valid_processor_kwargs = SpatialVLAProcessorKwargs
+    #: defaults of the text keywords: left padding to the longest row (generation), PyTorch tensors
+    text_kwargs = {"padding": "longest", "padding_side": "left", "return_tensors": "pt", "lowercase": True}
+    #: default of the ``depth_unit`` keyword (metres)
+    depth_unit = "m"
 
     def __init__(
         self,
@@ -514,31 +587,46 @@ class SpatialVLAProcessor(ProcessorMixin):
                 f"{folder_listing(folder)}"
             )
 
-    @staticmethod
-    def _load_verbatim_tokenizer(path, kwargs: dict):
-        """``tokenizer.json`` as saved (fast backend); ``AutoTokenizer`` only if there is no such file (never
-        prompting: ``trust_remote_code`` is passed on, default False)."""
+    @classmethod
+    def _tokenizer_overrides(cls, kwargs: dict) -> dict:
+        """The ``from_pretrained`` keywords for the tokenizer (e.g. ``padding_side``, ``model_max_length``):
+        all but the Hub options and the processor's ``__init__`` arguments, as ``ProcessorMixin`` passes them
+        (they go on to the image processor too, which takes those it knows)."""
+        import inspect
+
+        own = set(inspect.signature(cls.__init__).parameters) | set(_HUB_KWARGS)
+        own |= {
+            "backend",
+            "trust_remote_code",
+            "use_fast",
+            "processor_config",
+            "_from_auto",
+            "return_unused_kwargs",
+        }
+        return {k: v for k, v in kwargs.items() if k not in own and not k.startswith("_")}
+
+    @classmethod
+    def _load_verbatim_tokenizer(cls, path, kwargs: dict):
+        """``tokenizer.json`` as saved (fast backend) with the tokenizer overrides among ``kwargs``;
+        ``AutoTokenizer`` only if there is no such file (never prompting: ``trust_remote_code`` is passed on,
+        default False)."""
         from transformers import AutoTokenizer
 
         hub = {k: kwargs[k] for k in _HUB_KWARGS if k in kwargs}
+        overrides = cls._tokenizer_overrides(kwargs)
         try:
-            return PreTrainedTokenizerFast.from_pretrained(path, **hub)
+            return PreTrainedTokenizerFast.from_pretrained(path, **hub, **overrides)
         except (OSError, ValueError):
             trust = bool(kwargs.get("trust_remote_code", False))
-            return AutoTokenizer.from_pretrained(path, trust_remote_code=trust, **hub)
+            return AutoTokenizer.from_pretrained(path, trust_remote_code=trust, **hub, **overrides)
 
     @property
     def model_input_names(self) -> list[str]:
-        """Keys of ``__call__``'s output that the model consumes."""
-        return [
-            "input_ids",
-            "attention_mask",
-            "token_type_ids",
-            "pixel_values",
-            "intrinsic",
-            "depth",
-            "labels",
-        ]
+        """The keys a plain ``processor(images=..., text=...)`` returns, all consumed by the model.
+
+        On request a call adds ``depth`` (``depth=``), ``token_type_ids`` and ``labels`` (``suffix_actions=``;
+        ``token_type_ids`` also with ``return_token_type_ids=True``), all model inputs too."""
+        return ["input_ids", "attention_mask", "pixel_values", "intrinsic"]
 
     # ---------------------------------------------------------------- statistics / intrinsics
     @property
@@ -717,9 +805,37 @@ class SpatialVLAProcessor(ProcessorMixin):
         eos = np.full((batch_size, 1), self.tokenizer.eos_token_id, dtype=np.int64)
         return np.concatenate([ids, eos], 1), np.concatenate([labels, eos], 1)
 
-    def _pixel_values(self, images: list[Image.Image]) -> torch.Tensor:
-        out = self.image_processor(images, return_tensors="pt")
+    def _pixel_values(self, images: list[Image.Image], images_kwargs: dict | None = None) -> torch.Tensor:
+        """(B, 3, S, S) float32 in [0, 1] from the image processor (with the checked ``images_kwargs``)."""
+        kwargs = self._image_processor_kwargs(images_kwargs or {})
+        out = self.image_processor(images, return_tensors="pt", **kwargs)
         return out["pixel_values"].to(torch.float32)
+
+    def _image_processor_kwargs(self, images_kwargs: dict) -> dict:
+        """``images_kwargs`` for the image processor, minus ``return_tensors`` (the call's own); settings that
+        would break the model's contract (pixels in [0, 1] at S x S, intrinsics scaled by the resize only)
+        raise ``ValueError`` naming them."""
+        kw = {k: v for k, v in images_kwargs.items() if k != "return_tensors" and v is not None}
+        s = self.image_size
+        problems = []
+        if kw.get("do_normalize"):
+            problems.append("do_normalize=True (the model normalises with mean = std = 0.5 itself)")
+        if kw.get("do_rescale") is False or abs(float(kw.get("rescale_factor", 1 / 255)) - 1 / 255) > 1e-9:
+            problems.append("pixels must be rescaled by 1/255 (do_rescale=True, rescale_factor=1/255)")
+        if kw.get("do_resize") is False:
+            problems.append("do_resize=False (every image is resized to the model input)")
+        if "size" in kw and dict(kw["size"]) != {"height": s, "width": s}:
+            problems.append(f"size={kw['size']} (the model input is {{'height': {s}, 'width': {s}}})")
+        for key in ("do_center_crop", "do_pad", "crop_size", "pad_size"):
+            if kw.get(key):
+                problems.append(f"{key}={kw[key]!r} (a crop or pad would have to update the intrinsics)")
+        if "image_seq_length" in kw and int(kw["image_seq_length"]) != self.num_image_tokens:
+            problems.append(
+                f"image_seq_length={kw['image_seq_length']} (the model has {self.num_image_tokens})"
+            )
+        if problems:
+            raise ValueError("images_kwargs not supported by SpatialVLA: " + "; ".join(problems))
+        return kw
 
     def _depth(self, depth, sizes: np.ndarray, depth_unit: str = "m") -> torch.Tensor:
         """Per-image depth maps (metres, or millimetres with ``depth_unit="mm"``) -> (B,1,S,S) float32.
@@ -740,24 +856,12 @@ class SpatialVLAProcessor(ProcessorMixin):
         metres = [_depth_metres(d, i, tuple(sizes[i]), depth_unit) for i, d in enumerate(maps)]
         return resize_depths(metres, self.image_size)
 
-    def __call__(
-        self,
-        images=None,
-        text: str | Sequence[str] | None = None,
-        unnorm_key: str | Sequence[str] | None = None,
-        suffix_actions=None,
-        action_mask=None,
-        depth=None,
-        intrinsic=None,
-        return_tensors: str | None = "pt",
-        padding_side: str = "left",
-        lowercase: bool = True,
-        depth_unit: str = "m",
-        **kwargs: Any,
-    ) -> BatchFeature:
+    def __call__(self, images=None, text: str | Sequence[str] | None = None, **kwargs: Any) -> BatchFeature:
         """Encode a batch of (image, instruction) pairs.
 
-        The full input contract (what is converted, what raises) is in docs/INPUTS.md.
+        The full input contract (what is converted, what raises) is in docs/INPUTS.md; the keywords are
+        :class:`SpatialVLAProcessorKwargs`, merged with the defaults and the tokenizer's settings by
+        ``ProcessorMixin._merge_kwargs`` (flat, or grouped in ``text_kwargs`` / ``images_kwargs``).
 
         Args:
             images: B PIL images (8-bit modes; RGBA/L/P/... converted to RGB, alpha dropped with a warning
@@ -775,33 +879,41 @@ class SpatialVLAProcessor(ProcessorMixin):
                 aspect ratio than the image raises, another size of the same aspect warns -> ``depth``.
             intrinsic: (3,3), (B,3,3) or B 3x3 at each image's original size (validated:
                 ``ego3d.validate_intrinsics``); None -> ``intrinsic_config``.
-            return_tensors: "pt", "np" or None.
-            padding_side: "left" (default, generation) or "right".
+            return_tensors: "pt" (default), "np" or None.
+            padding_side: "left" (default, generation) or "right" (the tokenizer's own setting wins over
+                the default).
+            padding: True / "longest" (default), "max_length" (to ``max_length``) or False / "do_not_pad"
+                (rows must then have equal lengths); ``pad_to_multiple_of`` rounds the length up. A row
+                longer than ``max_length`` raises: a prompt cannot be truncated (``truncation=True`` raises).
+            return_attention_mask / return_token_type_ids: False drops that output; ``return_token_type_ids
+                =True`` returns it without a suffix too (all 0).
+            lowercase: True (default) lower-cases the instructions.
             depth_unit: "m" (default) or "mm" (integer depth requires "mm").
+            images_kwargs: image-processor options (e.g. ``resample``); those that change the pixel contract
+                (normalisation, rescale, size, crop, pad) raise.
 
         Returns:
             BatchFeature with ``input_ids`` (B,L) int64, ``attention_mask`` (B,L) int64, ``pixel_values``
-            (B,3,224,224) float32 in [0,1], ``intrinsic`` (B,3,3) float32 at 224, and with a suffix
-            ``token_type_ids`` (B,L) (1 on suffix tokens) and ``labels`` (B,L) (-100 off the suffix); with
-            depth ``depth`` (B,1,224,224) float32.
+            (B,3,224,224) float32 in [0,1], ``intrinsic`` (B,3,3) float32 at 224 (``model_input_names``), and
+            with a suffix ``token_type_ids`` (B,L) (1 on suffix tokens) and ``labels`` (B,L) (-100 off the
+            suffix); with depth ``depth`` (B,1,224,224) float32.
         """
-        if kwargs:
-            raise TypeError(
-                f"SpatialVLAProcessor.__call__() got unexpected keyword argument(s) {sorted(kwargs)}; "
-                f"accepted: {_CALL_ARGUMENTS}"
-            )
-        if padding_side not in ("left", "right"):
-            raise ValueError(f"padding_side must be 'left' or 'right', got {padding_side!r}")
-        if return_tensors not in RETURN_TENSORS:
-            raise ValueError(f"return_tensors must be one of {list(RETURN_TENSORS)}, got {return_tensors!r}")
-        if not isinstance(lowercase, bool):
-            raise TypeError(f"lowercase must be True or False, got {describe(lowercase)}")
+        sample = {k: kwargs.pop(k) for k in _SAMPLE_KWARGS if k in kwargs}
+        self._check_call_keywords(kwargs)
+        merged = self._merge_kwargs(
+            SpatialVLAProcessorKwargs, tokenizer_init_kwargs=self.tokenizer.init_kwargs, **kwargs
+        )
+        text_kw = merged["text_kwargs"]
+        self._check_options(text_kw, merged)
+        return_tensors = text_kw.get("return_tensors")
+        lowercase = text_kw.get("lowercase", True)
+        depth_unit = merged.get("depth_unit", "m")
         pil = [_to_pil(im, i) for i, im in enumerate(_as_list(images, "images"))]
         texts = _as_list(text, "text")
         if len(texts) != len(pil):
             raise ValueError(f"got {len(pil)} images and {len(texts)} instructions")
         b = len(pil)
-        keys = _per_sample_keys(unnorm_key, b)
+        keys = _per_sample_keys(sample.get("unnorm_key"), b)
         sizes = np.array([im.size for im in pil], dtype=np.int64)  # (B, 2) width, height
 
         prompts = [
@@ -810,28 +922,124 @@ class SpatialVLAProcessor(ProcessorMixin):
         ]
         rows = self.tokenizer(prompts, add_special_tokens=False, padding=False)["input_ids"]
         suffix, suffix_labels = (None, None)
-        if suffix_actions is not None:
-            suffix, suffix_labels = self._suffix(suffix_actions, action_mask, b)
+        if sample.get("suffix_actions") is not None:
+            suffix, suffix_labels = self._suffix(sample["suffix_actions"], sample.get("action_mask"), b)
+        width = self._padded_length(rows, 0 if suffix is None else suffix.shape[1], text_kw)
         ids, prompt_mask, suffix_mask = _place_rows(
-            rows, suffix, self.tokenizer.pad_token_id, padding_side == "left"
+            rows, suffix, self.tokenizer.pad_token_id, text_kw.get("padding_side") == "left", width
         )
 
-        data = {
-            "input_ids": ids,
-            "attention_mask": (prompt_mask | suffix_mask).astype(np.int64),
-            "pixel_values": self._pixel_values(pil).numpy(),
-            "intrinsic": self._intrinsics(intrinsic, sizes, keys),
-        }
+        data = {"input_ids": ids}
+        if text_kw.get("return_attention_mask") is not False:
+            data["attention_mask"] = (prompt_mask | suffix_mask).astype(np.int64)
+        data["pixel_values"] = self._pixel_values(pil, merged["images_kwargs"]).numpy()
+        data["intrinsic"] = self._intrinsics(sample.get("intrinsic"), sizes, keys)
+        want_types = text_kw.get("return_token_type_ids")
+        if want_types or (suffix is not None and want_types is not False):
+            data["token_type_ids"] = suffix_mask.astype(np.int64)
         if suffix is not None:
             labels = np.full_like(ids, IGNORE_INDEX)
             labels[suffix_mask] = suffix_labels.reshape(-1)
-            data["token_type_ids"] = suffix_mask.astype(np.int64)
             data["labels"] = labels
-        if depth is not None:
-            data["depth"] = self._depth(depth, sizes, depth_unit).numpy()
-        elif depth_unit not in DEPTH_UNITS:
-            raise ValueError(f"depth_unit must be one of {list(DEPTH_UNITS)}, got {depth_unit!r}")
+        if sample.get("depth") is not None:
+            data["depth"] = self._depth(sample["depth"], sizes, depth_unit).numpy()
         return BatchFeature(data=data, tensor_type=return_tensors)
+
+    def _check_call_keywords(self, kwargs: dict) -> None:
+        """Unknown keywords raise ``TypeError`` listing the accepted ones; the documented option values are
+        checked with their own messages (before ``_merge_kwargs``, whose validators raise library errors)."""
+        accepted = set(_call_arguments(self))
+        unknown = sorted(k for k in kwargs if k not in accepted)
+        if unknown:
+            raise TypeError(
+                f"SpatialVLAProcessor.__call__() got unexpected keyword argument(s) {unknown}; accepted: "
+                f"{_call_arguments(self)}"
+            )
+        for group in ("videos_kwargs", "audio_kwargs"):
+            if kwargs.get(group):
+                raise ValueError(f"{group} given, but SpatialVLA takes images and text only")
+        for group in ("text_kwargs", "images_kwargs", "common_kwargs"):
+            if group in kwargs and not isinstance(kwargs[group], dict):
+                raise TypeError(f"{group} must be a dict of keyword arguments, got {describe(kwargs[group])}")
+        views = [kwargs, *(kwargs.get(g) or {} for g in ("text_kwargs", "images_kwargs", "common_kwargs"))]
+        for view in views:
+            self._check_option_values(view)
+
+    @staticmethod
+    def _check_option_values(options: dict) -> None:
+        """``padding_side``, ``return_tensors``, ``lowercase`` and ``depth_unit`` of one keyword group."""
+        if "padding_side" in options and options["padding_side"] not in ("left", "right"):
+            raise ValueError(f"padding_side must be 'left' or 'right', got {options['padding_side']!r}")
+        if "return_tensors" in options and options["return_tensors"] not in RETURN_TENSORS:
+            raise ValueError(
+                f"return_tensors must be one of {list(RETURN_TENSORS)}, got {options['return_tensors']!r}"
+            )
+        if "lowercase" in options and not isinstance(options["lowercase"], bool):
+            raise TypeError(f"lowercase must be True or False, got {describe(options['lowercase'])}")
+        if "depth_unit" in options and options["depth_unit"] not in DEPTH_UNITS:
+            raise ValueError(f"depth_unit must be one of {list(DEPTH_UNITS)}, got {options['depth_unit']!r}")
+
+    def _check_options(self, text_kw: dict, merged: dict) -> None:
+        """The merged options (after the tokenizer's settings) are ones this processor honours: text options
+        outside ``_HONOURED_TEXT_KWARGS`` and multimodal extras may only be off; ``truncation`` and
+        ``add_special_tokens`` would change the fixed prompt layout (docs/ARCHITECTURE.md, "Token layout")."""
+        self._check_option_values(text_kw)
+        self._check_option_values(merged)
+        off = (None, False, 0, "do_not_truncate")
+        ignored = sorted(k for k, v in text_kw.items() if k not in _HONOURED_TEXT_KWARGS and v not in off)
+        ignored += sorted(
+            k for k in ("return_mm_token_type_ids", "return_text_replacement_offsets") if merged.get(k)
+        )
+        if ignored:
+            raise ValueError(
+                f"text option(s) {ignored} are not supported by SpatialVLAProcessor (its prompt is "
+                "[<image> x N][<bos>][instruction][\\n][action suffix]); supported: "
+                f"{list(_HONOURED_TEXT_KWARGS)}"
+            )
+        if text_kw.get("truncation") not in off:
+            raise ValueError(
+                f"truncation={text_kw['truncation']!r} is not supported: truncating would cut the <image> tokens "
+                "or the action suffix; shorten the instruction instead"
+            )
+        if text_kw.get("add_special_tokens"):
+            raise ValueError("add_special_tokens=True is not supported: the prompt already holds its <bos>")
+        if text_kw.get("padding") not in _PADDING and not hasattr(text_kw.get("padding"), "value"):
+            raise ValueError(
+                f"padding must be True / 'longest', 'max_length' or False / 'do_not_pad', got {text_kw['padding']!r}"
+            )
+
+    @staticmethod
+    def _padded_length(rows: list[list[int]], suffix_len: int, text_kw: dict) -> int:
+        """Row length L of the batch from the padding options (``padding``, ``max_length``,
+        ``pad_to_multiple_of``); raises naming the sample when a row cannot fit."""
+        padding = text_kw.get("padding")
+        padding = _PADDING[getattr(padding, "value", padding)]
+        lengths = [len(r) + suffix_len for r in rows]
+        longest = max(lengths)
+        max_length = text_kw.get("max_length")
+        if max_length is not None and longest > max_length:
+            i = int(np.argmax(lengths))
+            raise ValueError(
+                f"sample {i} has {longest} tokens (prompt + suffix), more than max_length={max_length}; a SpatialVLA "
+                "prompt cannot be truncated (its <image> tokens and action suffix are fixed): raise max_length"
+            )
+        if padding == "max_length":
+            if max_length is None:
+                raise ValueError("padding='max_length' needs max_length")
+            width = int(max_length)
+        elif padding == "do_not_pad":
+            if len(set(lengths)) > 1:
+                raise ValueError(
+                    f"padding=False: the rows have different lengths {sorted(set(lengths))} and cannot form a "
+                    "batch; pad them (padding=True, the default)"
+                )
+            width = longest
+        else:
+            width = longest
+        multiple = text_kw.get("pad_to_multiple_of")
+        if multiple:
+            width = int(math.ceil(width / multiple) * multiple)
+        return width
 
     def _check_instruction(self, text, index: int, lowercase: bool) -> str:
         """``text`` must be a str without the prompt's reserved tokens (``<image>``, ``<bos>``, actions, ...)."""
@@ -887,9 +1095,10 @@ class SpatialVLAProcessor(ProcessorMixin):
                 every id is clipped into its slot's range.
 
         Returns:
-            dict with ``actions`` (B,T,7) un-normalised, ``actions_norm`` (B,T,7) and ``action_token_ids``
-            (B,T,k) absolute ids (after the lenient length fix). numpy float64 for numpy input; for torch
-            input torch tensors (float32 actions) on the input's device. A (k*T,) input gives B = 1.
+            :class:`SpatialVLADecodedActions` (``out.actions`` or ``out["actions"]``) with ``actions`` (B,T,7)
+            un-normalised, ``actions_norm`` (B,T,7) and ``action_token_ids`` (B,T,k) absolute ids (after the
+            lenient length fix). numpy float64 for numpy input; for torch input torch tensors (float32
+            actions) on the input's device. A (k*T,) input gives B = 1.
         """
         if on_invalid not in ("raise", "clip"):
             raise ValueError(f"on_invalid must be 'raise' or 'clip', got {on_invalid!r}")
@@ -925,20 +1134,24 @@ class SpatialVLAProcessor(ProcessorMixin):
             actions = self.unnormalize(norm, keys[0])
         else:
             actions = np.stack([self.unnormalize(norm[i], k) for i, k in enumerate(keys)])
-        out = {"actions": actions, "actions_norm": norm, "action_token_ids": ids}
         if is_torch:
-            out = {
-                "actions": torch.from_numpy(actions).to(device=device, dtype=torch.float32),
-                "actions_norm": torch.from_numpy(norm).to(device=device, dtype=torch.float32),
-                "action_token_ids": torch.from_numpy(ids).to(device),
-            }
-        return out
+            return SpatialVLADecodedActions(
+                actions=torch.from_numpy(actions).to(device=device, dtype=torch.float32),
+                actions_norm=torch.from_numpy(norm).to(device=device, dtype=torch.float32),
+                action_token_ids=torch.from_numpy(ids).to(device),
+            )
+        return SpatialVLADecodedActions(actions=actions, actions_norm=norm, action_token_ids=ids)
 
 
-_CALL_ARGUMENTS = [
-    name
-    for name, p in inspect.signature(SpatialVLAProcessor.__call__).parameters.items()
-    if name != "self" and p.kind is not inspect.Parameter.VAR_KEYWORD
-]
+def _call_arguments(processor) -> list[str]:
+    """Every keyword ``SpatialVLAProcessor.__call__`` accepts: ``images``, ``text``, the per-sample inputs and
+    options of :class:`SpatialVLAProcessorKwargs`, the keyword groups, and the text / image options (also
+    the image processor's own)."""
+    image_processor = getattr(processor, "image_processor", None)
+    image_options = getattr(getattr(image_processor, "valid_kwargs", None), "__annotations__", {})
+    names = ["images", "text", *SpatialVLAProcessorKwargs.__annotations__, "common_kwargs"]
+    names += [*SpatialVLATextKwargs.__annotations__, *ImagesKwargs.__annotations__, *image_options]
+    return list(dict.fromkeys(names))
+
 
 SpatialVLAProcessor.register_for_auto_class("AutoProcessor")

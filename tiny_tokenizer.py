@@ -1,5 +1,8 @@
 """A local tokenizer in the PaliGemma special-token layout, for tests and demos (no Hub access).
 
+The general id layout (``<image>`` last in the base vocabulary, action tokens after it) is the "Token layout"
+section of docs/ARCHITECTURE.md; this tokenizer's own base vocabulary is:
+
 Layout of ``build_tiny_tokenizer(words, num_action_tokens=V)`` (ids):
 
 ====================  ==========================================================

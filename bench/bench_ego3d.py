@@ -2,8 +2,8 @@
 
 Run ``python bench/bench_ego3d.py``; prints one JSON object (``zoedepth_metric_head``: the depth head's
 domain classifier once vs the earlier classifier-twice implementation, same run). ZoeDepth uses the fixture's
-``vision_zoe_config`` when ``$SPATIALVLA_SHARED/fixtures/official_a`` exists, else the same tiny
-two-head config written out here (random weights: timing only).
+``vision_zoe_config`` when ``$SPATIALVLA_SHARED/fixtures/official_a`` exists, else the tiny two-head preset
+``zoedepth_config_dict("tiny")`` (random weights: timing only).
 """
 
 from __future__ import annotations
@@ -18,52 +18,26 @@ from pathlib import Path
 
 import torch
 
-from spatialvla.ego3d import Ego3DPositionEncoding, ZoeDepthEstimator, backproject_patches, estimate_depth
-
-TINY_ZOE_CONFIG = {
-    "backbone_config": {
-        "model_type": "beit",
-        "hidden_size": 32,
-        "num_hidden_layers": 4,
-        "num_attention_heads": 2,
-        "intermediate_size": 64,
-        "image_size": 384,
-        "patch_size": 16,
-        "out_features": ["stage1", "stage2", "stage3", "stage4"],
-        "out_indices": [1, 2, 3, 4],
-        "use_relative_position_bias": True,
-        "use_absolute_position_embeddings": False,
-        "layer_scale_init_value": 0.1,
-        "reshape_hidden_states": False,
-        "hidden_act": "gelu",
-        "layer_norm_eps": 1e-12,
-    },
-    "backbone_hidden_size": 32,
-    "bin_configurations": [
-        {"max_depth": 10.0, "min_depth": 0.001, "n_bins": 64, "name": "nyu"},
-        {"max_depth": 80.0, "min_depth": 0.001, "n_bins": 64, "name": "kitti"},
-    ],
-    "bin_embedding_dim": 16,
-    "bottleneck_features": 16,
-    "fusion_hidden_size": 16,
-    "neck_hidden_sizes": [8, 16, 32, 32],
-    "num_attractors": [16, 8, 4, 1],
-    "num_patch_transformer_layers": 4,
-    "num_relative_features": 8,
-    "patch_transformer_hidden_size": 128,
-    "patch_transformer_intermediate_size": 128,
-    "patch_transformer_num_attention_heads": 4,
-    "readout_type": "project",
-    "reassemble_factors": [4, 2, 1, 0.5],
-}
+from spatialvla.depth_zoe import estimate_depth
+from spatialvla.ego3d import Ego3DPositionEncoding, backproject_patches
 
 
-def _zoe_config_dict() -> tuple[dict, str]:
+def _zoe_model() -> tuple[torch.nn.Module, str]:
+    """A frozen ``ZoeDepthForDepthEstimation`` built the model's way (``SpatialVLAConfig.vision_zoe_config``)
+    from the fixture's config, else the tiny preset (``zoedepth_config_dict("tiny")``); random weights."""
+    from transformers import ZoeDepthForDepthEstimation
+
+    from spatialvla.configuration_spatialvla import SpatialVLAConfig
+
     shared = Path(os.environ.get("SPATIALVLA_SHARED", Path(__file__).resolve().parents[1].parent / "shared"))
-    cfg_path = shared / "fixtures" / "official_a" / "checkpoint" / "config.json"
-    if cfg_path.exists():
-        return json.loads(cfg_path.read_text())["vision_zoe_config"], "fixture official_a vision_zoe_config"
-    return TINY_ZOE_CONFIG, "built-in tiny two-head config"
+    folder = shared / "fixtures" / "official_a" / "checkpoint"
+    if (folder / "config.json").exists():
+        config, source = SpatialVLAConfig.from_pretrained(folder), "fixture official_a vision_zoe_config"
+    else:
+        config, source = SpatialVLAConfig.tiny(), "tiny preset zoedepth_config_dict('tiny')"
+    torch.manual_seed(0)
+    model = ZoeDepthForDepthEstimation(config.vision_zoe_config).eval().requires_grad_(False)
+    return model, source
 
 
 def _time(fn, repeats: int, warmup: int = 1) -> list[float]:
@@ -121,12 +95,9 @@ def bench_encoding(batch: int, hidden: int, repeats: int, dtype: torch.dtype) ->
 
 
 def bench_zoedepth(batch: int, repeats: int) -> dict:
-    cfg, source = _zoe_config_dict()
-    torch.manual_seed(0)
-    estimator = ZoeDepthEstimator.from_config_dict(cfg)
+    model, source = _zoe_model()
     pixels = torch.rand(batch, 3, 224, 224, generator=torch.Generator().manual_seed(1))
-    out = {"config": source, "params": sum(p.numel() for p in estimator.parameters())}
-    model = estimator.vision_zoe_model
+    out = {"config": source, "params": sum(p.numel() for p in model.parameters())}
     for b in sorted({1, batch}):
         times = _time(lambda b=b: estimate_depth(model, pixels[:b]), repeats)
         out[f"batch_{b}_ms_per_image"] = round(statistics.median(times) * 1e3 / b, 2)
@@ -143,7 +114,7 @@ def bench_metric_head(repeats: int) -> dict:
     ``two_pass``: the earlier implementation (the domain classifier run first, then the library's head,
     which runs it again). Interleaved, same inputs; ``ratio`` = single / two.
     """
-    from spatialvla.ego3d import (
+    from spatialvla.depth_zoe import (
         _metric_depth_grouped,
         _zoedepth_feature_maps,
         _zoedepth_head_inputs,
@@ -151,9 +122,7 @@ def bench_metric_head(repeats: int) -> dict:
         zoedepth_preprocess,
     )
 
-    cfg, source = _zoe_config_dict()
-    torch.manual_seed(0)
-    model = ZoeDepthEstimator.from_config_dict(cfg).vision_zoe_model
+    model, source = _zoe_model()
     x = zoedepth_preprocess(torch.rand(1, 3, 224, 224, generator=torch.Generator().manual_seed(1)))
     with torch.no_grad():
         inputs = _zoedepth_head_inputs(model, _zoedepth_feature_maps(model, x), tuple(x.shape[-2:]))

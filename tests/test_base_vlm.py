@@ -251,7 +251,7 @@ def test_image_rows_match_paligemma_to_rounding(converted, dirs):
     _zero_ego3d(model)
     ids, _, pv, k = _inputs(processor)
     with torch.no_grad():
-        feats, _ = model.get_image_features(pv, k, torch.ones(1, 1, 224, 224))
+        feats = model.get_image_features(pv, k, torch.ones(1, 1, 224, 224)).pooler_output
         ours = model.embed_inputs(ids, feats)[:, :256]
         proj = pg.eval().model.get_image_features((pv - 0.5) / 0.5).pooler_output
     normalizer = torch.tensor(HIDDEN**0.5, dtype=proj.dtype)

@@ -1,10 +1,10 @@
-"""Tests for ego3d.py: analytic geometry, invalid depth, intrinsics helpers, fixture parity, batch
-independence of the ZoeDepth head choice, bf16 behaviour, key mapping and the plot."""
+"""Tests for ego3d.py and depth_zoe.py: analytic geometry, invalid depth, intrinsics helpers, fixture parity,
+batch independence of the ZoeDepth head choice, bf16 behaviour, key mapping and the plot."""
 
 from __future__ import annotations
 
-import json
 import os
+import re
 import warnings
 from pathlib import Path
 
@@ -16,22 +16,21 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from spatialvla import ego3d
-from spatialvla.ego3d import (
+from spatialvla.depth_zoe import (
     ZOEDEPTH_KEY_MAPPING,
-    Ego3DPositionEncoding,
-    ZoeDepthEstimator,
-    backproject_patches,
-    convert_zoedepth_state_dict,
-    crop_intrinsics,
     estimate_depth,
-    plot_depth_and_points,
     predict_zoedepth_raw,
+    zoedepth_postprocess,
+    zoedepth_preprocess,
+)
+from spatialvla.ego3d import (
+    Ego3DPositionEncoding,
+    backproject_patches,
+    crop_intrinsics,
+    plot_depth_and_points,
     random_resized_crop_intrinsics,
     scale_intrinsics,
     validate_intrinsics,
-    zoedepth_config_from_dict,
-    zoedepth_postprocess,
-    zoedepth_preprocess,
 )
 
 SHARED = Path(os.environ.get("SPATIALVLA_SHARED", Path(__file__).resolve().parents[1].parent / "shared"))
@@ -321,16 +320,30 @@ def checkpoint_sd():
 
 
 @pytest.fixture(scope="module")
-def zoe_config_dict():
-    return json.loads((FIXTURE / "checkpoint" / "config.json").read_text())["vision_zoe_config"]
+def loaded_model():
+    """The fixture checkpoint through the model's (one) loading path: 4.47 ZoeDepth names mapped on load."""
+    from spatialvla.modeling_spatialvla import SpatialVLAForConditionalGeneration
+
+    model, info = SpatialVLAForConditionalGeneration.from_pretrained(
+        FIXTURE / "checkpoint", dtype=torch.float32, output_loading_info=True
+    )
+    return model, info
 
 
 @pytest.fixture(scope="module")
-def zoe_model(checkpoint_sd, zoe_config_dict):
-    estimator = ZoeDepthEstimator.from_config_dict(zoe_config_dict)
-    result = estimator.load_released_state_dict(checkpoint_sd)
-    assert not result.missing_keys and not result.unexpected_keys
-    return estimator.vision_zoe_model
+def zoe_model(loaded_model):
+    model, info = loaded_model
+    assert not info["missing_keys"] and not info["unexpected_keys"] and not info["mismatched_keys"]
+    zoe = model.vision_zoe_model
+    assert not zoe.training and not any(p.requires_grad for p in zoe.parameters())  # frozen, eval
+    return zoe
+
+
+def _rename(key: str) -> str:
+    """One weight name through ZOEDEPTH_KEY_MAPPING (the regex renames the loader applies, in order)."""
+    for pattern, replacement in ZOEDEPTH_KEY_MAPPING.items():
+        key = re.sub(pattern, replacement, key)
+    return key
 
 
 def _get(expected, k, name):
@@ -392,34 +405,27 @@ def test_fixture_zoedepth(expected, zoe_alone, k):
 
 
 @needs_fixture
-def test_zoedepth_config_and_key_mapping(checkpoint_sd, zoe_config_dict):
-    from transformers import ZoeDepthForDepthEstimation
-
-    config = zoedepth_config_from_dict(zoe_config_dict)
+def test_zoedepth_config_and_key_mapping(checkpoint_sd, loaded_model):
+    model, _ = loaded_model
+    config = model.config.vision_zoe_config  # the 4.47 dict through SpatialVLAConfig (one sanitiser)
     assert [c["name"] for c in config.bin_configurations] == ["nyu", "kitti"]
     assert config.backbone_config.model_type == "beit" and config.backbone_config.hidden_size == 32
-    model = ZoeDepthForDepthEstimation(config)
-    converted = convert_zoedepth_state_dict(checkpoint_sd)
-    assert set(converted) - {k for k in converted if k.startswith("vision_zoe_model.")} == {
-        k for k in checkpoint_sd if not k.startswith("vision_zoe_model.")
-    }
-    zoe_sd = {
-        k[len("vision_zoe_model.") :]: v for k, v in converted.items() if k.startswith("vision_zoe_model.")
-    }
-    result = model.load_state_dict(zoe_sd, strict=True)
-    assert not result.missing_keys and not result.unexpected_keys
-    renamed = sum(a != b for a, b in zip(checkpoint_sd, convert_zoedepth_state_dict(checkpoint_sd)))
-    assert renamed == 75
-    assert convert_zoedepth_state_dict(converted) == converted  # idempotent on new names
-    assert all(isinstance(p, str) and isinstance(r, str) for p, r in ZOEDEPTH_KEY_MAPPING.items())
+    legacy = [k for k in checkpoint_sd if k.startswith("vision_zoe_model.")]
+    renamed = {k: _rename(k) for k in legacy}
+    assert sum(k != v for k, v in renamed.items()) == 75
+    assert all(_rename(v) == v for v in renamed.values())  # idempotent on new names
+    zoe_sd = model.state_dict()
+    for old, new in renamed.items():  # every released ZoeDepth tensor landed under its new name
+        torch.testing.assert_close(zoe_sd[new], checkpoint_sd[old], rtol=0, atol=0)
+    assert {k for k in zoe_sd if k.startswith("vision_zoe_model.")} == set(renamed.values())
 
 
 @needs_fixture
-def test_key_mapping_works_as_from_pretrained_key_mapping(tmp_path, checkpoint_sd, zoe_config_dict):
+def test_key_mapping_works_as_from_pretrained_key_mapping(tmp_path, checkpoint_sd, loaded_model):
     from safetensors.torch import save_file
     from transformers import ZoeDepthForDepthEstimation
 
-    zoedepth_config_from_dict(zoe_config_dict).save_pretrained(tmp_path)
+    loaded_model[0].config.vision_zoe_config.save_pretrained(tmp_path)
     prefix = "vision_zoe_model."
     legacy = {k[len(prefix) :]: v.contiguous() for k, v in checkpoint_sd.items() if k.startswith(prefix)}
     save_file(legacy, tmp_path / "model.safetensors", metadata={"format": "pt"})

@@ -238,7 +238,8 @@ def test_bf16_weights_keep_float32_geometry_and_agree_with_generate():
     fast = model.predict_action(**inputs).action_token_ids
     model.action_token_layout.check_ids(fast.numpy())
     assert torch.equal(fast, generate_with_processor(model, inputs, 12))
-    features, depth = model.get_image_features(inputs["pixel_values"], inputs["intrinsic"], inputs["depth"])
+    image = model.get_image_features(inputs["pixel_values"], inputs["intrinsic"], inputs["depth"])
+    features, depth = image.pooler_output, image.depth
     assert features.dtype == torch.bfloat16 and depth.dtype == torch.float32
 
 

@@ -28,9 +28,13 @@ def test_card_metadata(hub_folder):
 
 
 def test_saved_folder_is_self_contained(hub_folder):
+    from spatialvla.hub import HUB_FILES
+
     names = {p.name for p in hub_folder.iterdir()}
     assert {"configuration_spatialvla.py", "modeling_spatialvla.py", "processing_spatialvla.py"} <= names
-    assert {"ego3d.py", "action_tokenizer.py"} <= names  # relative imports are copied too
+    assert {"ego3d.py", "action_tokenizer.py", "depth_zoe.py", "validation.py"} <= names  # relative imports
+    assert set(HUB_FILES) <= names
+    assert {p.name for p in hub_folder.glob("*.py")} == set(HUB_FILES)  # nothing else travels
     config = json.loads((hub_folder / "config.json").read_text())
     processor_config = json.loads((hub_folder / "processor_config.json").read_text())
     assert config["auto_map"] == {

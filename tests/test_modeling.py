@@ -133,9 +133,10 @@ def test_vision_features_parity(model, npz, zoe_depth, k):
     depth = zoe_depth[k]
     assert (depth - _t(z[f"call{k}/vision/depth"])).abs().max() < 1e-4
     with torch.no_grad():
-        feats, used = model.get_image_features(
+        image = model.get_image_features(
             inp["pixel_values"], _t(z[f"call{k}/vision/intrinsic_used"])[None], depth=depth
         )
+    feats, used = image.pooler_output, image.depth
     expected = _t(z[f"call{k}/vision/image_features"])
     assert (feats - expected).abs().max().item() <= 1e-4
     assert torch.equal(used, depth)
@@ -159,7 +160,8 @@ def test_sensor_depth_path(model, npz, k):
     inp = _infer_inputs(z, k)
     sensor = _t(z[f"call{k}/vision/depth"])
     with torch.no_grad():
-        feats, used = model.get_image_features(inp["pixel_values"], inp["intrinsic"], depth=sensor)
+        image = model.get_image_features(inp["pixel_values"], inp["intrinsic"], depth=sensor)
+    feats, used = image.pooler_output, image.depth
     assert (feats - _t(z[f"call{k}/vision/image_features"])).abs().max().item() <= 1e-4
     assert torch.equal(used, sensor)
 
@@ -172,9 +174,9 @@ def test_sensor_depth_skips_zoedepth_and_works_without_it(model, npz):
     zoe, model.vision_zoe_model = model.vision_zoe_model, None
     try:
         with torch.no_grad():
-            feats, _ = model.get_image_features(
+            feats = model.get_image_features(
                 inp["pixel_values"], inp["intrinsic"], depth=_t(z["call0/vision/depth"])
-            )
+            ).pooler_output
         with pytest.raises(ValueError, match="depth"):
             model.get_image_features(inp["pixel_values"], inp["intrinsic"])
     finally:
@@ -203,7 +205,9 @@ def test_inputs_embeds_and_positions_match(model, npz, zoe_depth, k):
     z = npz["a"]
     inp = _infer_inputs(z, k)
     with torch.no_grad():
-        feats, _ = model.get_image_features(inp["pixel_values"], inp["intrinsic"], depth=zoe_depth[k])
+        feats = model.get_image_features(
+            inp["pixel_values"], inp["intrinsic"], depth=zoe_depth[k]
+        ).pooler_output
         emb = model.embed_inputs(inp["input_ids"], feats)
     # the fixture stores embeddings before Gemma2's sqrt(hidden) normaliser
     sqrt_h = model.config.text_config.hidden_size**0.5
@@ -674,8 +678,10 @@ def test_image_features_and_zoedepth_are_batch_invariant():
     pixels = torch.rand(4, 3, 224, 224, generator=torch.Generator().manual_seed(3))
     K = torch.tensor([[200.0, 0.0, 112.0], [0.0, 180.0, 100.0], [0.0, 0.0, 1.0]]).expand(4, 3, 3)
     with torch.no_grad():
-        feats_batch, depth_batch = model.get_image_features(pixels, K)
+        batch = model.get_image_features(pixels, K)
+        feats_batch, depth_batch = batch.pooler_output, batch.depth
         for i in range(4):
-            feats, depth = model.get_image_features(pixels[i : i + 1], K[i : i + 1])
+            alone = model.get_image_features(pixels[i : i + 1], K[i : i + 1])
+            feats, depth = alone.pooler_output, alone.depth
             torch.testing.assert_close(depth, depth_batch[i : i + 1], atol=1e-6, rtol=0)
             torch.testing.assert_close(feats, feats_batch[i : i + 1], atol=1e-6, rtol=0)

@@ -8,8 +8,13 @@ the Gemma2 decoder and the Ego3D MLP, never on the frozen depth model nor the ou
 action-token table ``spatial_embed_tokens`` is trained in full (``modules_to_save``). ``--adapt_grids``
 re-fits the grids on the new data (``min_sigma`` 0 by default) and re-initialises the input *and* output
 action-token rows by trilinear interpolation from the old grids (SPEC 5); the new statistics are added
-to the processor under the dataset key. ``train/merge_lora.py`` writes a standalone checkpoint (it redoes
-the deterministic output-head re-gridding on the base model, so the adapter stays small).
+to the processor under the dataset key.
+
+A LoRA output folder is self-describing: ``adapter_config.json`` names the base checkpoint by its absolute
+path (a Hub id stays as given), ``processor_config.json`` holds the re-fitted grids, the adapter holds the
+trained input table. ``AutoModel.from_pretrained(lora_dir, trust_remote_code=True)`` loads the base, redoes the
+deterministic output-head re-gridding (``SpatialVLAForConditionalGeneration.load_adapter``) and loads the
+adapter, so the adapter stays small; ``train/merge_lora.py`` writes the standalone (deployable) checkpoint.
 """
 
 from __future__ import annotations
@@ -17,8 +22,8 @@ from __future__ import annotations
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 
-import torch
 from transformers import TrainingArguments, set_seed
 
 from .common import (
@@ -68,18 +73,26 @@ class FinetuneArguments:
 
 
 def regrid_action_rows(model, old, new, action_token_begin_idx: int) -> None:
-    """Re-initialise both action-token tables of ``model`` (in place) from grids ``old`` to ``new``.
+    """Re-initialise both action-token tables of ``model`` (in place) from grids ``old`` to ``new``: the one
+    implementation is :meth:`SpatialVLAForConditionalGeneration.regrid_action_tokens` (also used when a LoRA
+    folder is loaded); ``action_token_begin_idx`` must be the model's."""
+    if int(action_token_begin_idx) != int(model.config.action_token_begin_idx):
+        raise ValueError(
+            f"action_token_begin_idx {action_token_begin_idx} is not the model's "
+            f"({model.config.action_token_begin_idx}): processor and model do not belong together"
+        )
+    model.regrid_action_tokens(old, new)
 
-    Input rows (``spatial_embed_tokens``) and the output-head rows of the action tokens are trilinearly
-    interpolated with ``old.adapt_embeddings`` (SPEC 5). Deterministic, so ``merge_lora`` can redo it on
-    the base model instead of storing the whole output head in the adapter.
-    """
-    with torch.no_grad():
-        table = model.spatial_embed_tokens.weight
-        table.copy_(old.adapt_embeddings(new, table))
-        head = model.language_model.lm_head.weight
-        rows = slice(action_token_begin_idx, action_token_begin_idx + old.vocab_size)
-        head[rows] = old.adapt_embeddings(new, head[rows])
+
+def resolvable_base_reference(model, path: str) -> None:
+    """Make ``model`` name its checkpoint by a reference that resolves from anywhere (in place): the absolute
+    path of a local folder (a Hub id stays as given). peft writes it into ``adapter_config.json`` as
+    ``base_model_name_or_path``, so a LoRA folder loads from any working directory."""
+    folder = Path(path).expanduser()
+    if folder.is_dir():
+        reference = str(folder.resolve())
+        model.name_or_path = reference
+        model.config.name_or_path = reference
 
 
 def adapt_action_grids(model, processor, actions_norm, min_sigma: float = 0.0, new=None):
@@ -119,6 +132,7 @@ def count_parameters(model) -> dict[str, int]:
 
 def build(ft_args: FinetuneArguments, data_args: DataArguments, training_args: TrainingArguments):
     model, processor = load_model_and_processor(ft_args.model)
+    resolvable_base_reference(model, ft_args.model)  # before peft copies it into adapter_config.json
     chunk = processor.action_chunk_size
     frames = build_frame_datasets(data_args, horizon=chunk, seed=training_args.seed)
     register_datasets(processor, frames)

@@ -3,8 +3,10 @@
     python -m spatialvla.train.merge_lora --adapter runs/myrobot-lora --out runs/myrobot-merged
 
 The adapter folder is a ``train/finetune.py`` output (peft adapter + processor); its base model path is
-read from ``adapter_config.json`` (override with ``--base``). The result loads with
-``AutoModel.from_pretrained(out, trust_remote_code=True)`` and needs no peft.
+read from ``adapter_config.json`` (override with ``--base``; a relative path written by an older run is tried
+from the working directory, then next to the adapter folder). The result loads with
+``AutoModel.from_pretrained(out, trust_remote_code=True)``, needs no peft, and is the deployable artefact
+(the adapter folder itself also loads through ``AutoModel``, with peft installed).
 """
 
 from __future__ import annotations
@@ -20,30 +22,36 @@ import torch
 from ..hub import save_hub_folder
 from ..modeling_spatialvla import SpatialVLAForConditionalGeneration
 from ..processing_spatialvla import SpatialVLAProcessor
-from .finetune import regrid_action_rows
+
+
+def base_reference(adapter_dir: str | Path) -> str:
+    """The base checkpoint of a LoRA folder (``adapter_config.json``'s ``base_model_name_or_path``): as
+    written (absolute since ``finetune.py`` resolves it), or, for a relative path of an older run that does
+    not exist from here, the same path next to the adapter folder."""
+    adapter_dir = Path(adapter_dir)
+    base = json.loads((adapter_dir / "adapter_config.json").read_text())["base_model_name_or_path"]
+    if base and not Path(base).is_absolute() and not Path(base).exists():
+        for candidate in (adapter_dir / base, adapter_dir.parent / base):
+            if candidate.is_dir():
+                return str(candidate.resolve())
+    return base
 
 
 def load_lora_model(adapter_dir: str | Path, base_dir: str | Path | None = None):
     """(peft model, processor) of a ``finetune.py`` LoRA run, ready for inference or merging.
 
     When the run re-fitted the grids (its processor's ``bin_policy`` differs from the base's), the base
-    output-head action rows are re-gridded first, exactly as ``finetune.py`` did before training.
+    action rows are re-gridded first (``SpatialVLAForConditionalGeneration.adopt_adapter_grids``, the same
+    code ``AutoModel.from_pretrained(adapter_dir)`` runs), exactly as ``finetune.py`` did before training.
     """
     from peft import PeftModel
 
     adapter_dir = Path(adapter_dir)
-    if base_dir is None:
-        base_dir = json.loads((adapter_dir / "adapter_config.json").read_text())["base_model_name_or_path"]
-    base = SpatialVLAForConditionalGeneration.from_pretrained(base_dir, dtype=torch.float32)
-    base_processor = SpatialVLAProcessor.from_pretrained(base_dir)
+    base = SpatialVLAForConditionalGeneration.from_pretrained(
+        base_dir or base_reference(adapter_dir), dtype=torch.float32
+    )
+    base.adopt_adapter_grids(adapter_dir)
     processor = SpatialVLAProcessor.from_pretrained(adapter_dir)
-    if base_processor.bin_policy != processor.bin_policy:
-        regrid_action_rows(
-            base,
-            base_processor.action_tokenizer,
-            processor.action_tokenizer,
-            processor.action_token_begin_idx,
-        )
     return PeftModel.from_pretrained(base, adapter_dir), processor
 
 
