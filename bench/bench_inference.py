@@ -343,7 +343,7 @@ def _record(model, config_name: str, batch: int, dtype_name: str, path: str, m: 
         "prefill_ms": round(1e3 * m["prefill"], 2),
         "decode_step_ms": round(1e3 * m["step"], 3),
         "head_ms": round(1e3 * head_s, 3),
-        "head_share": round(head_s / m["step"], 3),
+        "head_share": float(f"{head_s / m['step']:.3g}"),  # 3 significant digits: tiny heads stay > 0
         "new_tokens": n_new,
         "decode_bytes": nbytes,
         "hbm_bound_ms": None if gbps is None else round(1e3 * nbytes / (gbps * 1e9), 4),
