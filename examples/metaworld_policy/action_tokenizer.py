@@ -14,9 +14,8 @@ Conventions (SPEC section 4)
 * Bin assignment (identical to the authors' ``np.digitize(v, edges) - 1`` clipped to ``[0, M-1]``):
   bins are left-closed ``[e_i, e_{i+1})``; a value equal to an interior edge goes to the upper bin;
   the last bin also takes everything ``>= e_M`` and the first everything ``< e_1``.
-* Offsets (token id = offset + ``action_token_begin_idx``): translation
-  ``i_theta*(P*R) + i_phi*R + i_r`` in ``[0, Nt)``, rotation ``Nt + i_roll*(Pi*Y) + i_pitch*Y + i_yaw``
-  in ``[Nt, Nt+Nr)``, gripper ``Nt+Nr`` (close, ``< 0.5``) / ``Nt+Nr+1`` (open, ``>= 0.5``).
+* Offsets (token id = offset + ``action_token_begin_idx``): the "Token layout" section of
+  docs/ARCHITECTURE.md (translation, rotation, gripper cells; gripper close ``< 0.5`` / open ``>= 0.5``).
 * Decoding returns bin midpoints (translation midpoints in theta/phi/r, converted to xyz and clipped
   to [-1, 1]); gripper close -> 0, open -> 1. An index outside its slot's range raises
   ``ValueError`` (``on_invalid="raise"``) or is clamped into that slot's range (``"clip"``, the
@@ -53,7 +52,6 @@ __all__ = [
     "SpatialActionTokenizer",
     "build_action_tokenizer",
     "gaussian_edges",
-    "load_tokenizer",
     "polar_to_xyz",
     "xyz_to_polar",
 ]
@@ -984,14 +982,6 @@ class LinearActionTokenizer:
         out = self._centres[indices]
         out[..., 6] = (out[..., 6] >= 0.5).astype(np.float64)
         return out if dtype is None else out.astype(dtype)
-
-
-def load_tokenizer(data: Mapping[str, Any]) -> SpatialActionTokenizer | LinearActionTokenizer:
-    """Rebuild either tokenizer from its :meth:`to_dict` output."""
-    kind = data.get("type", "spatial")
-    if kind == "linear":
-        return LinearActionTokenizer.from_dict(data)
-    return SpatialActionTokenizer.from_dict(data)
 
 
 def build_action_tokenizer(

@@ -13,7 +13,8 @@ checkpoints (SPEC section 8). A released ``config.json`` (written by transformer
   converted; a released file has neither (the model then takes the layout from the processor's bin policy,
   else the released split with one warning).
 
-This is a ``trust_remote_code`` Hub file: it imports transformers and (relatively) ``action_tokenizer``.
+This is a ``trust_remote_code`` Hub file: it imports transformers and (relatively) ``action_tokenizer`` and
+``validation``.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from typing import Any, ClassVar
 from transformers import Gemma2Config, PretrainedConfig, SiglipVisionConfig, ZoeDepthConfig
 
 from .action_tokenizer import ActionTokenLayout
+from .validation import folder_listing, local_folder, positive_int
 
 ATTENTION_MODES = ("causal", "prefix")
 
@@ -95,14 +97,146 @@ def _as_config(sub: Any, cls: type[PretrainedConfig]) -> PretrainedConfig:
     return cls(**sub)
 
 
+# ----------------------------------------------------------------------------------------------------
+# Sub-config presets (one helper per sub-model; the released and tiny presets differ only in sizes)
+# ----------------------------------------------------------------------------------------------------
+
+#: The two metric heads of ``zoedepth-nyu-kitti`` (indoor up to 10 m, outdoor up to 80 m).
+ZOEDEPTH_BIN_CONFIGURATIONS = (
+    {"n_bins": 64, "min_depth": 0.001, "max_depth": 10.0, "name": "nyu"},
+    {"n_bins": 64, "min_depth": 0.001, "max_depth": 80.0, "name": "kitti"},
+)
+
+#: Sizes of the ZoeDepth presets: the released BEiT-L/384 depth model and a tiny one for tests.
+ZOEDEPTH_PRESETS: dict[str, dict[str, Any]] = {
+    "released": dict(
+        hidden_size=1024, num_hidden_layers=24, num_attention_heads=16, intermediate_size=4096,
+        out_indices=(6, 12, 18, 24), neck_hidden_sizes=(256, 512, 1024, 1024), fusion_hidden_size=256,
+        bin_embedding_dim=128, num_relative_features=32, patch_transformer_intermediate_size=1024,
+    ),
+    "tiny": dict(
+        hidden_size=32, num_hidden_layers=4, num_attention_heads=2, intermediate_size=64,
+        out_indices=(1, 2, 3, 4), neck_hidden_sizes=(8, 16, 32, 32), fusion_hidden_size=16,
+        bin_embedding_dim=16, num_relative_features=8, patch_transformer_intermediate_size=128,
+    ),
+}  # fmt: skip
+
+
+def zoedepth_config_dict(preset: str = "released") -> dict[str, Any]:
+    """The ``vision_zoe_config`` dict of a ZoeDepth preset (``"released"`` or ``"tiny"``, see
+    :data:`ZOEDEPTH_PRESETS`): a BEiT backbone at 384 x 384 (patch 16) and the two-head (nyu + kitti) metric
+    head, which needs 4 patch-transformer layers of width 128 (SPEC 12). Bottleneck width = fusion width."""
+    if preset not in ZOEDEPTH_PRESETS:
+        raise ValueError(f"unknown ZoeDepth preset {preset!r}; presets: {sorted(ZOEDEPTH_PRESETS)}")
+    p = ZOEDEPTH_PRESETS[preset]
+    return dict(
+        backbone_config=dict(
+            model_type="beit",
+            image_size=384,
+            patch_size=16,
+            hidden_size=p["hidden_size"],
+            num_hidden_layers=p["num_hidden_layers"],
+            num_attention_heads=p["num_attention_heads"],
+            intermediate_size=p["intermediate_size"],
+            use_relative_position_bias=True,
+            reshape_hidden_states=False,
+            layer_scale_init_value=0.1,
+            out_indices=list(p["out_indices"]),
+            out_features=[f"stage{i}" for i in p["out_indices"]],
+        ),
+        backbone_hidden_size=p["hidden_size"],
+        neck_hidden_sizes=list(p["neck_hidden_sizes"]),
+        fusion_hidden_size=p["fusion_hidden_size"],
+        bottleneck_features=p["fusion_hidden_size"],
+        bin_embedding_dim=p["bin_embedding_dim"],
+        num_relative_features=p["num_relative_features"],
+        bin_configurations=[dict(c) for c in ZOEDEPTH_BIN_CONFIGURATIONS],
+        num_patch_transformer_layers=4,
+        patch_transformer_hidden_size=128,
+        patch_transformer_intermediate_size=p["patch_transformer_intermediate_size"],
+        patch_transformer_num_attention_heads=4,
+    )
+
+
+def gemma2_config_dict(
+    vocab_size: int,
+    hidden_size: int,
+    num_hidden_layers: int,
+    num_attention_heads: int,
+    num_key_value_heads: int,
+    intermediate_size: int,
+    **extra: Any,
+) -> dict[str, Any]:
+    """A ``text_config`` dict: Gemma2 with ``head_dim = query_pre_attn_scalar = hidden / heads``, untied head and
+    256 image tokens (``extra`` overrides, e.g. the released ``head_dim=256``)."""
+    head_dim = hidden_size // num_attention_heads
+    out = dict(
+        vocab_size=vocab_size,
+        hidden_size=hidden_size,
+        intermediate_size=intermediate_size,
+        num_hidden_layers=num_hidden_layers,
+        num_attention_heads=num_attention_heads,
+        num_key_value_heads=num_key_value_heads,
+        head_dim=head_dim,
+        query_pre_attn_scalar=head_dim,
+        tie_word_embeddings=False,
+        num_image_tokens=256,
+    )
+    out.update(extra)
+    return out
+
+
+def siglip_config_dict(
+    hidden_size: int,
+    num_hidden_layers: int,
+    num_attention_heads: int,
+    intermediate_size: int,
+    projection_dim: int,
+) -> dict[str, Any]:
+    """A ``vision_config`` dict: SigLIP vision tower at 224 px, patch 14 (256 patches), no pooling head."""
+    return dict(
+        hidden_size=hidden_size,
+        intermediate_size=intermediate_size,
+        num_hidden_layers=num_hidden_layers,
+        num_attention_heads=num_attention_heads,
+        patch_size=14,
+        image_size=224,
+        projection_dim=projection_dim,
+        vision_use_head=False,
+    )
+
+
+def _released_text_config() -> dict[str, Any]:
+    """Gemma2-2B of PaliGemma2-3B-pt-224 with the 265,347-token SpatialVLA vocabulary (SPEC 2)."""
+    return gemma2_config_dict(265347, 2304, 26, 8, 4, 9216, head_dim=256, query_pre_attn_scalar=256,
+                              sliding_window=4096)  # fmt: skip
+
+
+def _released_vision_config() -> dict[str, Any]:
+    """SigLIP So400m/14 at 224 px (SPEC 2)."""
+    return siglip_config_dict(1152, 27, 16, 4304, projection_dim=2304)
+
+
+def _explicit_tie(text_config: Any) -> bool:
+    """``tie_word_embeddings`` as given in a ``text_config`` dict (a missing key is False: SpatialVLA never
+    tied). A ``Gemma2Config`` instance carries its class default (True) unless set, so only dicts count."""
+    return bool(text_config.get("tie_word_embeddings", False)) if isinstance(text_config, dict) else False
+
+
 class SpatialVLAConfig(PretrainedConfig):
     r"""Configuration of [`SpatialVLAForConditionalGeneration`].
 
+    Every argument is optional: ``SpatialVLAConfig()`` is the released 4B architecture (SPEC 2; the sub-configs
+    of :func:`gemma2_config_dict` / :func:`siglip_config_dict` / :func:`zoedepth_config_dict` at the released
+    sizes) without an action-token layout, like a released ``config.json``.
+
     Args:
-        text_config (`dict` or `Gemma2Config`): the language model (Gemma2) config.
-        vision_config (`dict` or `SiglipVisionConfig`): the SigLIP vision tower config (no pooling head).
+        text_config (`dict` or `Gemma2Config`): the language model (Gemma2) config (default: the released
+            Gemma2-2B with the 265,347-token vocabulary). Its ``tie_word_embeddings`` must stay False.
+        vision_config (`dict` or `SiglipVisionConfig`): the SigLIP vision tower config (no pooling head;
+            default: So400m/14 at 224 px).
         vision_zoe_config (`dict` or `ZoeDepthConfig`, *optional*): the frozen depth model; only used
-            (and built) when ``use_vision_zoe`` is True.
+            (and built) when ``use_vision_zoe`` is True (default then: the released ``zoedepth-nyu-kitti``).
         vocab_size (`int`): full vocabulary incl. ``<image>`` and the action tokens (legacy key
             ``_vocab_size``).
         image_token_index (`int`): id of the ``<image>`` placeholder token.
@@ -125,6 +259,7 @@ class SpatialVLAConfig(PretrainedConfig):
         n_freqs (`int`): number of sinusoid frequencies of the Ego3D encoding.
         use_spatial_token (`bool`): action-token input embeddings from the separate table.
         use_vision_zoe (`bool`): build the ZoeDepth model (otherwise depth must be passed by the caller).
+        tie_word_embeddings (`bool`): must be False (the output head is untied; True raises ``ValueError``).
     """
 
     model_type = "spatialvla"
@@ -165,20 +300,50 @@ class SpatialVLAConfig(PretrainedConfig):
             raise ValueError(
                 f"attention_mode must be one of {list(ATTENTION_MODES)}, got {self.attention_mode!r}"
             )
-        text = self.text_config if self.text_config is not None else {}
+        self._check_untied(self.tie_word_embeddings, "tie_word_embeddings")
+        text = self.text_config if self.text_config is not None else _released_text_config()
+        self._check_untied(_explicit_tie(text), "text_config.tie_word_embeddings")
         self.text_config = _as_config(_resolve_legacy(text, _GEMMA2_447_DEFAULTS), Gemma2Config)
-        vision = self.vision_config if self.vision_config is not None else {}
+        vision = self.vision_config if self.vision_config is not None else _released_vision_config()
         self.vision_config = _as_config(_resolve_legacy(vision, _SIGLIP_447_DEFAULTS), SiglipVisionConfig)
-        if self.vision_zoe_config is not None:
-            zoe = self.vision_zoe_config
-            if isinstance(zoe, dict):
-                zoe = {k: v for k, v in zoe.items() if k not in _DROP_KEYS}
-            self.vision_zoe_config = _as_config(zoe, ZoeDepthConfig)
-        elif self.use_vision_zoe:
-            raise ValueError("use_vision_zoe=True needs a vision_zoe_config")
+        zoe = self.vision_zoe_config
+        if zoe is None and self.use_vision_zoe:
+            zoe = zoedepth_config_dict("released")
+        if isinstance(zoe, dict):
+            zoe = {k: v for k, v in zoe.items() if k not in _DROP_KEYS}
+        self.vision_zoe_config = None if zoe is None else _as_config(zoe, ZoeDepthConfig)
+        for name in ("action_chunk_size", "ego3d_patch_reso", "n_freqs", "spatial_token_num"):
+            setattr(self, name, positive_int(name, getattr(self, name)))
         self.set_action_token_layout(self._layout_from_fields(self.action_token_layout, legacy_slot_sizes))
         super().__post_init__(**kwargs)
+        # the text config's flag is owned by this config: always untied (see _check_untied)
         self.text_config.tie_word_embeddings = False
+
+    @staticmethod
+    def _check_untied(value, name: str) -> None:
+        """SpatialVLA's output head is never tied to the text embedding: ``True`` raises ``ValueError``.
+
+        The action-token rows of the input come from the separate ``spatial_embed_tokens`` table and the
+        text table is frozen in pre-training, while the head's action rows are trained (and re-gridded in
+        post-training): tying would make the head a copy of the frozen, unused action rows of the text table.
+        """
+        if value:
+            raise ValueError(
+                f"{name}=True is not supported: SpatialVLA's output head (lm_head) is untied from the text "
+                "embedding (its action-token rows are trained while the text table is frozen, and the action "
+                "inputs come from spatial_embed_tokens), as in the released checkpoints; leave it False"
+            )
+
+    @classmethod
+    def from_pretrained(cls, pretrained_model_name_or_path, *args, **kwargs):
+        """``PretrainedConfig.from_pretrained``; a local folder that does not exist, or has no ``config.json``,
+        raises ``FileNotFoundError`` naming it at once (no Hub retries)."""
+        folder = local_folder(pretrained_model_name_or_path, "SpatialVLAConfig.from_pretrained", kwargs)
+        if folder is not None:
+            folder = folder / (kwargs.get("subfolder") or "")
+            if not (folder / "config.json").is_file():
+                raise FileNotFoundError(f"{folder} has no config.json; it holds: {folder_listing(folder)}")
+        return super().from_pretrained(pretrained_model_name_or_path, *args, **kwargs)
 
     # ------------------------------------------------------------------ action-token layout
     def _layout_from_fields(self, layout, legacy_slot_sizes) -> ActionTokenLayout | None:
@@ -268,72 +433,10 @@ class SpatialVLAConfig(PretrainedConfig):
     # ------------------------------------------------------------------ presets
     @classmethod
     def released_4b(cls, **kwargs) -> SpatialVLAConfig:
-        """The released ``spatialvla-4b-224`` layout (SPEC section 2); config only, no weights."""
-        text = dict(
-            vocab_size=265347,
-            hidden_size=2304,
-            intermediate_size=9216,
-            num_hidden_layers=26,
-            num_attention_heads=8,
-            num_key_value_heads=4,
-            head_dim=256,
-            query_pre_attn_scalar=256,
-            sliding_window=4096,
-            tie_word_embeddings=False,
-            num_image_tokens=256,
-        )
-        vision = dict(
-            hidden_size=1152,
-            intermediate_size=4304,
-            num_hidden_layers=27,
-            num_attention_heads=16,
-            patch_size=14,
-            image_size=224,
-            projection_dim=2304,
-            vision_use_head=False,
-        )
-        zoe = dict(
-            backbone_config=dict(
-                model_type="beit",
-                image_size=384,
-                patch_size=16,
-                hidden_size=1024,
-                num_hidden_layers=24,
-                num_attention_heads=16,
-                intermediate_size=4096,
-                use_relative_position_bias=True,
-                reshape_hidden_states=False,
-                layer_scale_init_value=0.1,
-                out_indices=[6, 12, 18, 24],
-                out_features=["stage6", "stage12", "stage18", "stage24"],
-            ),
-            backbone_hidden_size=1024,
-            neck_hidden_sizes=[256, 512, 1024, 1024],
-            fusion_hidden_size=256,
-            bottleneck_features=256,
-            bin_embedding_dim=128,
-            num_relative_features=32,
-            bin_configurations=[
-                {"n_bins": 64, "min_depth": 0.001, "max_depth": 10.0, "name": "nyu"},
-                {"n_bins": 64, "min_depth": 0.001, "max_depth": 80.0, "name": "kitti"},
-            ],
-            num_patch_transformer_layers=4,
-            patch_transformer_hidden_size=128,
-            patch_transformer_intermediate_size=1024,
-            patch_transformer_num_attention_heads=4,
-        )
-        base = dict(
-            text_config=text,
-            vision_config=vision,
-            vision_zoe_config=zoe,
-            vocab_size=265347,
-            image_token_index=257152,
-            action_token_begin_idx=257153,
-            spatial_token_num=8194,
-            action_slot_sizes=[4096, 4096, 2],
-            projection_dim=2304,
-            hidden_size=2304,
-        )
+        """The released ``spatialvla-4b-224`` layout (SPEC section 2) with the released 3-slot split; config
+        only, no weights. ``SpatialVLAConfig()`` is the same architecture without an action-token layout (as a
+        released ``config.json``)."""
+        base = dict(action_slot_sizes=[4096, 4096, 2])
         base.update(kwargs)
         return cls(**base)
 
@@ -353,11 +456,10 @@ class SpatialVLAConfig(PretrainedConfig):
     ) -> SpatialVLAConfig:
         """A tiny random-init layout for fast CPU tests and demos (the fixture's sizes by default).
 
-        Token layout: ``<image>`` = ``base_vocab_size - 1``, action tokens follow it, so
-        ``vocab_size = base_vocab_size + sum(action_slot_sizes)``; with ``action_tokenizer`` (any tokenizer
-        of ``action_tokenizer.py``, e.g. the 7-token linear baseline) its ``vocab_size`` tokens and its
-        :class:`ActionTokenLayout` instead. The ZoeDepth part is the two-head (nyu + kitti) layout, which
-        needs 4 patch-transformer layers of width 128 (SPEC 12).
+        Vocabulary: ``base_vocab_size`` ids ending with ``<image>``, then the action tokens
+        (``sum(action_slot_sizes)``, or ``action_tokenizer.vocab_size`` with its :class:`ActionTokenLayout`
+        for any tokenizer of ``action_tokenizer.py``); see "Token layout" in docs/ARCHITECTURE.md. The
+        ZoeDepth part is :func:`zoedepth_config_dict` ``("tiny")``.
         """
         if action_tokenizer is not None:
             n_action = int(action_tokenizer.vocab_size)
@@ -368,65 +470,12 @@ class SpatialVLAConfig(PretrainedConfig):
                 {} if "action_token_layout" in kwargs else {"action_slot_sizes": list(action_slot_sizes)}
             )
         vocab = base_vocab_size + n_action
-        heads = 4
-        text = dict(
-            vocab_size=vocab,
-            hidden_size=text_hidden_size,
-            intermediate_size=2 * text_hidden_size,
-            num_hidden_layers=text_layers,
-            num_attention_heads=heads,
-            num_key_value_heads=2,
-            head_dim=text_hidden_size // heads,
-            query_pre_attn_scalar=text_hidden_size // heads,
-            tie_word_embeddings=False,
-            num_image_tokens=256,
-        )
-        vision = dict(
-            hidden_size=vision_hidden_size,
-            intermediate_size=2 * vision_hidden_size,
-            num_hidden_layers=vision_layers,
-            num_attention_heads=4,
-            patch_size=14,
-            image_size=224,
-            projection_dim=text_hidden_size,
-            vision_use_head=False,
-        )
-        zoe = None
-        if use_vision_zoe:
-            zoe = dict(
-                backbone_config=dict(
-                    model_type="beit",
-                    image_size=384,
-                    patch_size=16,
-                    hidden_size=32,
-                    num_hidden_layers=4,
-                    num_attention_heads=2,
-                    intermediate_size=64,
-                    use_relative_position_bias=True,
-                    reshape_hidden_states=False,
-                    layer_scale_init_value=0.1,
-                    out_indices=[1, 2, 3, 4],
-                    out_features=["stage1", "stage2", "stage3", "stage4"],
-                ),
-                backbone_hidden_size=32,
-                neck_hidden_sizes=[8, 16, 32, 32],
-                fusion_hidden_size=16,
-                bottleneck_features=16,
-                bin_embedding_dim=16,
-                num_relative_features=8,
-                bin_configurations=[
-                    {"n_bins": 64, "min_depth": 0.001, "max_depth": 10.0, "name": "nyu"},
-                    {"n_bins": 64, "min_depth": 0.001, "max_depth": 80.0, "name": "kitti"},
-                ],
-                num_patch_transformer_layers=4,
-                patch_transformer_hidden_size=128,
-                patch_transformer_intermediate_size=128,
-                patch_transformer_num_attention_heads=4,
-            )
         base = dict(
-            text_config=text,
-            vision_config=vision,
-            vision_zoe_config=zoe,
+            text_config=gemma2_config_dict(vocab, text_hidden_size, text_layers, 4, 2, 2 * text_hidden_size),
+            vision_config=siglip_config_dict(
+                vision_hidden_size, vision_layers, 4, 2 * vision_hidden_size, projection_dim=text_hidden_size
+            ),
+            vision_zoe_config=zoedepth_config_dict("tiny") if use_vision_zoe else None,
             use_vision_zoe=use_vision_zoe,
             vocab_size=vocab,
             image_token_index=base_vocab_size - 1,
@@ -443,4 +492,11 @@ class SpatialVLAConfig(PretrainedConfig):
 # save_pretrained writes auto_map {"AutoConfig": ...} and copies this file (trust_remote_code)
 SpatialVLAConfig.register_for_auto_class()
 
-__all__ = ["SpatialVLAConfig", "ATTENTION_MODES"]
+__all__ = [
+    "ATTENTION_MODES",
+    "ZOEDEPTH_PRESETS",
+    "SpatialVLAConfig",
+    "gemma2_config_dict",
+    "siglip_config_dict",
+    "zoedepth_config_dict",
+]

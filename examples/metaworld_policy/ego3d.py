@@ -12,17 +12,14 @@ Frames and units
 The back-projection, normalisation and frequency encoding always run in float32 (bf16 would round pixel
 centres above 128 and the entries of K); only the MLP runs in the module's dtype.
 
-ZoeDepth: :func:`estimate_depth` reproduces the released pre/post-processing around transformers'
-``ZoeDepthForDepthEstimation`` but chooses the NYU/KITTI head per image (the library sums the domain
-logits over the batch, which lets one image's depth depend on the others).
+The ZoeDepth pipeline that estimates ``depth_m`` from the image is in ``depth_zoe.py``.
 
-This file is a ``trust_remote_code`` Hub file: it imports only the standard library, numpy, torch and
-transformers' public API.
+This file is a ``trust_remote_code`` Hub file: it imports only the standard library, numpy and torch
+(matplotlib, optional, inside :func:`plot_depth_and_points`).
 """
 
 from __future__ import annotations
 
-import re
 import warnings
 from collections.abc import Sequence
 
@@ -34,25 +31,15 @@ from torch import nn
 __all__ = [
     "EGO3D_NORM_CENTER_M",
     "EGO3D_NORM_SCALE_M",
-    "ZOEDEPTH_KEY_MAPPING",
     "Ego3DPositionEncoding",
-    "ZoeDepthEstimator",
     "backproject_patches",
-    "convert_zoedepth_key",
-    "convert_zoedepth_state_dict",
     "crop_intrinsics",
-    "estimate_depth",
     "frequency_encoding",
     "plot_depth_and_points",
-    "predict_zoedepth_raw",
     "random_resized_crop_intrinsics",
     "scale_intrinsics",
     "sub_patch_centers",
     "validate_intrinsics",
-    "zoedepth_config_from_dict",
-    "zoedepth_domain_logits",
-    "zoedepth_postprocess",
-    "zoedepth_preprocess",
 ]
 
 # Normalisation of camera-frame points: c_n = (c - centre) / scale, so x, y in [-2, 2] m and z in
@@ -62,12 +49,6 @@ EGO3D_NORM_SCALE_M = 2.0
 # Depth used for a sub-patch when its whole image has no valid depth pixel: the z of the normalisation
 # centre, i.e. the encoding's neutral value.
 EMPTY_IMAGE_FILL_DEPTH_M = EGO3D_NORM_CENTER_M[2]
-
-# Released ZoeDepth pre/post-processing (SPEC section 3).
-ZOE_PAD_PX = 31
-ZOE_INPUT_HW = (384, 384)
-ZOE_MEAN = 0.5
-ZOE_STD = 0.5
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -93,42 +74,67 @@ def _to_numpy64(K) -> np.ndarray:
     return np.asarray(K, dtype=np.float64)
 
 
-def validate_intrinsics(K, height: int | None = None, width: int | None = None):
+def validate_intrinsics(K, height=None, width=None, name: str = "intrinsics K"):
     """Check pinhole intrinsics; return K unchanged.
 
-    K: ``(3, 3)`` or ``(B, 3, 3)``, numpy or torch, pixels. Raises ``ValueError`` naming the problem when
-    K has another shape, a non-finite entry, ``fx <= 0`` or ``fy <= 0``, or a bottom row other than
-    ``[0, 0, 1]``. Warns (``UserWarning``) when ``height``/``width`` are given and the principal point lies
-    outside ``[0, width] x [0, height]``.
+    K: ``(3, 3)`` or ``(B, 3, 3)``, numpy or torch, pixels. Raises ``ValueError`` naming the problem (and
+    the batch indices) when K has another shape, a non-numeric or non-finite entry, ``fx <= 0`` or
+    ``fy <= 0``, ``K[1, 0] != 0`` (a pinhole K is upper triangular; this also rules out a singular K), or
+    a bottom row other than ``[0, 0, 1]``. Warns (``UserWarning``) when ``height``/``width`` (numbers, or
+    one per matrix of a batch) are given and the principal point lies outside ``[0, width] x [0, height]``.
+    ``name`` is how the messages call K (e.g. the argument name).
     """
-    K_np = _to_numpy64(K)
+    try:
+        K_np = _to_numpy64(K)
+    except (TypeError, ValueError) as err:
+        raise TypeError(
+            f"{name} must be a numeric (3, 3) or (B, 3, 3) array, got {type(K).__name__}"
+        ) from err
     if K_np.ndim not in (2, 3) or K_np.shape[-2:] != (3, 3):
-        raise ValueError(f"intrinsics K must have shape (3, 3) or (B, 3, 3); got {tuple(K_np.shape)}")
+        raise ValueError(f"{name} must have shape (3, 3) or (B, 3, 3); got {tuple(K_np.shape)}")
     K_b = K_np.reshape(-1, 3, 3)
+
+    def _where(bad: np.ndarray) -> str:
+        return f" (batch indices {np.flatnonzero(bad).tolist()})" if K_np.ndim == 3 else ""
+
     bad = ~np.isfinite(K_b).all(axis=(1, 2))
     if bad.any():
-        raise ValueError(
-            f"intrinsics K has non-finite entries (batch indices {np.flatnonzero(bad).tolist()})"
-        )
-    for name, vals in (("fx = K[0, 0]", K_b[:, 0, 0]), ("fy = K[1, 1]", K_b[:, 1, 1])):
+        raise ValueError(f"{name} has non-finite entries{_where(bad)}: {K_b[bad][0].tolist()}")
+    for label, vals in (("fx = K[0, 0]", K_b[:, 0, 0]), ("fy = K[1, 1]", K_b[:, 1, 1])):
         if (vals <= 0).any():
-            raise ValueError(f"intrinsics {name} must be > 0; got {vals[vals <= 0].tolist()}")
+            raise ValueError(
+                f"{name}: {label} must be > 0 (focal length in pixels); got {vals[vals <= 0].tolist()}"
+                f"{_where(vals <= 0)}"
+            )
+    lower = np.abs(K_b[:, 1, 0]) > 1e-6 * np.maximum(np.abs(K_b[:, 1, 1]), 1.0)
+    if lower.any():
+        raise ValueError(
+            f"{name}: K[1, 0] must be 0 (pinhole K = [[fx, s, cx], [0, fy, cy], [0, 0, 1]]); got "
+            f"{K_b[lower][:, 1, 0].tolist()}{_where(lower)}"
+        )
     bottom_ok = np.abs(K_b[:, 2, :] - np.array([0.0, 0.0, 1.0])).max(axis=1) <= 1e-6
     if not bottom_ok.all():
         raise ValueError(
-            f"intrinsics bottom row must be [0, 0, 1]; got {K_b[~bottom_ok][:, 2, :].tolist()} "
-            f"(batch indices {np.flatnonzero(~bottom_ok).tolist()})"
+            f"{name}: bottom row must be [0, 0, 1]; got {K_b[~bottom_ok][:, 2, :].tolist()}{_where(~bottom_ok)}"
         )
     cx, cy = K_b[:, 0, 2], K_b[:, 1, 2]
     outside = np.zeros(len(K_b), dtype=bool)
     if width is not None:
-        outside |= (cx < 0) | (cx > width)
+        outside |= (cx < 0) | (cx > np.asarray(width, dtype=np.float64))
     if height is not None:
-        outside |= (cy < 0) | (cy > height)
+        outside |= (cy < 0) | (cy > np.asarray(height, dtype=np.float64))
     if outside.any():
+        hw = np.broadcast_to(
+            np.stack(
+                np.broadcast_arrays(np.asarray(height, dtype=object), np.asarray(width, dtype=object)), -1
+            ),
+            (len(K_b), 2),
+        )
+        sizes = [f"{h} x {w}" for h, w in hw[outside].tolist()]
         warnings.warn(
-            f"principal point (cx, cy) = {np.stack([cx, cy], -1)[outside].tolist()} lies outside the "
-            f"{height} x {width} image: are these intrinsics for another resolution?",
+            f"{name}: principal point (cx, cy) = {np.stack([cx, cy], -1)[outside].tolist()} lies outside the "
+            f"image (height x width {sorted(set(sizes))}){_where(outside)}: are these intrinsics for "
+            "another resolution?",
             UserWarning,
             stacklevel=2,
         )
@@ -145,9 +151,12 @@ def scale_intrinsics(K, from_hw: Sequence, to_hw: Sequence):
     released processor's float32 values bit for bit). Returns a new array of the same kind.
     """
     (h0, w0), (h1, w1) = from_hw, to_hw
-    sizes = [np.asarray(v, dtype=np.float64) for v in (h0, w0, h1, w1)]
-    if min(float(v.min()) for v in sizes) <= 0:
-        raise ValueError(f"image sizes must be positive; got from_hw={from_hw}, to_hw={to_hw}")
+    try:
+        sizes = [np.asarray(v, dtype=np.float64) for v in (h0, w0, h1, w1)]
+    except (TypeError, ValueError) as err:
+        raise TypeError(f"image sizes must be numbers; got from_hw={from_hw}, to_hw={to_hw}") from err
+    if any(v.size == 0 or not (np.isfinite(v).all() and (v > 0).all()) for v in sizes):
+        raise ValueError(f"image sizes must be finite and positive; got from_hw={from_hw}, to_hw={to_hw}")
     K_out = _float_copy(K)
     for row, factor in ((0, sizes[3] / sizes[1]), (1, sizes[2] / sizes[0])):
         if _is_torch(K_out):
@@ -160,6 +169,8 @@ def scale_intrinsics(K, from_hw: Sequence, to_hw: Sequence):
 
 def crop_intrinsics(K, top: float, left: float):
     """Intrinsics after cropping an image at row ``top`` / column ``left`` (pixels): cx -= left, cy -= top."""
+    if not all(np.isfinite(np.asarray(v, dtype=np.float64)).all() for v in (top, left)):
+        raise ValueError(f"crop offsets must be finite; got top={top}, left={left}")
     K_out = _float_copy(K)
     K_out[..., 0, :] -= left * K_out[..., 2, :]
     K_out[..., 1, :] -= top * K_out[..., 2, :]
@@ -296,7 +307,13 @@ def backproject_patches(
     pix = torch.stack(
         [u.expand(hs, ws), v[:, None].expand(hs, ws), torch.ones(hs, ws, device=u.device)], dim=-1
     )  # (Hs, Ws, 3)
-    rays = torch.einsum("bij,hwj->bhwi", torch.linalg.inv(K_b), pix)  # (B, Hs, Ws, 3), z = 1
+    try:
+        K_inv = torch.linalg.inv(K_b)
+    except RuntimeError as err:  # singular K: name the argument (validate_intrinsics explains why)
+        raise ValueError(
+            f"K is singular and cannot be inverted: {K_b.tolist()}; see validate_intrinsics"
+        ) from err
+    rays = torch.einsum("bij,hwj->bhwi", K_inv, pix)  # (B, Hs, Ws, 3), z = 1
     points = rays * d_sub[..., None]
     hp, wp = h // patch_size, w // patch_size
     points = points.reshape(b, hp, reso, wp, reso, 3).permute(0, 1, 3, 2, 4, 5)
@@ -375,242 +392,6 @@ class Ego3DPositionEncoding(nn.Module):
 
 
 # ----------------------------------------------------------------------------------------------------
-# ZoeDepth
-# ----------------------------------------------------------------------------------------------------
-
-# transformers 4.47 BEiT backbone names -> transformers 5 names, applied in order with ``re.sub``.
-# Patterns are not anchored, so they work on keys with any prefix (``vision_zoe_model.``) and leave
-# already-converted keys unchanged.
-_LAYER = r"(backbone\.beit\.layers\.\d+\.)"
-ZOEDEPTH_KEY_MAPPING: dict[str, str] = {
-    r"backbone\.embeddings\.": "backbone.beit.embeddings.",
-    r"backbone\.encoder\.layer\.(\d+)\.": r"backbone.beit.layers.\1.",
-    _LAYER + r"attention\.attention\.relative_position_bias\.": r"\1relative_position_bias.",
-    _LAYER + r"attention\.attention\.query\.": r"\1attention.q_proj.",
-    _LAYER + r"attention\.attention\.key\.": r"\1attention.k_proj.",
-    _LAYER + r"attention\.attention\.value\.": r"\1attention.v_proj.",
-    _LAYER + r"attention\.output\.dense\.": r"\1attention.o_proj.",
-    _LAYER + r"intermediate\.dense\.": r"\1mlp.fc1.",
-    _LAYER + r"output\.dense\.": r"\1mlp.fc2.",
-}
-
-
-def convert_zoedepth_key(key: str) -> str:
-    """One 4.47 ZoeDepth weight name -> its transformers 5 name (new names pass through)."""
-    for pattern, replacement in ZOEDEPTH_KEY_MAPPING.items():
-        key = re.sub(pattern, replacement, key)
-    return key
-
-
-def convert_zoedepth_state_dict(sd: dict, prefix: str = "vision_zoe_model.") -> dict:
-    """Rename the 4.47 BEiT-backbone keys under ``prefix`` to transformers 5 names.
-
-    Keys outside ``prefix`` are returned unchanged; the result keeps the prefix (use ``prefix=""`` for a
-    bare ZoeDepth state dict). Tensors are not copied.
-    """
-    return {
-        (prefix + convert_zoedepth_key(k[len(prefix) :]) if k.startswith(prefix) else k): v
-        for k, v in sd.items()
-    }
-
-
-def zoedepth_config_from_dict(d: dict):
-    """A transformers 5 ``ZoeDepthConfig`` from a (4.47-style) ``vision_zoe_config`` dict.
-
-    Runtime-only 4.x keys (``_attn_implementation_autoset``, ``_name_or_path``) are dropped; the nested
-    ``backbone_config`` dict becomes a ``BeitConfig`` through ZoeDepthConfig itself.
-    """
-    from transformers import ZoeDepthConfig
-
-    drop = {"_attn_implementation_autoset", "_name_or_path", "transformers_version", "model_type"}
-    clean = {k: v for k, v in d.items() if k not in drop}
-    if isinstance(clean.get("backbone_config"), dict):
-        clean["backbone_config"] = {
-            k: v for k, v in clean["backbone_config"].items() if k not in drop - {"model_type"}
-        }
-    return ZoeDepthConfig(**clean)
-
-
-def zoedepth_preprocess(pixel_values_01: torch.Tensor) -> torch.Tensor:
-    """Released ZoeDepth input: reflect-pad 31 px, bicubic (align_corners) to 384 x 384, (x - 0.5) / 0.5.
-
-    ``(B, 3, H, W)`` in [0, 1] -> float32 ``(B, 3, 384, 384)``.
-    """
-    if pixel_values_01.ndim != 4 or pixel_values_01.shape[1] != 3:
-        raise ValueError(f"pixel_values_01 must have shape (B, 3, H, W); got {tuple(pixel_values_01.shape)}")
-    x = F.pad(pixel_values_01.to(torch.float32), (ZOE_PAD_PX,) * 4, mode="reflect")
-    x = F.interpolate(x, size=ZOE_INPUT_HW, mode="bicubic", align_corners=True)
-    return (x - ZOE_MEAN) / ZOE_STD
-
-
-def zoedepth_postprocess(predicted_depth: torch.Tensor, out_hw: Sequence[int] = (224, 224)) -> torch.Tensor:
-    """Released ZoeDepth output: bicubic (align_corners) to (H + 62) x (W + 62), crop 31 px per side.
-
-    ``(B, 384, 384)`` metres -> float32 ``(B, 1, H, W)`` for ``out_hw = (H, W)`` (the input size).
-    """
-    h, w = out_hw
-    d = F.interpolate(
-        predicted_depth.to(torch.float32)[:, None],
-        size=(h + 2 * ZOE_PAD_PX, w + 2 * ZOE_PAD_PX),
-        mode="bicubic",
-        align_corners=True,
-    )
-    return d[..., ZOE_PAD_PX : ZOE_PAD_PX + h, ZOE_PAD_PX : ZOE_PAD_PX + w]
-
-
-def _zoedepth_feature_maps(zoe_model, x: torch.Tensor) -> list[torch.Tensor]:
-    """BEiT backbone feature maps for the batch (batch-size invariant on CPU: measured bit-identical)."""
-    return list(zoe_model.backbone(pixel_values=x).feature_maps)
-
-
-def _zoedepth_head_inputs(zoe_model, feature_maps: list[torch.Tensor], hw: tuple[int, int]) -> dict:
-    """Neck + relative head (the library's forward through its public modules) -> metric-head inputs."""
-    patch_h, patch_w = hw[0] // zoe_model.patch_size, hw[1] // zoe_model.patch_size
-    hidden_states, features = zoe_model.neck(feature_maps, patch_h, patch_w)
-    relative_depth, outconv = zoe_model.relative_head(hidden_states)
-    return {
-        "outconv_activation": outconv,
-        "bottleneck": features,
-        "feature_blocks": hidden_states,
-        "relative_depth": relative_depth,
-    }
-
-
-def _head_inputs_subset(head_inputs: dict, index: torch.Tensor) -> dict:
-    return {k: ([t[index] for t in v] if isinstance(v, list) else v[index]) for k, v in head_inputs.items()}
-
-
-def _domain_choice(domain_logits: torch.Tensor) -> torch.Tensor:
-    """The head index the library picks for a batch of these logits: argmax of softmax of their sum."""
-    return torch.argmax(torch.softmax(domain_logits.sum(dim=0, keepdim=True), dim=-1), dim=-1)[0]
-
-
-def zoedepth_domain_logits(zoe_model, head_inputs: dict) -> torch.Tensor:
-    """Per-image NYU/KITTI logits ``(B, n_domains)`` from the multi-head's own classifier modules."""
-    head = zoe_model.metric_head
-    bottleneck = head.conv2(head_inputs["bottleneck"])
-    return head.mlp_classifier(head.patch_transformer(bottleneck)[:, 0, :])
-
-
-def _metric_depth_grouped(zoe_model, head_inputs: dict) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """Metric head for a batch with every image on its own head: one run per group of images whose own
-    vote agrees (the library's summed vote then equals each member's). A group whose summed vote still
-    disagrees (margins of a few ulps) runs image by image."""
-    if len(getattr(zoe_model.config, "bin_configurations", [])) <= 1:
-        return zoe_model.metric_head(**head_inputs)[0], None
-    logits = zoedepth_domain_logits(zoe_model, head_inputs)
-    own_choice = torch.argmax(torch.softmax(logits, dim=-1), dim=-1)
-    depth = None
-    for domain in torch.unique(own_choice).tolist():
-        index = torch.nonzero(own_choice == domain).flatten()
-        groups = [index] if int(_domain_choice(logits[index])) == domain else list(index[:, None])
-        for group in groups:
-            group_depth, _ = zoe_model.metric_head(**_head_inputs_subset(head_inputs, group))
-            if depth is None:
-                depth = group_depth.new_empty((own_choice.shape[0], *group_depth.shape[1:]))
-            depth[group] = group_depth
-    return depth, logits
-
-
-def _predict_per_image_heads(
-    zoe_model, x: torch.Tensor, batch_invariant: bool = True
-) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """Predicted depth ``(B, 384, 384)`` with each image's own head, and its domain logits.
-
-    The backbone (about 60% of the released model's time) always runs once for the batch.
-    ``batch_invariant=True`` (default) then runs the neck and heads image by image: torch's CPU
-    convolutions in the neck round differently for different batch sizes (~5e-6 relative), so this is
-    what makes an image's depth bit-identical alone or in any batch. ``False`` runs them batched, with
-    the metric head once per head group (faster on GPUs; equal up to that rounding).
-    """
-    feature_maps = _zoedepth_feature_maps(zoe_model, x)
-    hw = tuple(x.shape[-2:])
-    if not batch_invariant:
-        depth, logits = _metric_depth_grouped(zoe_model, _zoedepth_head_inputs(zoe_model, feature_maps, hw))
-        return depth[:, 0], logits
-    per_image = [
-        _metric_depth_grouped(
-            zoe_model, _zoedepth_head_inputs(zoe_model, [f[i : i + 1] for f in feature_maps], hw)
-        )
-        for i in range(x.shape[0])
-    ]
-    depth = torch.cat([d for d, _ in per_image])[:, 0]
-    logits = None if per_image[0][1] is None else torch.cat([lg for _, lg in per_image])
-    return depth, logits
-
-
-@torch.no_grad()
-def estimate_depth(
-    zoe_model, pixel_values_01: torch.Tensor, return_domain_logits: bool = False, batch_invariant: bool = True
-):
-    """Metric depth from a frozen ``ZoeDepthForDepthEstimation``, every image independent of the others.
-
-    Args:
-        zoe_model: transformers ``ZoeDepthForDepthEstimation`` (any dtype/device).
-        pixel_values_01: ``(B, 3, H, W)`` RGB in [0, 1] (the model input, not mean/std normalised).
-        batch_invariant: bit-identical per-image results whatever the batch (see
-            ``_predict_per_image_heads``); the NYU/KITTI head is chosen per image either way.
-
-    Returns:
-        ``depth_m`` float32 ``(B, 1, H, W)`` metres (and the ``(B, 2)`` domain logits, or None for a
-        single-head model, when ``return_domain_logits``). The raw 384 x 384 prediction is
-        :func:`predict_zoedepth_raw`.
-    """
-    raw, logits = predict_zoedepth_raw(
-        zoe_model, pixel_values_01, return_domain_logits=True, batch_invariant=batch_invariant
-    )
-    depth_m = zoedepth_postprocess(raw, pixel_values_01.shape[-2:])
-    return (depth_m, logits) if return_domain_logits else depth_m
-
-
-@torch.no_grad()
-def predict_zoedepth_raw(
-    zoe_model, pixel_values_01: torch.Tensor, return_domain_logits: bool = False, batch_invariant: bool = True
-):
-    """ZoeDepth's float32 ``(B, 384, 384)`` prediction (metres) on the released preprocessing, per-image heads."""
-    param = next(zoe_model.parameters())
-    x = zoedepth_preprocess(pixel_values_01.to(param.device)).to(param.dtype)
-    raw, logits = _predict_per_image_heads(zoe_model, x, batch_invariant=batch_invariant)
-    raw = raw.to(torch.float32)
-    return (raw, logits) if return_domain_logits else raw
-
-
-class ZoeDepthEstimator(nn.Module):
-    """Frozen wrapper: ``forward(pixel_values_01 (B,3,H,W) in [0,1]) -> depth_m (B,1,H,W)`` float32.
-
-    Holds the library model as ``vision_zoe_model`` (the released attribute name); eval mode, no grad,
-    per-image NYU/KITTI head (see :func:`estimate_depth`).
-    """
-
-    def __init__(self, zoe_model):
-        super().__init__()
-        self.vision_zoe_model = zoe_model
-        self.vision_zoe_model.requires_grad_(False)
-        self.vision_zoe_model.eval()
-
-    @classmethod
-    def from_config_dict(cls, config_dict: dict) -> ZoeDepthEstimator:
-        """A randomly initialised estimator from a (4.47-style) ``vision_zoe_config`` dict."""
-        from transformers import ZoeDepthForDepthEstimation
-
-        return cls(ZoeDepthForDepthEstimation(zoedepth_config_from_dict(config_dict)))
-
-    def load_released_state_dict(self, sd: dict, prefix: str = "vision_zoe_model."):
-        """Load ``prefix``-ed (4.47 or 5 names) ZoeDepth weights; returns torch's missing/unexpected keys."""
-        converted = convert_zoedepth_state_dict(sd, prefix)
-        sub = {k[len(prefix) :]: v for k, v in converted.items() if k.startswith(prefix)}
-        return self.vision_zoe_model.load_state_dict(sub, strict=False)
-
-    def train(self, mode: bool = True) -> ZoeDepthEstimator:
-        super().train(mode)
-        self.vision_zoe_model.eval()  # frozen: always in eval mode
-        return self
-
-    def forward(self, pixel_values_01: torch.Tensor) -> torch.Tensor:
-        return estimate_depth(self.vision_zoe_model, pixel_values_01)
-
-
-# ----------------------------------------------------------------------------------------------------
 # Visualisation
 # ----------------------------------------------------------------------------------------------------
 
@@ -629,7 +410,9 @@ def plot_depth_and_points(
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure  # no pyplot: no global backend / figure state
     except ImportError as err:
-        raise ImportError("plot_depth_and_points needs matplotlib: pip install matplotlib") from err
+        raise ImportError(
+            "plot_depth_and_points needs matplotlib: pip install matplotlib (the [plot] extra)"
+        ) from err
 
     img = _to_numpy64(image)
     if img.ndim == 3 and img.shape[0] == 3 and img.shape[-1] != 3:

@@ -16,16 +16,21 @@ Composed of transformers' own ``SiglipVisionModel``, ``Gemma2ForCausalLM`` and
 
 Decisions:
 
-* weights: the 4.47 ZoeDepth/BEiT names (``ego3d.ZOEDEPTH_KEY_MAPPING``) are registered with
+* weights: the 4.47 ZoeDepth/BEiT names (``depth_zoe.ZOEDEPTH_KEY_MAPPING``) are registered with
   ``register_checkpoint_conversion_mapping`` for this class; ``save_pretrained`` applies the reverse, so
   checkpoints are written in the released layout (and ``auto_map`` + the Hub files are written/copied);
 * attention: Gemma2 eager (softcapping); SigLIP and BEiT default to eager too, which reproduces the
   authors' fixture bit for bit (request ``attn_implementation={"vision_config": "sdpa"}`` for speed);
-* decoding: :meth:`~SpatialVLAForConditionalGeneration.predict_action` prefills once into a
-  ``StaticCache`` and runs exactly ``T*k`` greedy steps, step ``j`` computing logits only over the rows
+* decoding: :meth:`~SpatialVLAForConditionalGeneration.predict_action` prefills once (keys / values then
+  held in a ``StaticCache``) and runs exactly ``T*k`` greedy steps, step ``j`` computing logits only over the rows
   of slot ``j % k`` of the output head (:class:`SlotHead`); ``generate()`` also works (image inputs only
   at prefill, positions always from the mask) and :class:`ActionSlotLogitsProcessor` gives it the same
   constraint and the same tokens;
+* transformers conventions: ``forward`` returns the library's multimodal causal-LM output (``attentions``,
+  ``hidden_states``, ``image_outputs``, ``cache``; flags and ``return_dict`` from the keyword or the config),
+  ``get_image_features`` a ``BaseModelOutputWithPooling``; the deliberate deviations (action-token rows of
+  ``inputs_embeds``, eager default, flat released weight layout) are in docs/ARCHITECTURE.md and every model
+  card;
 * action-token layout: one :class:`~action_tokenizer.ActionTokenLayout`, from ``predict_action(layout=)``,
   else the processor (passed or attached; checked against the config), else ``config.action_token_layout``
   (released files: taken at load from the folder's ``processor_config.json``), else the released split
@@ -40,6 +45,7 @@ from __future__ import annotations
 import inspect
 import json
 import os
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -59,17 +65,31 @@ from transformers import (
     ZoeDepthForDepthEstimation,
 )
 from transformers import initialization as hf_init
-from transformers.modeling_outputs import ModelOutput
+from transformers.modeling_outputs import (
+    BaseModelOutputWithPooling,
+    ModelOutput,
+    MultimodalCausalLMOutputWithPast,
+)
+from transformers.utils import can_return_tuple
+from transformers.utils.deprecation import deprecate_kwarg
 
 from .action_tokenizer import ActionTokenLayout, build_action_tokenizer
 from .configuration_spatialvla import SpatialVLAConfig
-from .ego3d import ZOEDEPTH_KEY_MAPPING, Ego3DPositionEncoding, backproject_patches, estimate_depth
+from .depth_zoe import ZOEDEPTH_KEY_MAPPING, estimate_depth
+from .ego3d import Ego3DPositionEncoding, backproject_patches, validate_intrinsics
+from .validation import check_weights_folder, describe, folder_listing, local_folder, positive_int
+
+#: tolerance of the [0, 1] pixel range check (bf16 rounding of the processor's values stays inside)
+PIXEL_RANGE_TOL = 1e-3
+#: deepest plausible sensor depth (metres) accepted by the model; more is almost always millimetres
+MAX_DEPTH_M = 1000.0
 
 __all__ = [
     "ActionSlotLogitsProcessor",
     "SlotHead",
     "SpatialVLAActionOutput",
     "SpatialVLACausalLMOutputWithPast",
+    "SpatialVLAImageOutput",
     "SpatialVLAForConditionalGeneration",
     "SpatialVLAMultiModalProjector",
     "SpatialVLAPreTrainedModel",
@@ -102,26 +122,45 @@ _register_key_mapping()
 
 
 @dataclass
-class SpatialVLACausalLMOutputWithPast(ModelOutput):
-    """Output of :meth:`SpatialVLAForConditionalGeneration.forward`.
+class SpatialVLAImageOutput(BaseModelOutputWithPooling):
+    """Output of :meth:`SpatialVLAForConditionalGeneration.get_image_features` (the 5.x VLM convention:
+    the vision tower's output, with the projected features as ``pooler_output``).
+
+    Attributes:
+        last_hidden_state: ``(B, N, vision hidden)`` SigLIP output (before the Ego3D position embedding).
+        pooler_output: ``(B, N, projection_dim)`` image features as they enter the language model:
+            ``projector(SigLIP + Ego3D) / sqrt(text hidden)`` (the released 4.47 PaliGemma scaling; the
+            embedding normaliser multiplies it back in :meth:`~SpatialVLAForConditionalGeneration.embed_inputs`).
+        hidden_states / attentions: SigLIP's, with ``output_hidden_states`` / ``output_attentions``.
+        depth: ``(B, 1, S, S)`` float32 metres used for the Ego3D encoding (the sensor's, or ZoeDepth's).
+    """
+
+    depth: torch.FloatTensor | None = None
+
+
+@dataclass
+class SpatialVLACausalLMOutputWithPast(MultimodalCausalLMOutputWithPast):
+    """Output of :meth:`SpatialVLAForConditionalGeneration.forward` (transformers' multimodal causal-LM output).
 
     Attributes:
         loss: scalar CE over the supervised (``labels != -100``, shifted) positions.
         logits: ``(B, L_kept, V)`` softcapped logits; with ``labels`` and ``logits_to_keep=None`` only the
             supervised positions, packed ``(N_supervised, V)`` in batch-major order.
-        cache / past_key_values: the KV cache (same object; ``cache`` is the transformers 5 name).
-        hidden_states: per-layer hidden states when requested.
-        image_features: ``(B, 256, hidden)`` projected image features divided by sqrt(hidden) (released).
-        depth: ``(B, 1, 224, 224)`` depth in metres used for the Ego3D encoding.
+        cache: the KV cache (``past_key_values`` is the library's deprecated alias, with its warning).
+        hidden_states / attentions: Gemma2's per-layer hidden states / attention weights, with
+            ``output_hidden_states`` / ``output_attentions`` (keyword, else the config's flag).
+        image_outputs: :class:`SpatialVLAImageOutput` of the images (None without ``pixel_values``).
     """
 
-    loss: torch.FloatTensor | None = None
-    logits: torch.FloatTensor | None = None
-    cache: Any | None = None
-    past_key_values: Any | None = None
-    hidden_states: tuple[torch.FloatTensor, ...] | None = None
-    image_features: torch.FloatTensor | None = None
-    depth: torch.FloatTensor | None = None
+    @property
+    def image_features(self) -> torch.FloatTensor | None:
+        """``image_outputs.pooler_output``: ``(B, N, projection_dim)`` image features / sqrt(hidden) (released)."""
+        return None if self.image_outputs is None else self.image_outputs.pooler_output
+
+    @property
+    def depth(self) -> torch.FloatTensor | None:
+        """``image_outputs.depth``: ``(B, 1, S, S)`` metres used for the Ego3D encoding."""
+        return None if self.image_outputs is None else self.image_outputs.depth
 
 
 @dataclass
@@ -279,11 +318,13 @@ class SpatialVLAPreTrainedModel(PreTrainedModel):
     _supports_flex_attn = False
 
     def _init_weights(self, module: nn.Module) -> None:
-        """Init of our own leaf modules (sub-models init themselves): N(0, 0.02) spatial table and projector,
-        Ego3D MLP xavier-uniform with gain 0.01 and zero biases (the released init).
+        """Init of the modules that belong to no sub-model (SigLIP, Gemma2 and ZoeDepth init their own, see
+        :meth:`initialize_weights`): N(0, ``text_config.initializer_range``) spatial table and projector (zero
+        bias), Ego3D MLP xavier-uniform with gain 0.01 and zero biases, LayerNorm 1 / 0 (the released init);
+        any other module (e.g. a new table made by ``resize_token_embeddings``) the library's generic init.
 
-        Matched on the leaf modules themselves: for remote code, transformers skips parameter-less
-        container modules."""
+        Only ``transformers.initialization`` functions are used: they skip parameters already loaded or
+        initialised (``_is_hf_initialized``)."""
         std = self.config.text_config.initializer_range
         ego3d = getattr(self, "position_embedding_3d", None)
         ego3d_layers = list(ego3d.position_embedding_head) if ego3d is not None else []
@@ -300,6 +341,62 @@ class SpatialVLAPreTrainedModel(PreTrainedModel):
             hf_init.zeros_(module.bias)
         elif module is getattr(self, "spatial_embed_tokens", None):
             hf_init.normal_(module.weight, mean=0.0, std=std)
+        else:
+            super()._init_weights(module)
+
+    @torch.no_grad()
+    def initialize_weights(self) -> None:
+        """Give every module the init of the model that owns it, whether its weights are new or missing from a
+        checkpoint: sub-models (SigLIP, Gemma2, ZoeDepth and its BEiT backbone) their own ``_init_weights``,
+        everything else ours; parameters already loaded or initialised are kept.
+
+        This is the library's dispatch (``PreTrainedModel.initialize_weights``) with one difference: for a
+        custom-code class the library skips every parameter-less container module (a guard for remote code
+        whose ``_init_weights`` bypasses ``transformers.initialization``), which would drop e.g. SigLIP's
+        xavier init of its attention / MLP layers for missing weights (generic init instead: fc1 std 0.20 vs
+        0.14 at the tiny size). Our ``_init_weights`` only uses the flag-aware ``transformers.initialization``
+        functions, so the guard is not needed and a loaded model with missing weights is initialised exactly
+        as a new one.
+        """
+        with hf_init.guard_torch_init_functions():
+            _dispatch_init(self, self._initialize_weights)
+
+
+def _dispatch_init(module: nn.Module, init_fn) -> None:
+    """Children first, each sub-model (``PreTrainedModel``) with its own ``_initialize_weights``, then
+    ``init_fn(module)`` (``is_custom_code=False``: see ``SpatialVLAPreTrainedModel.initialize_weights``)."""
+    for child in module.children():
+        _dispatch_init(child, child._initialize_weights if isinstance(child, PreTrainedModel) else init_fn)
+    init_fn(module, False)
+
+
+def _output_cache(outputs):
+    """The KV cache of a decoder output: ``cache`` (transformers >= 5.2x) or ``past_key_values``, read
+    without the deprecated alias."""
+    fields = getattr(outputs, "__dataclass_fields__", {})
+    return getattr(outputs, "cache" if "cache" in fields else "past_key_values", None)
+
+
+def _read_json_file(path_or_repo, filename: str, hub_kwargs: dict | None = None) -> dict | None:
+    """``filename`` of a local folder or Hub repo parsed as JSON; None when it has no such file."""
+    if path_or_repo is None or str(path_or_repo) == "":
+        return None
+    folder = Path(path_or_repo)
+    if folder.is_dir():
+        path = folder / filename
+        resolved = str(path) if path.is_file() else None
+    else:
+        from transformers.utils import cached_file
+
+        resolved = cached_file(
+            str(path_or_repo), filename, _raise_exceptions_for_missing_entries=False, **(hub_kwargs or {})
+        )
+    if resolved is None:
+        return None
+    try:
+        return json.loads(Path(resolved).read_text())
+    except ValueError as err:
+        raise ValueError(f"corrupt {resolved}: {err}") from None
 
 
 _LM_CACHE_KW: str | None = None
@@ -323,8 +420,20 @@ class SpatialVLAForConditionalGeneration(SpatialVLAPreTrainedModel, GenerationMi
     _tied_weights_keys: dict[str, str] = {}
 
     def __init__(self, config: SpatialVLAConfig):
+        if config._attn_implementation is None:
+            # nothing requested: eager, the released numerics (see below); the top-level value is what the
+            # library reports and checks (e.g. config.output_attentions=True needs eager); sub-configs untouched
+            config._attn_implementation = {"": "eager"}
         super().__init__(config)
         text_cfg = config.text_config
+        if text_cfg._attn_implementation == "sdpa":  # only an explicit request arrives here as "sdpa"
+            warnings.warn(
+                "attn_implementation='sdpa' was requested for the language model, but Gemma2 softcaps its "
+                "attention logits (and SpatialVLA passes explicit 4D masks): the language model uses 'eager'; "
+                "the vision tower (and ZoeDepth) keep the requested implementation",
+                UserWarning,
+                stacklevel=3,
+            )
         if text_cfg._attn_implementation in (None, "sdpa"):
             text_cfg._attn_implementation = "eager"  # softcapping + explicit 4D masks
         # SigLIP / BEiT default to eager like the released model (bit-exact fixture parity); ask for
@@ -355,12 +464,35 @@ class SpatialVLAForConditionalGeneration(SpatialVLAPreTrainedModel, GenerationMi
         parameters, which resets ``requires_grad``). A ``config.json`` without an action-token layout (the
         released files) takes it from the bin policy of the folder's ``processor_config.json``; a layout
         that disagrees with that file raises ``ValueError`` naming both."""
+        folder = local_folder(pretrained_model_name_or_path, f"{cls.__name__}.from_pretrained", kwargs)
+        if folder is not None:
+            cls._check_checkpoint_folder(folder / (kwargs.get("subfolder") or ""), kwargs)
+        kwargs.setdefault("use_safetensors", True)  # never unpickle weights (*.bin)
         loaded = super().from_pretrained(pretrained_model_name_or_path, *args, **kwargs)
         model = loaded[0] if isinstance(loaded, tuple) else loaded
         model.freeze_depth_model()
-        if pretrained_model_name_or_path is not None and os.path.isdir(pretrained_model_name_or_path):
-            model._adopt_folder_layout(pretrained_model_name_or_path, kwargs.get("subfolder", ""))
+        if folder is not None:
+            model._adopt_folder_layout(folder, kwargs.get("subfolder", ""))
         return loaded
+
+    @staticmethod
+    def _check_checkpoint_folder(folder: Path, kwargs: dict) -> None:
+        """Fail fast, naming the file: ``config.json`` must exist and parse (unless a config is passed) and the
+        weights must be complete safetensors files (``validation.check_weights_folder``; no pickle)."""
+        config = folder / "config.json"
+        if kwargs.get("config") is None:
+            if not config.is_file():
+                raise FileNotFoundError(
+                    f"{folder} has no config.json, so it is not a SpatialVLA checkpoint folder; it holds: "
+                    f"{folder_listing(folder)}"
+                )
+            try:
+                json.loads(config.read_text())
+            except ValueError as err:
+                raise ValueError(f"corrupt {config}: {err}") from None
+        if kwargs.get("use_safetensors", True) is False:
+            raise ValueError("use_safetensors=False would unpickle weight files: only safetensors are loaded")
+        check_weights_folder(folder)
 
     # ------------------------------------------------------------------ embeddings API
     def get_input_embeddings(self) -> nn.Module:
@@ -395,6 +527,81 @@ class SpatialVLAForConditionalGeneration(SpatialVLAPreTrainedModel, GenerationMi
             zoe.eval()  # a frozen depth model never runs in train mode (no dropout/BN updates)
         return self
 
+    # ------------------------------------------------------------------ action grids (post-training)
+    @torch.no_grad()
+    def regrid_action_tokens(self, old_tokenizer, new_tokenizer) -> None:
+        """Spatial embedding adaptation (SPEC 5), in place: both action-token tables from grids ``old_tokenizer``
+        to ``new_tokenizer`` (``SpatialActionTokenizer`` s with this model's ``spatial_token_num`` tokens).
+
+        The input rows (``spatial_embed_tokens`` ``(V, hidden)``) and the output-head rows of the action tokens
+        (``lm_head.weight[begin : begin + V]``) become ``old_tokenizer.adapt_embeddings(new_tokenizer, rows)``:
+        trilinear interpolation at the new cells' centroids. Deterministic, so a LoRA adapter stores only the
+        trained input table and the head rows are redone at load (:meth:`load_adapter`,
+        ``train/merge_lora.py``) exactly as ``train/finetune.py --adapt_grids`` did before training.
+        """
+        n = int(self.config.spatial_token_num)
+        for side, tokenizer in (("old", old_tokenizer), ("new", new_tokenizer)):
+            if int(tokenizer.vocab_size) != n:
+                raise ValueError(
+                    f"the {side} grids have {tokenizer.vocab_size} action tokens, the model {n} "
+                    "(config.spatial_token_num): re-gridding keeps the number of action tokens"
+                )
+        table = self.spatial_embed_tokens.weight
+        table.copy_(old_tokenizer.adapt_embeddings(new_tokenizer, table))
+        head = self.get_output_embeddings().weight
+        rows = slice(self.config.action_token_begin_idx, self.config.action_token_begin_idx + n)
+        head[rows] = old_tokenizer.adapt_embeddings(new_tokenizer, head[rows])
+        self._action_row_grids = (new_tokenizer.bin_policy, dict(new_tokenizer.action_config))
+
+    def adopt_adapter_grids(self, adapter: str | os.PathLike, **hub_kwargs) -> bool:
+        """Before loading a LoRA ``adapter`` folder of ``train/finetune.py``: re-grid this model's action rows
+        (:meth:`regrid_action_tokens`) when the adapter was trained on other grids; returns whether it did.
+
+        The adapter's grids are the ``bin_policy`` of its ``processor_config.json``; this model's are those of
+        its last :meth:`regrid_action_tokens`, else those of the ``processor_config.json`` of the folder it was
+        loaded from (``name_or_path``). Raises ``ValueError`` (saying to merge the run instead) when the
+        adapter has other grids and this model's cannot be found; warns when the adapter folder has no grids.
+        """
+        adapter_proc = _read_json_file(adapter, "processor_config.json", hub_kwargs)
+        if adapter_proc is None or adapter_proc.get("bin_policy") is None:
+            warnings.warn(
+                f"{adapter} has no processor_config.json with a bin_policy: cannot check that this adapter was "
+                "trained on the base model's action grids (a spatialvla.train.finetune output folder has one)",
+                UserWarning,
+                stacklevel=3,
+            )
+            return False
+        current = self.__dict__.get("_action_row_grids")
+        if current is None:
+            base_proc = _read_json_file(self.name_or_path, "processor_config.json", hub_kwargs)
+            if base_proc is None or base_proc.get("bin_policy") is None:
+                raise ValueError(
+                    f"cannot tell which action grids the base model ({self.name_or_path!r}) was trained on (no "
+                    f"processor_config.json with a bin_policy there), so the adapter {adapter} cannot be loaded "
+                    "onto it safely: merge the run instead (python -m spatialvla.train.merge_lora --adapter "
+                    f"{adapter} --base BASE --out MERGED) and load the merged folder"
+                )
+            current = (base_proc["bin_policy"], base_proc.get("action_config"))
+        if current[0] == adapter_proc["bin_policy"]:
+            return False
+        self.regrid_action_tokens(
+            build_action_tokenizer(*current),
+            build_action_tokenizer(adapter_proc["bin_policy"], adapter_proc.get("action_config")),
+        )
+        return True
+
+    def load_adapter(self, peft_model_id: str | None = None, *args, **kwargs):
+        """transformers' ``load_adapter`` (peft) after :meth:`adopt_adapter_grids`.
+
+        ``AutoModel.from_pretrained(lora_dir, trust_remote_code=True)`` loads the base model named in the
+        adapter's ``adapter_config.json`` and calls this, so a run trained with ``--adapt_grids`` loads with its
+        re-gridded output-head rows (its logits equal the merged model's) instead of the base grids' rows.
+        """
+        if peft_model_id is not None:
+            hub = kwargs.get("adapter_kwargs") or {}
+            self.adopt_adapter_grids(peft_model_id, **{k: hub[k] for k in ("revision", "token") if k in hub})
+        return super().load_adapter(peft_model_id, *args, **kwargs)
+
     def trainable_parameter_summary(self) -> dict[str, dict[str, int]]:
         """``{top-level module: {"trainable": n, "total": n}}`` plus ``"all"``."""
         out: dict[str, dict[str, int]] = {}
@@ -416,29 +623,61 @@ class SpatialVLAForConditionalGeneration(SpatialVLAPreTrainedModel, GenerationMi
             raise ValueError("this model has no depth model (use_vision_zoe=False): pass depth= in metres")
         return estimate_depth(self.vision_zoe_model, pixel_values)
 
+    @can_return_tuple
     def get_image_features(
         self,
         pixel_values: torch.Tensor,
-        intrinsic: torch.Tensor,
+        intrinsic: torch.Tensor | None = None,
         depth: torch.Tensor | None = None,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Projected image features and the depth used.
+        output_attentions: bool | None = None,
+        output_hidden_states: bool | None = None,
+        **kwargs,
+    ) -> SpatialVLAImageOutput | tuple:
+        """Image features as transformers 5 VLMs return them, with the camera and depth as extra inputs.
 
         Args:
-            pixel_values: ``(B, 3, 224, 224)`` RGB in [0, 1] (normalised here with mean = std = 0.5).
-            intrinsic: ``(B, 3, 3)`` or ``(3, 3)`` intrinsics scaled to the 224 x 224 input.
-            depth: optional ``(B, 1, 224, 224)`` metres (sensor); ZoeDepth runs only when it is None.
+            pixel_values: ``(B, 3, S, S)`` RGB in [0, 1] (normalised here with mean = std = 0.5).
+            intrinsic: ``(B, 3, 3)`` or ``(3, 3)`` intrinsics scaled to the S x S input (required).
+            depth: optional ``(B, 1, S, S)`` metres (sensor); ZoeDepth runs only when it is None.
+            output_attentions / output_hidden_states: SigLIP's attentions / hidden states (default: the
+                config's flags); ``return_dict=False`` (keyword or config) gives the tuple.
 
         Returns:
-            ``image_features`` ``(B, 256, projection_dim)`` (model dtype) as released:
-            ``projector(SigLIP + Ego3D) / sqrt(text hidden)`` (the 4.47 PaliGemma scaling; the embedding
-            normaliser multiplies it back in :meth:`embed_inputs`), and ``depth`` float32.
+            :class:`SpatialVLAImageOutput`: ``pooler_output`` ``(B, N, projection_dim)`` the features the
+            language model sees (``projector(SigLIP + Ego3D) / sqrt(text hidden)``, released scaling),
+            ``last_hidden_state`` SigLIP's, ``depth`` float32 metres.
         """
-        if intrinsic is None:
-            raise ValueError("intrinsic (B, 3, 3) scaled to the model input is required with pixel_values")
+        if kwargs:
+            raise TypeError(
+                f"get_image_features() got unexpected keyword argument(s) {sorted(kwargs)}; accepted: "
+                "pixel_values, intrinsic, depth, output_attentions, output_hidden_states, return_dict"
+            )
+        self._check_image_inputs(pixel_values, intrinsic, depth)
+        return self._image_outputs(
+            pixel_values, intrinsic, depth, *self._output_flags(output_attentions, output_hidden_states)
+        )
+
+    def _output_flags(self, output_attentions: bool | None, output_hidden_states: bool | None):
+        """``(output_attentions, output_hidden_states)``: the keywords, else ``config``'s flags."""
+        attentions = self.config.output_attentions if output_attentions is None else output_attentions
+        hidden = self.config.output_hidden_states if output_hidden_states is None else output_hidden_states
+        return bool(attentions), bool(hidden)
+
+    def _image_outputs(
+        self,
+        pixel_values,
+        intrinsic,
+        depth,
+        output_attentions: bool = False,
+        output_hidden_states: bool = False,
+    ) -> SpatialVLAImageOutput:
+        """:meth:`get_image_features` after :meth:`_check_image_inputs` (callers that checked already)."""
         vis_dtype = self.vision_tower.get_input_embeddings().weight.dtype
         x = ((pixel_values.to(torch.float32) - 0.5) / 0.5).to(vis_dtype)
-        feats = self.vision_tower(pixel_values=x).last_hidden_state
+        vision = self.vision_tower(
+            pixel_values=x, output_attentions=output_attentions, output_hidden_states=output_hidden_states
+        )
+        feats = vision.last_hidden_state
         if depth is None:
             depth = self.estimate_depth(pixel_values)
         depth = depth.to(device=feats.device, dtype=torch.float32)
@@ -448,9 +687,169 @@ class SpatialVLAForConditionalGeneration(SpatialVLAPreTrainedModel, GenerationMi
             patch_size=self.config.vision_config.patch_size,
             reso=self.config.ego3d_patch_reso,
         )
-        feats = feats + self.position_embedding_3d(points).to(feats.dtype)
-        projected = self.multi_modal_projector(feats)
-        return projected / (self.config.text_config.hidden_size**0.5), depth
+        projected = self.multi_modal_projector(feats + self.position_embedding_3d(points).to(feats.dtype))
+        return SpatialVLAImageOutput(
+            last_hidden_state=feats,
+            pooler_output=projected / (self.config.text_config.hidden_size**0.5),
+            hidden_states=vision.hidden_states,
+            attentions=vision.attentions,
+            depth=depth,
+        )
+
+    def _check_image_inputs(self, pixel_values, intrinsic, depth, input_ids=None) -> None:
+        """Validate the image inputs (and ``input_ids``) where they enter the model, with one host sync.
+
+        ``pixel_values`` ``(B, 3, S, S)`` float in [0, 1] (S = ``vision_config.image_size``), finite;
+        ``intrinsic`` ``(B, 3, 3)`` / ``(3, 3)`` a valid pinhole K (``ego3d.validate_intrinsics``) at the
+        S x S input (principal point outside it: a warning); ``depth`` ``(B, 1, S, S)`` finite metres
+        ``>= 0`` and ``<= MAX_DEPTH_M``; ``input_ids`` ``(B, L)`` integer ids in the vocabulary. Shapes are
+        checked without touching the values; the value checks are reductions on the inputs' device.
+        """
+        size = int(self.config.vision_config.image_size)
+        if pixel_values is None:
+            raise ValueError(
+                f"pixel_values (B, 3, {size}, {size}) in [0, 1] are required (the processor's output): the policy "
+                "cannot act without an image"
+            )
+        if intrinsic is None:
+            raise ValueError("intrinsic (B, 3, 3) scaled to the model input is required with pixel_values")
+        if not isinstance(pixel_values, torch.Tensor):
+            raise TypeError(
+                f"pixel_values must be a torch tensor (B, 3, {size}, {size}), got {describe(pixel_values)}"
+            )
+        if pixel_values.ndim != 4 or tuple(pixel_values.shape[1:]) != (3, size, size):
+            raise ValueError(
+                f"pixel_values must have shape (B, 3, {size}, {size}) (the processor's output), got "
+                f"{tuple(pixel_values.shape)}"
+            )
+        if not pixel_values.is_floating_point():
+            raise TypeError(
+                f"pixel_values must be floating point in [0, 1], got {pixel_values.dtype} (uint8 pixels? use the "
+                "processor, which rescales by 1/255)"
+            )
+        b = pixel_values.shape[0]
+        if not isinstance(intrinsic, torch.Tensor):
+            raise TypeError(f"intrinsic must be a torch tensor (B, 3, 3), got {describe(intrinsic)}")
+        if tuple(intrinsic.shape) not in ((b, 3, 3), (3, 3)):
+            raise ValueError(f"intrinsic must have shape ({b}, 3, 3) or (3, 3), got {tuple(intrinsic.shape)}")
+        if depth is not None:
+            if not isinstance(depth, torch.Tensor):
+                raise TypeError(
+                    f"depth must be a torch tensor (B, 1, {size}, {size}) in metres, got {describe(depth)}"
+                )
+            if tuple(depth.shape) != (b, 1, size, size):
+                raise ValueError(
+                    f"depth must have shape ({b}, 1, {size}, {size}) (metres, the processor's output), got "
+                    f"{tuple(depth.shape)}"
+                )
+            if not depth.is_floating_point():
+                raise TypeError(f"depth must be floating point metres, got {depth.dtype} (millimetres? the "
+                                "processor converts with depth_unit='mm')")  # fmt: skip
+        if input_ids is not None and input_ids.shape[0] != b:
+            raise ValueError(f"input_ids has batch size {input_ids.shape[0]}, pixel_values {b}")
+        flags = self._input_flags(pixel_values, intrinsic, depth, input_ids, size)
+        if any(flags):
+            self._raise_input_problem(flags, pixel_values, intrinsic, depth, input_ids, size)
+
+    def _input_flags(self, pixel_values, intrinsic, depth, input_ids, size: int) -> list[bool]:
+        """``[pixels bad, K bad, principal point outside, depth bad, ids bad]``: a few reductions on the
+        inputs' device and one device-to-host copy (comparisons with NaN are False, so NaN counts as bad)."""
+        with torch.no_grad():
+            dev = pixel_values.device
+            k = intrinsic.detach().reshape(-1, 9).to(device=dev, dtype=torch.float32)
+            k_lo, k_hi, c_lo, c_hi = self._intrinsic_bounds(dev, size)
+            k_ok = ((k >= k_lo) & (k <= k_hi)).all(1) & (k[:, 3].abs() <= 1e-6 * k[:, 4].abs().clamp_min(1.0))
+            centre_ok = ((k >= c_lo) & (k <= c_hi)).all()
+            parts = [
+                torch.stack(torch.aminmax(pixel_values.detach())).float(),
+                torch.stack([k_ok.all(), centre_ok]),
+            ]
+            if depth is not None:
+                parts.append(torch.stack(torch.aminmax(depth.detach())).float().to(dev))
+            if input_ids is not None:
+                parts.append(torch.stack(torch.aminmax(input_ids.detach())).float().to(dev))
+            values = torch.cat([t.float() for t in parts]).tolist()
+        p_lo, p_hi, k_good, centre_good = values[:4]
+        rest = values[4:]
+        depth_bad = ids_bad = False
+        if depth is not None:
+            d_lo, d_hi = rest[:2]
+            depth_bad = not (d_lo >= 0 and d_hi <= MAX_DEPTH_M)
+            rest = rest[2:]
+        if input_ids is not None:
+            ids_bad = not (rest[0] >= 0 and rest[1] < self.config.text_config.vocab_size)
+        pixels_bad = not (p_lo >= -PIXEL_RANGE_TOL and p_hi <= 1 + PIXEL_RANGE_TOL)
+        return [pixels_bad, not k_good, not centre_good, depth_bad, ids_bad]
+
+    def _intrinsic_bounds(self, device, size: int) -> tuple[torch.Tensor, ...]:
+        """Element bounds of a flattened valid K (``fx, fy > 0``, finite, bottom row ``[0, 0, 1]``) and of a
+        principal point inside the ``size`` x ``size`` input; cached per device."""
+        cache = self.__dict__.setdefault("_k_bounds", {})
+        key = (str(device), int(size))
+        if key not in cache:
+            big = torch.finfo(torch.float32).max
+            tiny = 1e-45  # the smallest float32 above 0: ``>= tiny`` is ``> 0``
+            tol = 1e-6
+            k_lo = [tiny, -big, -big, -big, tiny, -big, -tol, -tol, 1 - tol]
+            k_hi = [big, big, big, big, big, big, tol, tol, 1 + tol]
+            inf = float("inf")
+            c_lo = [-inf, -inf, 0.0, -inf, -inf, 0.0, -inf, -inf, -inf]
+            c_hi = [inf, inf, float(size), inf, inf, float(size), inf, inf, inf]
+            cache[key] = tuple(
+                torch.tensor(v, dtype=torch.float32, device=device) for v in (k_lo, k_hi, c_lo, c_hi)
+            )
+        return cache[key]
+
+    def _raise_input_problem(self, flags, pixel_values, intrinsic, depth, input_ids, size: int) -> None:
+        """Slow path of :meth:`_check_image_inputs`: the detailed message (or the principal-point warning)."""
+        pixels_bad, k_bad, outside, depth_bad, ids_bad = flags
+        if pixels_bad:
+            pv = pixel_values.detach().float()
+            finite = torch.isfinite(pv)
+            if not bool(finite.all()):
+                idx = [int(i) for i in torch.nonzero(~finite)[0]]
+                raise ValueError(
+                    f"pixel_values hold {int((~finite).sum())} NaN/inf value(s); the first at (batch, channel, "
+                    f"row, col) = {tuple(idx)}"
+                )
+            lo, hi = float(pv.min()), float(pv.max())
+            if hi > 1 + PIXEL_RANGE_TOL:
+                hint = "0..255 pixels? divide by 255, or use the processor" if hi > 2 else "rescale to [0, 1]"
+            else:
+                hint = (
+                    "already normalised to [-1, 1]? pass the processor's pixel_values (the model normalises "
+                    "with mean = std = 0.5 itself)"
+                )
+            raise ValueError(
+                f"pixel_values must lie in [0, 1] (RGB / 255), got min {lo:g}, max {hi:g}: {hint}"
+            )
+        if k_bad:
+            validate_intrinsics(intrinsic, name="intrinsic")  # raises naming the problem
+            raise ValueError(f"intrinsic is not a valid pinhole K: {intrinsic.tolist()}")  # pragma: no cover
+        if depth_bad:
+            d = depth.detach().float()
+            finite = torch.isfinite(d)
+            if not bool(finite.all()):
+                idx = tuple(int(i) for i in torch.nonzero(~finite)[0])
+                raise ValueError(
+                    f"depth holds {int((~finite).sum())} NaN/inf value(s), the first at (batch, 0, row, col) = {idx}; "
+                    "mark missing readings with 0 (the processor does)"
+                )
+            lo, hi = float(d.min()), float(d.max())
+            if lo < 0:
+                raise ValueError(f"depth must be >= 0 metres (0 = no reading), got min {lo:g}")
+            raise ValueError(
+                f"depth reaches {hi:g} m (limit {MAX_DEPTH_M:g} m): millimetres? convert to metres (the processor "
+                "does with depth_unit='mm')"
+            )
+        if ids_bad:
+            vocab = self.config.text_config.vocab_size
+            lo, hi = int(input_ids.min()), int(input_ids.max())
+            raise ValueError(
+                f"input_ids must lie in [0, {vocab}) (the model's vocabulary), got min {lo}, max {hi}"
+            )
+        if outside:
+            validate_intrinsics(intrinsic, size, size, name="intrinsic (scaled to the model input)")
 
     def embed_inputs(
         self,
@@ -460,8 +859,9 @@ class SpatialVLAForConditionalGeneration(SpatialVLAPreTrainedModel, GenerationMi
         """Released input embeddings ``(B, L, hidden)`` (already multiplied by sqrt(hidden)).
 
         Text rows: Gemma2's scaled embedding; action rows: ``spatial_embed_tokens`` * sqrt(hidden);
-        ``<image>`` rows: ``image_features * normaliser`` (features from :meth:`get_image_features`, already
-        divided by sqrt(hidden)) in order of appearance.
+        ``<image>`` rows: ``image_features * normaliser`` (``get_image_features(...).pooler_output``, already
+        divided by sqrt(hidden)) in order of appearance. The action rows are why ``inputs_embeds`` must come
+        from here rather than ``get_input_embeddings()(input_ids)`` (docs/ARCHITECTURE.md, "Deviations").
         """
         embed = self.get_input_embeddings()
         text = embed(input_ids)
@@ -487,6 +887,8 @@ class SpatialVLAForConditionalGeneration(SpatialVLAPreTrainedModel, GenerationMi
         return text
 
     # ------------------------------------------------------------------ forward
+    @can_return_tuple
+    @deprecate_kwarg("past_key_values", version="5.40.0", new_name="cache")
     def forward(
         self,
         input_ids: torch.LongTensor | None = None,
@@ -497,12 +899,11 @@ class SpatialVLAForConditionalGeneration(SpatialVLAPreTrainedModel, GenerationMi
         depth: torch.FloatTensor | None = None,
         labels: torch.LongTensor | None = None,
         position_ids: torch.LongTensor | None = None,
-        past_key_values: Any | None = None,
+        cache: Any | None = None,
         inputs_embeds: torch.FloatTensor | None = None,
         use_cache: bool | None = None,
         logits_to_keep: int | torch.Tensor | None = None,
-        return_dict: bool | None = None,
-        cache: Any | None = None,
+        output_attentions: bool | None = None,
         output_hidden_states: bool | None = None,
         **kwargs,
     ) -> SpatialVLACausalLMOutputWithPast | tuple:
@@ -513,19 +914,36 @@ class SpatialVLAForConditionalGeneration(SpatialVLAPreTrainedModel, GenerationMi
 
         ``logits_to_keep``: None -> all positions without ``labels``, supervised positions only with
         ``labels``; ``0`` -> all positions; ``k > 0`` -> the last k; a 1D tensor -> those indices.
+        ``inputs_embeds``: as :meth:`embed_inputs` makes them (the action-token rows come from
+        ``spatial_embed_tokens``, not from ``get_input_embeddings()``; see docs/ARCHITECTURE.md).
+
+        ``output_attentions`` / ``output_hidden_states`` / ``return_dict`` default to the config's flags
+        (``return_dict=False`` gives ``to_tuple()``); ``past_key_values=`` is the deprecated name of ``cache``
+        (the library's ``FutureWarning``).
         """
-        cache = cache if cache is not None else past_key_values
         num_items_in_batch = kwargs.pop("num_items_in_batch", None)  # Trainer gradient accumulation
         kwargs.pop("cache_position", None)  # transformers 4.x callers; positions come from the mask
+        output_attentions, output_hidden_states = self._output_flags(output_attentions, output_hidden_states)
         if (input_ids is None) == (inputs_embeds is None):
             raise ValueError("pass exactly one of input_ids or inputs_embeds")
-        image_features = None
+        past_len = cache.get_seq_length() if cache is not None else 0
+        image_outputs = None
         if pixel_values is not None:
-            image_features, depth = self.get_image_features(pixel_values, intrinsic, depth)
+            self._check_image_inputs(pixel_values, intrinsic, depth, input_ids)
+            image_outputs = self._image_outputs(
+                pixel_values, intrinsic, depth, output_attentions, output_hidden_states
+            )
+        else:
+            if depth is not None or intrinsic is not None:
+                raise ValueError(
+                    "depth / intrinsic were given without pixel_values: pass all three (or none)"
+                )
+            if input_ids is not None and past_len == 0:
+                self._check_text_only_ids(input_ids)
         if inputs_embeds is None:
+            image_features = None if image_outputs is None else image_outputs.pooler_output
             inputs_embeds = self.embed_inputs(input_ids, image_features)
         bsz, q_len = inputs_embeds.shape[:2]
-        past_len = cache.get_seq_length() if cache is not None else 0
         if use_cache and cache is None:
             cache = DynamicCache()
         mask2d = self._full_2d_mask(attention_mask, bsz, past_len, q_len, inputs_embeds.device)
@@ -549,23 +967,40 @@ class SpatialVLAForConditionalGeneration(SpatialVLAPreTrainedModel, GenerationMi
             attention_mask=masks,
             position_ids=position_ids,
             use_cache=use_cache,
+            output_attentions=output_attentions,
             output_hidden_states=output_hidden_states,
             **{_lm_cache_kwarg(lm): cache},
             **kwargs,
         )
-        hidden = outputs.last_hidden_state
-        new_cache = getattr(outputs, "cache", None) or getattr(outputs, "past_key_values", None)
-        loss, logits = self._loss_and_logits(hidden, labels, logits_to_keep, num_items_in_batch)
-        out = SpatialVLACausalLMOutputWithPast(
+        loss, logits = self._loss_and_logits(
+            outputs.last_hidden_state, labels, logits_to_keep, num_items_in_batch
+        )
+        return SpatialVLACausalLMOutputWithPast(
             loss=loss,
             logits=logits,
-            cache=new_cache,
-            past_key_values=new_cache,
+            cache=_output_cache(outputs),
             hidden_states=outputs.hidden_states if output_hidden_states else None,
-            image_features=image_features,
-            depth=depth,
+            attentions=outputs.attentions if output_attentions else None,
+            image_outputs=image_outputs,
         )
-        return out if return_dict is not False else out.to_tuple()
+
+    def _check_text_only_ids(self, input_ids: torch.Tensor) -> None:
+        """A prefill without pixel_values: ids in the vocabulary and no ``<image>`` token (it would be
+        embedded as text, silently: the model would act without seeing an image)."""
+        if input_ids.is_floating_point() or input_ids.ndim != 2:
+            raise ValueError(f"input_ids must be integer ids (B, L), got {describe(input_ids)}")
+        vocab = self.config.text_config.vocab_size
+        lo, hi = torch.aminmax(input_ids.detach())
+        n_image, lo, hi = torch.stack([(input_ids == self.config.image_token_index).sum(), lo, hi]).tolist()
+        if lo < 0 or hi >= vocab:
+            raise ValueError(
+                f"input_ids must lie in [0, {vocab}) (the model's vocabulary), got min {lo}, max {hi}"
+            )
+        if n_image:
+            raise ValueError(
+                f"input_ids hold {n_image} <image> tokens but pixel_values is None: pass pixel_values (B, 3, S, S) "
+                "in [0, 1] and intrinsic from the processor"
+            )
 
     @staticmethod
     def _full_2d_mask(attention_mask, bsz: int, past_len: int, q_len: int, device) -> torch.Tensor:
@@ -678,21 +1113,67 @@ class SpatialVLAForConditionalGeneration(SpatialVLAPreTrainedModel, GenerationMi
         self._attached_processor = processor
 
     def _processor_layout(self, processor) -> ActionTokenLayout:
-        """``processor.action_token_layout``, checked against the vocabulary and the config's layout."""
+        """``processor.action_token_layout``, checked against the vocabulary and the config's layout, and the
+        rest of the processor with :meth:`check_processor` (once per processor object and config layout)."""
         layout = getattr(processor, "action_token_layout", None)
         if layout is None:
             raise ValueError(
                 f"processor {type(processor).__name__} has no action-token layout (no bin_policy / action "
                 "tokens): it cannot be used to decode actions"
             )
+        stored = self.config.get_action_token_layout(fallback="none")
+        cached = self.__dict__.get("_checked_processor")
+        if cached is not None and cached[0] is processor and cached[1] == stored and cached[2] == layout:
+            return layout
         layout.check_within(self.config.text_config.vocab_size, "the model's vocabulary")
         layout.check_matches(
-            self.config.get_action_token_layout(fallback="none"),
+            stored,
             "the processor (bin_policy)",
             "the model (config.action_token_layout)",
             hint="model and processor must come from the same checkpoint",
         )
+        self.check_processor(processor)
+        self.__dict__["_checked_processor"] = (processor, stored, layout)
         return layout
+
+    def check_processor(self, processor) -> None:
+        """Raise ``ValueError`` listing every disagreement between ``processor`` and this model's config:
+        number of action tokens, first action-token id, action chunk size T, image size, number of
+        ``<image>`` tokens, the ``<image>`` id, and a tokenizer larger than the vocabulary (each naming both
+        sides). Called by :meth:`attach_processor` and ``predict_action(processor=...)``."""
+        cfg = self.config
+        vision = cfg.vision_config
+        n_patches = (int(vision.image_size) // int(vision.patch_size)) ** 2
+        checks = [
+            ("action tokens", getattr(getattr(processor, "action_tokenizer", None), "vocab_size", None),
+             cfg.spatial_token_num, "spatial_token_num"),
+            ("first action-token id", getattr(processor, "action_token_begin_idx", None),
+             cfg.action_token_begin_idx, "action_token_begin_idx"),
+            ("action chunk size", getattr(processor, "action_chunk_size", None), cfg.action_chunk_size,
+             "action_chunk_size"),
+            ("image size", getattr(processor, "image_size", None), int(vision.image_size),
+             "vision_config.image_size"),
+            ("<image> tokens per image", getattr(processor, "num_image_tokens", None), n_patches,
+             "(image_size / patch_size)^2"),
+        ]  # fmt: skip
+        tokenizer = getattr(processor, "tokenizer", None)
+        if tokenizer is not None:
+            image_id = tokenizer.convert_tokens_to_ids("<image>")
+            checks.append(("<image> token id", image_id, cfg.image_token_index, "image_token_index"))
+        problems = [
+            f"{what}: processor {mine} vs model {theirs} (config {field})"
+            for what, mine, theirs, field in checks
+            if mine is not None and int(mine) != int(theirs)
+        ]
+        if tokenizer is not None and len(tokenizer) > cfg.text_config.vocab_size:
+            problems.append(
+                f"tokenizer size: processor {len(tokenizer)} tokens vs model vocabulary {cfg.text_config.vocab_size}"
+            )
+        if problems:
+            raise ValueError(
+                "model and processor disagree (they must come from the same checkpoint):\n  - "
+                + "\n  - ".join(problems)
+            )
 
     def _adopt_folder_layout(self, folder: str | os.PathLike, subfolder: str = "") -> None:
         """Released checkpoints (no layout in ``config.json``): take the layout from the bin policy of the
@@ -700,15 +1181,54 @@ class SpatialVLAForConditionalGeneration(SpatialVLAPreTrainedModel, GenerationMi
         path = Path(folder) / (subfolder or "") / "processor_config.json"
         if not path.is_file():
             return
-        saved = json.loads(path.read_text())
+        try:
+            saved = json.loads(path.read_text())
+        except ValueError as err:
+            raise ValueError(f"corrupt {path}: {err}") from None
+        self._check_folder_processor_config(path, saved)
         if saved.get("bin_policy") is None:
             return
         tokenizer = build_action_tokenizer(saved["bin_policy"], saved.get("action_config"))
         layout = tokenizer.token_layout(self.config.action_token_begin_idx)
         stored = self.config.get_action_token_layout(fallback="none")
         layout.check_matches(stored, f"{path} (bin_policy)", "config.json (action_token_layout)")
+        if tokenizer.vocab_size != self.config.spatial_token_num:
+            raise ValueError(
+                f"{path} (bin_policy) has {tokenizer.vocab_size} action tokens, config.json has "
+                f"spatial_token_num={self.config.spatial_token_num}: model and processor do not belong together"
+            )
         if stored is None:
             self.config.set_action_token_layout(layout)
+
+    def _check_folder_processor_config(self, path: Path, saved: dict) -> None:
+        """``processor_config.json`` next to the weights vs ``config.json``: chunk size, image size and the
+        number of ``<image>`` tokens (the legacy ``preprocessor_config.json`` holds the image processor)."""
+        image = saved.get("image_processor")
+        legacy = path.with_name("preprocessor_config.json")
+        if not isinstance(image, dict) and legacy.is_file():
+            try:
+                image = json.loads(legacy.read_text())
+            except ValueError as err:
+                raise ValueError(f"corrupt {legacy}: {err}") from None
+        image = image if isinstance(image, dict) else {}
+        vision = self.config.vision_config
+        size = image.get("size") if isinstance(image.get("size"), dict) else {}
+        checks = [
+            ("action_chunk_size", saved.get("action_chunk_size"), self.config.action_chunk_size,
+             "action_chunk_size"),
+            ("image size", size.get("height"), int(vision.image_size), "vision_config.image_size"),
+            ("image_seq_length", image.get("image_seq_length"),
+             (int(vision.image_size) // int(vision.patch_size)) ** 2, "(image_size / patch_size)^2"),
+        ]  # fmt: skip
+        problems = [
+            f"{what}: {path.name} {mine} vs config.json {theirs} ({field})"
+            for what, mine, theirs, field in checks
+            if mine is not None and int(mine) != int(theirs)
+        ]
+        if problems:
+            raise ValueError(
+                f"{path.parent}: processor and model configs disagree:\n  - " + "\n  - ".join(problems)
+            )
 
     # ------------------------------------------------------------------ action decoding
     @torch.no_grad()
@@ -732,7 +1252,7 @@ class SpatialVLAForConditionalGeneration(SpatialVLAPreTrainedModel, GenerationMi
     ) -> SpatialVLAActionOutput:
         """Greedy, constrained, batched action decoding (the fast path).
 
-        Prefill once (static KV cache of prompt + ``T*k - 1`` slots), then exactly ``T*k`` greedy tokens
+        Prefill once (then a static KV cache of prompt + ``T*k - 1`` slots), then exactly ``T*k`` greedy tokens
         (``T = num_steps or config.action_chunk_size``, ``k = layout.tokens_per_step``); new token ``j`` is
         the argmax over the rows of slot ``j % k`` of the output head only (same tokens, ties included, as
         full-vocabulary logits with the other ids masked: first maximum). No host sync inside the loop.
@@ -766,16 +1286,21 @@ class SpatialVLAForConditionalGeneration(SpatialVLAPreTrainedModel, GenerationMi
                 f"predict_action() got unexpected keyword argument(s) {sorted(unexpected)}; accepted: "
                 f"{_PREDICT_ACTION_ARGUMENTS}"
             )
+        self._check_predict_arguments(input_ids, attention_mask, token_type_ids, max_new_tokens, unconstrained,
+                                      compile)  # fmt: skip
         processor = processor if processor is not None else self.processor
         if layout is None:
             layout = self._processor_layout(processor) if processor is not None else self.action_token_layout
+        elif not isinstance(layout, ActionTokenLayout):
+            raise TypeError(f"layout must be an ActionTokenLayout, got {describe(layout)}")
         layout.check_within(self.config.text_config.vocab_size, "the model's vocabulary")
-        steps = int(num_steps or self.config.action_chunk_size)
+        steps = self.config.action_chunk_size if num_steps is None else positive_int("num_steps", num_steps)
         n_new = int(max_new_tokens) if (unconstrained and max_new_tokens) else layout.tokens_per_step * steps
         decode = processor is not None and not unconstrained and bool(getattr(processor, "statistics", None))
         keys = processor.resolve_unnorm_keys(unnorm_key, input_ids.shape[0]) if decode else None
         mask = self._prompt_mask(input_ids, attention_mask)
-        image_features, _ = self.get_image_features(pixel_values, intrinsic, depth)
+        self._check_image_inputs(pixel_values, intrinsic, depth, input_ids)
+        image_features = self._image_outputs(pixel_values, intrinsic, depth).pooler_output
         embeds = self.embed_inputs(input_ids, image_features)
         pick = self._full_vocab_argmax if unconstrained else self._slot_picker(layout)
         action_ids = self._greedy_tokens(embeds, mask, token_type_ids, n_new, pick, compile)
@@ -785,6 +1310,32 @@ class SpatialVLAForConditionalGeneration(SpatialVLAPreTrainedModel, GenerationMi
         return SpatialVLAActionOutput(
             action_token_ids=action_ids, actions=decoded["actions"], actions_norm=decoded["actions_norm"]
         )
+
+    @staticmethod
+    def _check_predict_arguments(
+        input_ids, attention_mask, token_type_ids, max_new_tokens, unconstrained, compile
+    ):
+        """Types and shapes of ``predict_action``'s prompt arguments (no values read)."""
+        if not isinstance(input_ids, torch.Tensor) or input_ids.ndim != 2 or input_ids.is_floating_point():
+            raise ValueError(
+                f"input_ids must be an integer tensor (B, L) from the processor, got {describe(input_ids)}"
+            )
+        for name, value in (("attention_mask", attention_mask), ("token_type_ids", token_type_ids)):
+            if value is not None and (not isinstance(value, torch.Tensor) or value.shape != input_ids.shape):
+                raise ValueError(
+                    f"{name} must be a tensor of input_ids' shape {tuple(input_ids.shape)}, got {describe(value)}"
+                )
+        if max_new_tokens is not None:
+            if not unconstrained:
+                raise ValueError(
+                    "max_new_tokens is only used with unconstrained=True; constrained decoding always makes "
+                    "num_steps * tokens_per_step tokens (set num_steps instead)"
+                )
+            positive_int("max_new_tokens", max_new_tokens)
+        if not isinstance(compile, (bool, dict)):
+            raise TypeError(
+                f"compile must be True / False or a dict of torch.compile options, got {describe(compile)}"
+            )
 
     @staticmethod
     def _prompt_mask(input_ids: torch.Tensor, attention_mask: torch.Tensor | None) -> torch.Tensor:

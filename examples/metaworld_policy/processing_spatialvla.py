@@ -2,9 +2,8 @@
 
 A ``trust_remote_code`` Hub file: it imports the rest of the package only relatively.
 
-Prompt (released layout, SPEC 6): ``"<image>" * 256 + "<bos>" + instruction.lower() + "\\n"``; in
-training the suffix is the ``k*T`` action tokens + ``<eos>`` (``k`` tokens per step: 3 for the adaptive
-grids, 7 for the linear baseline; see ``action_token_layout``). Batches are left padded by default.
+Prompt, suffix and token ids: the "Token layout" section of docs/ARCHITECTURE.md (``<image>`` x N, ``<bos>``,
+instruction, ``"\\n"``, in training ``k*T`` action tokens + ``<eos>``). Batches are left padded by default.
 
 Loading a released checkpoint folder unchanged (``SpatialVLAProcessor.from_pretrained(folder)``):
 
@@ -38,13 +37,12 @@ Conventions (decisions):
   ``action_token_layout`` (an ``ActionTokenLayout`` built by the action tokenizer).
 """
 
-from __future__ import annotations
-
 import copy
-import inspect
 import itertools
+import math
 import warnings
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -52,15 +50,87 @@ import torch
 import torch.nn.functional as F
 from PIL import Image
 from transformers import BatchFeature, PreTrainedTokenizerFast
-from transformers.processing_utils import ProcessorMixin
+from transformers.processing_utils import ImagesKwargs, ProcessingKwargs, ProcessorMixin, TextKwargs
+from transformers.utils import ModelOutput
 
 from .action_tokenizer import ActionTokenLayout, build_action_tokenizer
-from .ego3d import scale_intrinsics
+from .ego3d import scale_intrinsics, validate_intrinsics
+from .validation import ACTION_DIM_NAMES, check_finite, check_statistics, describe, local_folder, positive_int
 
 IMAGE_TOKEN = "<image>"
 ACTION_TOKEN_FORMAT = "<ACTION{:05d}>"
 IGNORE_INDEX = -100
 _HUB_KWARGS = ("cache_dir", "force_download", "local_files_only", "token", "revision", "subfolder", "proxies")
+#: deepest plausible depth (metres); more is almost always millimetres passed as metres
+MAX_DEPTH_M = 1000.0
+DEPTH_UNITS = {"m": 1.0, "mm": 1e-3}
+RETURN_TENSORS = ("pt", "np", None)
+#: PIL modes converted to RGB (alpha dropped, with a warning when some pixel is not opaque)
+_ALPHA_MODES = ("RGBA", "LA", "PA", "RGBa", "La")
+RGB_CONVERTIBLE_MODES = ("RGB", "RGBX", "L", "1", "P", "CMYK", "YCbCr", *_ALPHA_MODES)
+_ACCEPTED_IMAGES = (
+    "a PIL image (8-bit mode: RGB, RGBA, L, LA, P, CMYK, YCbCr or 1) or a uint8 array / tensor of shape "
+    "(H, W, 3), (H, W, 4) or (H, W)"
+)
+
+
+# ----------------------------------------------------------------------------------------------------
+# call keywords (ProcessorMixin's kwargs machinery) and the decoded-actions output
+# ----------------------------------------------------------------------------------------------------
+class SpatialVLATextKwargs(TextKwargs, total=False):
+    """``TextKwargs`` plus ``lowercase`` (bool, default True: lower-case the instruction, as the training data
+    was). Honoured: ``padding`` (True / "longest", "max_length", False / "do_not_pad"), ``max_length``,
+    ``pad_to_multiple_of``, ``padding_side``, ``return_tensors``, ``return_attention_mask``,
+    ``return_token_type_ids``; ``truncation`` and ``add_special_tokens`` only off (see ``__call__``)."""
+
+    lowercase: bool
+
+
+class SpatialVLAProcessorKwargs(ProcessingKwargs, total=False):
+    """Keyword arguments of :meth:`SpatialVLAProcessor.__call__` (the input contract is docs/INPUTS.md).
+
+    Per-sample inputs (never merged with defaults): ``unnorm_key`` (None, a key or B keys), ``intrinsic``
+    ((3, 3), (B, 3, 3) or B 3x3 at each image's size), ``depth`` (B maps (H, W)), ``suffix_actions``
+    ((B, T, 7) normalised), ``action_mask`` ((B, T) bool). Options: ``depth_unit`` ("m" default, "mm"),
+    ``text_kwargs`` (:class:`SpatialVLATextKwargs`), ``images_kwargs`` (the image processor's; those that
+    would break the model's pixel contract raise).
+    """
+
+    text_kwargs: SpatialVLATextKwargs
+    images_kwargs: ImagesKwargs
+    unnorm_key: Any
+    intrinsic: Any
+    depth: Any
+    suffix_actions: Any
+    action_mask: Any
+    depth_unit: str
+
+
+#: per-sample inputs among the keywords (validated by the processor itself, not merged with defaults)
+_SAMPLE_KWARGS = ("unnorm_key", "intrinsic", "depth", "suffix_actions", "action_mask")
+#: text keywords the processor honours; any other text keyword set to a value raises
+_HONOURED_TEXT_KWARGS = (
+    "padding", "max_length", "pad_to_multiple_of", "padding_side", "return_tensors", "return_attention_mask",
+    "return_token_type_ids", "truncation", "add_special_tokens", "lowercase", "verbose",
+)  # fmt: skip
+_PADDING = {True: "longest", None: "longest", "longest": "longest", False: "do_not_pad", "do_not_pad": "do_not_pad",
+            "max_length": "max_length"}  # fmt: skip
+
+
+@dataclass
+class SpatialVLADecodedActions(ModelOutput):
+    """Output of :meth:`SpatialVLAProcessor.decode_actions` (attribute or key access: ``out.actions`` or
+    ``out["actions"]``).
+
+    Attributes:
+        actions: ``(B, T, 7)`` un-normalised actions (float64 numpy for numpy ids, float32 torch for torch ids).
+        actions_norm: ``(B, T, 7)`` normalised actions in [-1, 1] (same types).
+        action_token_ids: ``(B, T, k)`` absolute ids (after the lenient length fix of ``on_invalid="clip"``).
+    """
+
+    actions: Any = None
+    actions_norm: Any = None
+    action_token_ids: Any = None
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -89,8 +159,8 @@ def _depth_planes(depth_m) -> np.ndarray:
     d = _to_numpy(depth_m).astype(np.float32)
     if d.ndim == 3 and d.shape[0] == 1:
         d = d[0]
-    if d.ndim != 2:
-        raise ValueError(f"each depth map must be (H, W) (or (1, H, W)), got shape {d.shape}")
+    if d.ndim != 2 or d.size == 0:
+        raise ValueError(f"each depth map must be a non-empty (H, W) (or (1, H, W)), got shape {d.shape}")
     valid = np.isfinite(d) & (d > 0)
     return np.stack([np.where(valid, d, np.float32(0)), valid.astype(np.float32)])
 
@@ -125,39 +195,176 @@ def resize_depth(depth_m, size: int = 224) -> torch.Tensor:
 
 
 def _as_list(x, name: str) -> list:
-    """A single item or a sequence of items -> list."""
+    """A single item or a sequence of items -> non-empty list (``ValueError`` / ``TypeError`` naming ``name``)."""
     if x is None:
         raise ValueError(f"`{name}` is required")
-    if isinstance(x, (str, Image.Image)):
+    if isinstance(x, (str, bytes, Image.Image)):
         return [x]
     if isinstance(x, (np.ndarray, torch.Tensor)):
-        return [x] if x.ndim == 3 else list(x)
-    return list(x)
+        if x.ndim in (2, 3):  # one image (H, W[, C]) / one depth map
+            return [x]
+        if x.ndim != 4 and name == "images":
+            raise ValueError(f"`images` as one array must be (H, W, C) or (B, H, W, C), got {describe(x)}")
+        return list(x)
+    if isinstance(x, dict):
+        raise TypeError(f"`{name}` must be one item or a list of items, got a dict")
+    try:
+        out = list(x)
+    except TypeError:
+        raise TypeError(f"`{name}` must be one item or a list of items, got {describe(x)}") from None
+    if not out:
+        raise ValueError(f"`{name}` is empty: pass at least one")
+    return out
 
 
-def _to_pil(image) -> Image.Image:
-    """PIL image or (H,W,3) uint8 array/tensor -> RGB PIL image."""
+def _warn_transparent(alpha_min: int, where: str) -> None:
+    if alpha_min < 255:
+        warnings.warn(
+            f"{where} has transparent pixels (alpha down to {alpha_min}); the alpha channel is dropped "
+            "(RGBA -> RGB, no compositing onto a background)",
+            UserWarning,
+            stacklevel=4,
+        )
+
+
+def _array_dtype_hint(arr: np.ndarray) -> str:
+    """How to turn a non-uint8 image array into uint8, for the error message."""
+    if arr.dtype.kind == "f":
+        finite = np.isfinite(arr)
+        if not finite.all():
+            return f"it holds {int((~finite).sum())} NaN/inf value(s)"
+        lo, hi = float(arr.min()), float(arr.max())
+        if lo >= 0 and hi <= 1:
+            return f"values in [{lo:g}, {hi:g}]: pass (image * 255).round().astype(np.uint8)"
+        return f"values in [{lo:g}, {hi:g}]: scale them to 0..255 and cast with .astype(np.uint8)"
+    if arr.dtype.kind in "iu":
+        return f"values up to {int(arr.max())}: scale {arr.dtype} pixels to 0..255 (e.g. >> 8 for 16 bit)"
+    return "convert it to 8-bit RGB"
+
+
+def _to_pil(image, index: int = 0) -> Image.Image:
+    """One image -> RGB PIL image; the conversions and refusals are listed in docs/INPUTS.md.
+
+    PIL images of 8-bit modes are converted to RGB (alpha dropped with a warning if any pixel is not
+    opaque); 16-bit / 32-bit / float modes raise (PIL would clip them to white or black). Arrays must be
+    uint8 ``(H, W, 3)``, ``(H, W, 4)`` (alpha dropped as above) or ``(H, W)`` / ``(H, W, 1)`` (grey).
+    """
+    where = f"images[{index}]"
     if isinstance(image, Image.Image):
-        return image if image.mode == "RGB" else image.convert("RGB")
+        w, h = image.size
+        if w == 0 or h == 0:
+            raise ValueError(f"{where} is an empty {w}x{h} image")
+        mode = image.mode
+        if mode == "RGB":
+            return image
+        if mode not in RGB_CONVERTIBLE_MODES:
+            hint = (
+                ": 16-bit, 32-bit and float pixels have no fixed range (PIL's convert would clip them to white "
+                "or black); scale them to 0..255 and build an 8-bit RGB image"
+                if mode.startswith(("I", "F"))
+                else ""
+            )
+            raise ValueError(
+                f"{where} has PIL mode {mode!r}{hint}; accepted modes: {list(RGB_CONVERTIBLE_MODES)}"
+            )
+        if mode == "P" and "transparency" in image.info:
+            image, mode = image.convert("RGBA"), "RGBA"
+        if mode in _ALPHA_MODES:
+            _warn_transparent(image.getchannel("A").getextrema()[0], where)
+        return image.convert("RGB")
+    if not isinstance(image, (np.ndarray, torch.Tensor)):
+        hint = " (a file path? open it with PIL.Image.open(path))" if isinstance(image, (str, bytes)) else ""
+        raise TypeError(f"{where} must be {_ACCEPTED_IMAGES}; got {describe(image)}{hint}")
     arr = _to_numpy(image)
-    if arr.ndim != 3 or arr.shape[-1] != 3:
-        raise ValueError(f"images must be PIL images or (H, W, 3) uint8 arrays, got shape {arr.shape}")
+    if arr.size == 0:
+        raise ValueError(f"{where} is empty (shape {arr.shape})")
     if arr.dtype != np.uint8:
-        raise ValueError(f"image arrays must be uint8 (0..255), got {arr.dtype}")
-    return Image.fromarray(arr, mode="RGB")
+        raise ValueError(f"{where} must be uint8 (0..255), got dtype {arr.dtype} ({_array_dtype_hint(arr)})")
+    if arr.ndim == 3 and arr.shape[-1] == 1:
+        arr = arr[..., 0]
+    if arr.ndim == 2:
+        return Image.fromarray(np.ascontiguousarray(arr)).convert("RGB")
+    if arr.ndim == 3 and arr.shape[-1] == 4:
+        _warn_transparent(int(arr[..., 3].min()), where)
+        arr = arr[..., :3]
+    if arr.ndim != 3 or arr.shape[-1] != 3:
+        channels_first = arr.ndim == 3 and arr.shape[0] in (1, 3, 4)
+        hint = ": channels first? pass image.transpose(1, 2, 0)" if channels_first else ""
+        raise ValueError(f"{where} must have shape (H, W, 3), (H, W, 4) or (H, W), got {arr.shape}{hint}")
+    return Image.fromarray(np.ascontiguousarray(arr), mode="RGB")
+
+
+def _depth_metres(depth_map, index: int, image_wh: tuple[int, int], unit: str) -> np.ndarray:
+    """One depth map as given -> (H, W) float32 metres, validated (see ``SpatialVLAProcessor.__call__``)."""
+    where = f"depth[{index}]"
+    if not isinstance(depth_map, (np.ndarray, torch.Tensor, list, tuple)):
+        raise TypeError(f"{where} must be an (H, W) array / tensor of depths, got {describe(depth_map)}")
+    d = _to_numpy(depth_map)
+    if d.dtype.kind not in "fiu":
+        raise TypeError(f"{where} must be numeric (float metres or integer millimetres), got {describe(d)}")
+    if d.ndim == 3 and d.shape[0] == 1:
+        d = d[0]
+    if d.ndim != 2 or d.size == 0:
+        raise ValueError(f"{where} must be a non-empty (H, W) or (1, H, W) map, got shape {d.shape}")
+    if d.dtype.kind in "iu" and unit == "m":
+        raise ValueError(
+            f"{where} is {d.dtype}: integer depth is millimetres (LeRobot datasets, RGB-D drivers); pass "
+            "depth_unit='mm' to convert it (0 = no reading), or float metres"
+        )
+    d = d.astype(np.float32, copy=False)
+    if DEPTH_UNITS[unit] != 1.0:
+        d = d * np.float32(DEPTH_UNITS[unit])
+    shallowest, deepest = float(d.min()), float(d.max())  # NaN propagates into both
+    if not shallowest >= 0:  # False for NaN and negative values
+        bad = ~(d >= 0)
+        r, c = np.unravel_index(int(np.argmax(bad)), d.shape)
+        raise ValueError(
+            f"{where} has {int(bad.sum())} NaN or negative pixel(s), the first at row {r}, col {c}: "
+            f"{d[r, c]}; depth must be finite and >= 0 (metres), with 0 marking a missing reading"
+        )
+    if not deepest <= MAX_DEPTH_M:
+        r, c = np.unravel_index(int(np.argmax(d)), d.shape)
+        hint = (
+            "inf is not a depth: mark missing readings with 0"
+            if deepest == float("inf")
+            else ("millimetres? pass depth_unit='mm'")
+        )
+        raise ValueError(f"{where} reaches {deepest} m at row {r}, col {c} (limit {MAX_DEPTH_M:g} m): {hint}")
+    h, w = d.shape
+    iw, ih = image_wh
+    if (h, w) != (ih, iw):
+        if abs(h * iw - w * ih) > 0.01 * h * iw:
+            raise ValueError(
+                f"{where} is {h}x{w} (HxW) but images[{index}] is {ih}x{iw}: depth must be registered to the "
+                "image (same field of view, same aspect ratio); align or crop it to the image first"
+            )
+        warnings.warn(
+            f"{where} is {h}x{w} (HxW), images[{index}] is {ih}x{iw}: same aspect ratio, so both are resized "
+            "to the model input",
+            UserWarning,
+            stacklevel=4,
+        )
+    return d
 
 
 def _per_sample_keys(unnorm_key, batch_size: int) -> list:
     """``None`` / one key / one key per sample -> list of ``batch_size`` keys."""
     if unnorm_key is None or isinstance(unnorm_key, str):
         return [unnorm_key] * batch_size
+    if not isinstance(unnorm_key, (list, tuple, np.ndarray)):
+        raise TypeError(f"unnorm_key must be None, a str or one str per sample, got {describe(unnorm_key)}")
     keys = list(unnorm_key)
     if len(keys) != batch_size:
         raise ValueError(f"got {len(keys)} unnorm keys for a batch of {batch_size}")
+    for i, k in enumerate(keys):
+        if k is not None and not isinstance(k, str):
+            raise TypeError(f"unnorm_key[{i}] must be a str (or None), got {describe(k)}")
     return keys
 
 
-def _place_rows(rows: list[list[int]], suffix: np.ndarray | None, pad_value: int, left: bool):
+def _place_rows(
+    rows: list[list[int]], suffix: np.ndarray | None, pad_value: int, left: bool, width: int | None = None
+):
     """Pack variable-length prompt rows (+ a fixed-length suffix) into a padded (B, L) matrix.
 
     Args:
@@ -165,6 +372,7 @@ def _place_rows(rows: list[list[int]], suffix: np.ndarray | None, pad_value: int
         suffix: (B, S) ids appended after each prompt, or None.
         pad_value: fill value.
         left: pad on the left (True) or right.
+        width: L (>= the longest row + S); None = the longest row + S.
 
     Returns:
         (out (B,L) int64, prompt_mask (B,L) bool, suffix_mask (B,L) bool)
@@ -172,7 +380,8 @@ def _place_rows(rows: list[list[int]], suffix: np.ndarray | None, pad_value: int
     lens = np.fromiter((len(r) for r in rows), dtype=np.int64, count=len(rows))
     s = 0 if suffix is None else suffix.shape[1]
     total = lens + s
-    width = int(total.max()) if len(rows) else 0
+    if width is None:
+        width = int(total.max()) if len(rows) else 0
     pos = np.arange(width)[None, :]
     start = (width - total)[:, None] if left else np.zeros_like(total)[:, None]
     prompt_mask = (pos >= start) & (pos < start + lens[:, None])
@@ -204,7 +413,18 @@ class SpatialVLAProcessor(ProcessorMixin):
         action_chunk_size: T, steps per chunk.
         min_sigma: Gaussian sigma floor used when the grids were fitted (stored).
         chat_template: unused, accepted for ``ProcessorMixin`` compatibility.
+
+    Call keywords follow ``ProcessorMixin``'s kwargs machinery (:class:`SpatialVLAProcessorKwargs`, merged by
+    ``_merge_kwargs``): the defaults below (class attributes) < the tokenizer's own settings (e.g. its
+    ``padding_side``, from its files or ``from_pretrained(..., padding_side=...)``) < ``text_kwargs`` /
+    ``images_kwargs`` < flat keywords.
     """
+
+    valid_processor_kwargs = SpatialVLAProcessorKwargs
+    #: defaults of the text keywords: left padding to the longest row (generation), PyTorch tensors
+    text_kwargs = {"padding": "longest", "padding_side": "left", "return_tensors": "pt", "lowercase": True}
+    #: default of the ``depth_unit`` keyword (metres)
+    depth_unit = "m"
 
     def __init__(
         self,
@@ -221,20 +441,62 @@ class SpatialVLAProcessor(ProcessorMixin):
         chat_template=None,
     ):
         super().__init__(image_processor, tokenizer, chat_template=chat_template)
+        for name, value in (("statistics", statistics), ("intrinsic_config", intrinsic_config)):
+            if value is not None and not isinstance(value, dict):
+                raise TypeError(f"{name} must be a dict {{key: ...}}, got {describe(value)}")
         self.statistics = _jsonable(copy.deepcopy(statistics or {}))
+        for key, stats in self.statistics.items():
+            check_statistics(key, stats)
         self.bin_policy = _jsonable(copy.deepcopy(bin_policy)) if bin_policy is not None else None
         self.intrinsic_config = _jsonable(copy.deepcopy(intrinsic_config or {}))
+        for key, cam in self.intrinsic_config.items():
+            self._check_camera(key, cam)
         self.action_config = _jsonable(copy.deepcopy(action_config or {}))
-        self.num_obs_steps = int(num_obs_steps)
-        self.obs_delta = int(obs_delta)
-        self.action_chunk_size = int(action_chunk_size)
+        self.num_obs_steps = positive_int("num_obs_steps", num_obs_steps)
+        self.obs_delta = positive_int("obs_delta", obs_delta)
+        self.action_chunk_size = positive_int("action_chunk_size", action_chunk_size)
         self.min_sigma = float(min_sigma)
+        if not (np.isfinite(self.min_sigma) and self.min_sigma >= 0):
+            raise ValueError(f"min_sigma must be a finite number >= 0, got {min_sigma!r}")
+        self._check_image_processor(image_processor)
         self.num_image_tokens = int(getattr(image_processor, "image_seq_length", None) or 256)
         self.image_size = self._image_size(image_processor)
         self.action_tokenizer = self._build_action_tokenizer()
         self.action_token_begin_idx = self._find_action_token_begin()
+        self._reserved_tokens = self._reserved_token_pattern()
 
     # ---------------------------------------------------------------- construction helpers
+    @staticmethod
+    def _check_image_processor(image_processor) -> None:
+        """The model normalises pixels itself: the image processor must rescale by 1/255 and not normalise."""
+        if image_processor is None:
+            return
+        if getattr(image_processor, "do_normalize", False):
+            raise ValueError(
+                "the image processor has do_normalize=True, but SpatialVLA normalises pixel values inside the "
+                "model (mean = std = 0.5): set do_normalize=False (pixel_values must stay in [0, 1])"
+            )
+        factor = getattr(image_processor, "rescale_factor", 1 / 255)
+        if not getattr(image_processor, "do_rescale", True) or abs(float(factor) - 1 / 255) > 1e-9:
+            raise ValueError(
+                "the image processor must rescale uint8 pixels to [0, 1] (do_rescale=True, rescale_factor=1/255); "
+                f"got do_rescale={getattr(image_processor, 'do_rescale', None)}, rescale_factor={factor}"
+            )
+
+    def _reserved_token_pattern(self):
+        """Regex of the token strings an instruction must not contain (they would break the prompt layout)."""
+        import re
+
+        if self.tokenizer is None:
+            return None
+        names = {
+            IMAGE_TOKEN,
+            *(getattr(self.tokenizer, n, None) for n in ("bos_token", "eos_token", "pad_token")),
+        }
+        alternatives = sorted(re.escape(str(n)) for n in names if n)
+        alternatives.append(r"<ACTION\d{5}>")
+        return re.compile("|".join(alternatives))
+
     @staticmethod
     def _image_size(image_processor) -> int:
         size = getattr(image_processor, "size", None) or {}
@@ -289,6 +551,11 @@ class SpatialVLAProcessor(ProcessorMixin):
         module docstring for why ``AutoTokenizer`` is not used). The image processor uses the PIL backend
         (the released numerics) unless ``backend="torchvision"`` is passed.
         """
+        folder = local_folder(pretrained_model_name_or_path, "SpatialVLAProcessor.from_pretrained", kwargs)
+        if folder is not None:
+            cls._check_processor_folder(
+                folder / (kwargs.get("subfolder") or ""), kwargs.get("tokenizer") is None
+            )
         if kwargs.get("tokenizer") is None:
             kwargs["tokenizer"] = cls._load_verbatim_tokenizer(pretrained_model_name_or_path, kwargs)
         # the released pixels come from PIL's bicubic resize; torchvision's differs, so pin PIL unless asked
@@ -296,28 +563,70 @@ class SpatialVLAProcessor(ProcessorMixin):
         return super().from_pretrained(pretrained_model_name_or_path, **kwargs)
 
     @staticmethod
-    def _load_verbatim_tokenizer(path, kwargs: dict):
-        """``tokenizer.json`` as saved (fast backend); ``AutoTokenizer`` only if there is no such file."""
+    def _check_processor_folder(folder, need_tokenizer: bool = True) -> None:
+        """A local processor folder needs ``processor_config.json`` (the statistics, grids and cameras) and a
+        tokenizer; both are named with the folder's files when missing, and the JSON must parse."""
+        import json
+
+        from .validation import folder_listing
+
+        config = folder / "processor_config.json"
+        if not config.is_file():
+            raise FileNotFoundError(
+                f"{folder} has no processor_config.json (statistics, bin_policy, intrinsics); it holds: "
+                f"{folder_listing(folder)}"
+            )
+        try:
+            json.loads(config.read_text())
+        except ValueError as err:
+            raise ValueError(f"corrupt {config}: {err}") from None
+        if need_tokenizer and not (folder / "tokenizer.json").is_file():
+            raise FileNotFoundError(
+                f"{folder} has no tokenizer.json (the tokenizer, with its action tokens, is loaded verbatim from "
+                f"it; rebuilding one from tokenizer_config.json would change the ids); it holds: "
+                f"{folder_listing(folder)}"
+            )
+
+    @classmethod
+    def _tokenizer_overrides(cls, kwargs: dict) -> dict:
+        """The ``from_pretrained`` keywords for the tokenizer (e.g. ``padding_side``, ``model_max_length``):
+        all but the Hub options and the processor's ``__init__`` arguments, as ``ProcessorMixin`` passes them
+        (they go on to the image processor too, which takes those it knows)."""
+        import inspect
+
+        own = set(inspect.signature(cls.__init__).parameters) | set(_HUB_KWARGS)
+        own |= {
+            "backend",
+            "trust_remote_code",
+            "use_fast",
+            "processor_config",
+            "_from_auto",
+            "return_unused_kwargs",
+        }
+        return {k: v for k, v in kwargs.items() if k not in own and not k.startswith("_")}
+
+    @classmethod
+    def _load_verbatim_tokenizer(cls, path, kwargs: dict):
+        """``tokenizer.json`` as saved (fast backend) with the tokenizer overrides among ``kwargs``;
+        ``AutoTokenizer`` only if there is no such file (never prompting: ``trust_remote_code`` is passed on,
+        default False)."""
         from transformers import AutoTokenizer
 
         hub = {k: kwargs[k] for k in _HUB_KWARGS if k in kwargs}
+        overrides = cls._tokenizer_overrides(kwargs)
         try:
-            return PreTrainedTokenizerFast.from_pretrained(path, **hub)
+            return PreTrainedTokenizerFast.from_pretrained(path, **hub, **overrides)
         except (OSError, ValueError):
-            return AutoTokenizer.from_pretrained(path, **hub)
+            trust = bool(kwargs.get("trust_remote_code", False))
+            return AutoTokenizer.from_pretrained(path, trust_remote_code=trust, **hub, **overrides)
 
     @property
     def model_input_names(self) -> list[str]:
-        """Keys of ``__call__``'s output that the model consumes."""
-        return [
-            "input_ids",
-            "attention_mask",
-            "token_type_ids",
-            "pixel_values",
-            "intrinsic",
-            "depth",
-            "labels",
-        ]
+        """The keys a plain ``processor(images=..., text=...)`` returns, all consumed by the model.
+
+        On request a call adds ``depth`` (``depth=``), ``token_type_ids`` and ``labels`` (``suffix_actions=``;
+        ``token_type_ids`` also with ``return_token_type_ids=True``), all model inputs too."""
+        return ["input_ids", "attention_mask", "pixel_values", "intrinsic"]
 
     # ---------------------------------------------------------------- statistics / intrinsics
     @property
@@ -333,12 +642,9 @@ class SpatialVLAProcessor(ProcessorMixin):
             stats: ``{"action": {"q01": [7], "q99": [7], "mask": [7], ...}, ...}`` (numpy ok).
             intrinsic: ``{"intrinsic": 3x3, "height": H, "width": W}`` at the recorded resolution.
         """
-        action = stats.get("action") if isinstance(stats, dict) else None
-        if not isinstance(action, dict) or not {"q01", "q99"} <= set(action):
-            raise ValueError("stats must be {'action': {'q01': [7], 'q99': [7], 'mask': [7], ...}, ...}")
-        q01, q99 = np.asarray(action["q01"], float), np.asarray(action["q99"], float)
-        if q01.shape != (7,) or q99.shape != (7,):
-            raise ValueError(f"action q01/q99 must have 7 values, got {q01.shape} / {q99.shape}")
+        if not isinstance(key, str) or not key:
+            raise TypeError(f"the statistics key must be a non-empty str, got {describe(key)}")
+        check_statistics(key, stats)
         stats = _jsonable(copy.deepcopy(stats))
         stats["action"].setdefault("mask", [True] * 6 + [False])
         self.statistics[key] = stats
@@ -347,10 +653,25 @@ class SpatialVLAProcessor(ProcessorMixin):
 
     @staticmethod
     def _check_camera(key: str, cam: dict) -> dict:
+        """One ``intrinsic_config`` entry: ``{"intrinsic": valid 3x3 K, "height": H > 0, "width": W > 0}``."""
         if not isinstance(cam, dict) or not {"intrinsic", "height", "width"} <= set(cam):
-            raise ValueError(f"intrinsic for {key!r} must be {{'intrinsic': 3x3, 'height': H, 'width': W}}")
-        if np.asarray(cam["intrinsic"]).shape != (3, 3):
-            raise ValueError(f"intrinsic for {key!r} must be 3x3")
+            got = sorted(cam) if isinstance(cam, dict) else describe(cam)
+            raise ValueError(
+                f"intrinsic for {key!r} must be {{'intrinsic': 3x3, 'height': H, 'width': W}}, got {got}"
+            )
+        for side in ("height", "width"):
+            v = cam[side]
+            if (
+                isinstance(v, bool)
+                or not isinstance(v, (int, float, np.number))
+                or not (np.isfinite(v) and v > 0)
+            ):
+                raise ValueError(
+                    f"intrinsic for {key!r}: {side} must be a positive number of pixels, got {v!r}"
+                )
+        validate_intrinsics(
+            cam["intrinsic"], cam["height"], cam["width"], name=f"intrinsic_config[{key!r}]['intrinsic']"
+        )
         return cam
 
     def resolve_unnorm_keys(self, unnorm_key: str | Sequence[str] | None, batch_size: int) -> list[str]:
@@ -405,15 +726,22 @@ class SpatialVLAProcessor(ProcessorMixin):
         b = len(keys)
         if intrinsic is None:
             return np.stack([self.intrinsic_for(k) for k in keys]).astype(np.float32)
-        k = np.asarray(
-            _to_numpy(intrinsic) if not isinstance(intrinsic, list) else [_to_numpy(m) for m in intrinsic]
-        )
+        try:
+            k = np.asarray(
+                _to_numpy(intrinsic)
+                if not isinstance(intrinsic, list)
+                else [_to_numpy(m) for m in intrinsic],
+                dtype=np.float64,
+            )
+        except (TypeError, ValueError):
+            raise TypeError(
+                f"intrinsic must be a numeric (3, 3), ({b}, 3, 3) or list of {b} 3x3, got {describe(intrinsic)}"
+            ) from None
         if k.shape == (3, 3):
             k = np.broadcast_to(k, (b, 3, 3))
         if k.shape != (b, 3, 3):
             raise ValueError(f"intrinsic must be (3, 3) or ({b}, 3, 3), got {k.shape}")
-        if not np.isfinite(k).all():
-            raise ValueError("intrinsic contains NaN or inf")
+        validate_intrinsics(k, height=sizes[:, 1], width=sizes[:, 0], name="intrinsic")
         size = (self.image_size, self.image_size)
         return scale_intrinsics(k.astype(np.float32), (sizes[:, 1], sizes[:, 0]), size)
 
@@ -423,27 +751,52 @@ class SpatialVLAProcessor(ProcessorMixin):
         text = instruction.lower() if lowercase else instruction
         return f"{IMAGE_TOKEN * self.num_image_tokens}{self.tokenizer.bos_token}{text}\n"
 
-    def encode_actions(self, actions_norm) -> np.ndarray:
-        """Normalised actions (..., T, 7) -> absolute action token ids (..., k*T) int64."""
+    def encode_actions(
+        self, actions_norm, on_out_of_range: str = "clip", name: str = "actions"
+    ) -> np.ndarray:
+        """Normalised actions (..., T, 7) -> absolute action token ids (..., k*T) int64.
+
+        NaN / inf raise ``ValueError`` naming the position. Values outside [-1, 1]: ``on_out_of_range="clip"``
+        (default, the authors' tokenizer: clipped to the grid), ``"raise"`` (``ValueError`` naming the first
+        one; what ``__call__`` uses for ``suffix_actions``).
+        """
         self._require_actions()
-        a = _to_numpy(actions_norm).astype(np.float64)
-        if a.shape[-1] != 7 or a.ndim < 2:
-            raise ValueError(f"actions must be (..., T, 7), got {a.shape}")
-        if not np.isfinite(a).all():
-            raise ValueError("actions contain NaN or inf")
+        if on_out_of_range not in ("clip", "raise"):
+            raise ValueError(f"on_out_of_range must be 'clip' or 'raise', got {on_out_of_range!r}")
+        a = _to_numpy(actions_norm)
+        if a.dtype.kind not in "fiu":
+            raise TypeError(f"{name} must be a numeric (..., T, 7) array, got {describe(a)}")
+        a = a.astype(np.float64)
+        if a.shape[-1:] != (7,) or a.ndim < 2:
+            raise ValueError(f"{name} must be (..., T, 7) normalised actions, got shape {a.shape}")
+        axes = ("sample", "step", "dimension")[-a.ndim :] if a.ndim <= 3 else None
+        check_finite(name, a, axis_names=axes, dim_names=ACTION_DIM_NAMES)
+        if on_out_of_range == "raise":
+            outside = np.abs(a) > 1.0 + 1e-6
+            if outside.any():
+                idx = tuple(int(i) for i in np.unravel_index(int(np.argmax(outside)), a.shape))
+                where = ", ".join(f"{n} {i}" for n, i in zip(axes, idx)) if axes else str(list(idx))
+                raise ValueError(
+                    f"{name} must be normalised to [-1, 1] (a_n = 2 (a - q01) / (q99 - q01) - 1, clipped; "
+                    f"spatialvla.train.stats.normalize_actions): {int(outside.sum())} value(s) outside, the first "
+                    f"{a[idx]} at {where} ({ACTION_DIM_NAMES[idx[-1]]})"
+                )
         offsets = _to_numpy(self.action_tokenizer.encode(a)).astype(np.int64)
         return offsets.reshape(*a.shape[:-2], -1) + self.action_token_begin_idx
 
     def _suffix(self, suffix_actions, action_mask, batch_size: int):
         """(ids (B,S), labels (B,S)) of the training suffix: k*T action tokens + ``<eos>``."""
-        ids = self.encode_actions(suffix_actions)
+        ids = self.encode_actions(suffix_actions, on_out_of_range="raise", name="suffix_actions")
         if ids.ndim != 2 or ids.shape[0] != batch_size:
             raise ValueError(
                 f"suffix_actions must be (B={batch_size}, T, 7), got {_to_numpy(suffix_actions).shape}"
             )
         labels = ids.copy()
         if action_mask is not None:
-            m = _to_numpy(action_mask).astype(bool)
+            m = _to_numpy(action_mask)
+            if m.dtype != bool and not (m.dtype.kind in "iuf" and np.isin(m, (0, 1)).all()):
+                raise ValueError(f"action_mask must be booleans (True = a real step), got {describe(m)}")
+            m = m.astype(bool)
             k = self.tokens_per_step
             steps = ids.shape[1] // k
             if m.shape != (batch_size, steps):
@@ -452,91 +805,254 @@ class SpatialVLAProcessor(ProcessorMixin):
         eos = np.full((batch_size, 1), self.tokenizer.eos_token_id, dtype=np.int64)
         return np.concatenate([ids, eos], 1), np.concatenate([labels, eos], 1)
 
-    def _pixel_values(self, images: list[Image.Image]) -> torch.Tensor:
-        out = self.image_processor(images, return_tensors="pt")
+    def _pixel_values(self, images: list[Image.Image], images_kwargs: dict | None = None) -> torch.Tensor:
+        """(B, 3, S, S) float32 in [0, 1] from the image processor (with the checked ``images_kwargs``)."""
+        kwargs = self._image_processor_kwargs(images_kwargs or {})
+        out = self.image_processor(images, return_tensors="pt", **kwargs)
         return out["pixel_values"].to(torch.float32)
 
-    def _depth(self, depth, batch_size: int) -> torch.Tensor:
-        """Per-image depth maps (metres, any size) -> (B,1,S,S) float32 (see ``resize_depths``)."""
-        maps = (
-            list(depth) if not isinstance(depth, (np.ndarray, torch.Tensor)) or depth.ndim >= 3 else [depth]
-        )
+    def _image_processor_kwargs(self, images_kwargs: dict) -> dict:
+        """``images_kwargs`` for the image processor, minus ``return_tensors`` (the call's own); settings that
+        would break the model's contract (pixels in [0, 1] at S x S, intrinsics scaled by the resize only)
+        raise ``ValueError`` naming them."""
+        kw = {k: v for k, v in images_kwargs.items() if k != "return_tensors" and v is not None}
+        s = self.image_size
+        problems = []
+        if kw.get("do_normalize"):
+            problems.append("do_normalize=True (the model normalises with mean = std = 0.5 itself)")
+        if kw.get("do_rescale") is False or abs(float(kw.get("rescale_factor", 1 / 255)) - 1 / 255) > 1e-9:
+            problems.append("pixels must be rescaled by 1/255 (do_rescale=True, rescale_factor=1/255)")
+        if kw.get("do_resize") is False:
+            problems.append("do_resize=False (every image is resized to the model input)")
+        if "size" in kw and dict(kw["size"]) != {"height": s, "width": s}:
+            problems.append(f"size={kw['size']} (the model input is {{'height': {s}, 'width': {s}}})")
+        for key in ("do_center_crop", "do_pad", "crop_size", "pad_size"):
+            if kw.get(key):
+                problems.append(f"{key}={kw[key]!r} (a crop or pad would have to update the intrinsics)")
+        if "image_seq_length" in kw and int(kw["image_seq_length"]) != self.num_image_tokens:
+            problems.append(
+                f"image_seq_length={kw['image_seq_length']} (the model has {self.num_image_tokens})"
+            )
+        if problems:
+            raise ValueError("images_kwargs not supported by SpatialVLA: " + "; ".join(problems))
+        return kw
+
+    def _depth(self, depth, sizes: np.ndarray, depth_unit: str = "m") -> torch.Tensor:
+        """Per-image depth maps (metres, or millimetres with ``depth_unit="mm"``) -> (B,1,S,S) float32.
+
+        Each map is validated (``_depth_metres``: finite, >= 0, plausible, registered to its image) and then
+        resized with ``resize_depths``."""
+        if depth_unit not in DEPTH_UNITS:
+            raise ValueError(f"depth_unit must be one of {list(DEPTH_UNITS)}, got {depth_unit!r}")
+        if isinstance(depth, (np.ndarray, torch.Tensor)):
+            maps = list(depth) if depth.ndim >= 3 else [depth]
+        elif isinstance(depth, (list, tuple)):
+            maps = list(depth)
+        else:
+            raise TypeError(f"depth must be one (H, W) map or a list of B maps, got {describe(depth)}")
+        batch_size = len(sizes)
         if len(maps) != batch_size:
             raise ValueError(f"got {len(maps)} depth maps for {batch_size} images")
-        return resize_depths(maps, self.image_size)
+        metres = [_depth_metres(d, i, tuple(sizes[i]), depth_unit) for i, d in enumerate(maps)]
+        return resize_depths(metres, self.image_size)
 
-    def __call__(
-        self,
-        images=None,
-        text: str | Sequence[str] | None = None,
-        unnorm_key: str | Sequence[str] | None = None,
-        suffix_actions=None,
-        action_mask=None,
-        depth=None,
-        intrinsic=None,
-        return_tensors: str | None = "pt",
-        padding_side: str = "left",
-        lowercase: bool = True,
-        **kwargs: Any,
-    ) -> BatchFeature:
+    def __call__(self, images=None, text: str | Sequence[str] | None = None, **kwargs: Any) -> BatchFeature:
         """Encode a batch of (image, instruction) pairs.
 
+        The full input contract (what is converted, what raises) is in docs/INPUTS.md; the keywords are
+        :class:`SpatialVLAProcessorKwargs`, merged with the defaults and the tokenizer's settings by
+        ``ProcessorMixin._merge_kwargs`` (flat, or grouped in ``text_kwargs`` / ``images_kwargs``).
+
         Args:
-            images: B PIL images or (H,W,3) uint8 arrays of any sizes (one image is a batch of 1).
-            text: B instructions (lower-cased unless ``lowercase=False``; whitespace kept as given).
+            images: B PIL images (8-bit modes; RGBA/L/P/... converted to RGB, alpha dropped with a warning
+                when not opaque; 16-bit and float modes raise) or uint8 arrays (H,W,3) / (H,W,4) / (H,W)
+                of any sizes (one image is a batch of 1).
+            text: B instructions (str; lower-cased unless ``lowercase=False``; whitespace kept as given);
+                they may not contain ``<image>``, ``<bos>``, ``<eos>``, ``<pad>`` or action tokens.
             unnorm_key: dataset key (or B keys) selecting the camera when ``intrinsic`` is None.
-            suffix_actions: (B,T,7) normalised actions -> training suffix, ``labels``, ``token_type_ids``.
+            suffix_actions: (B,T,7) normalised actions in [-1, 1] (outside raises) -> training suffix,
+                ``labels``, ``token_type_ids``.
             action_mask: (B,T) bool, False for padded steps past an episode's end: their k tokens stay in
                 the input but get label -100.
-            depth: B depth maps (H,W) in metres at the original size (0/NaN = invalid) -> ``depth``.
-            intrinsic: (3,3), (B,3,3) or B 3x3 at each image's original size; None -> ``intrinsic_config``.
-            return_tensors: "pt", "np" or None.
-            padding_side: "left" (default, generation) or "right".
+            depth: B depth maps (H,W) registered to their images: float metres (``depth_unit="m"``) or
+                millimetres (``depth_unit="mm"``, e.g. uint16), finite and >= 0, 0 = no reading; another
+                aspect ratio than the image raises, another size of the same aspect warns -> ``depth``.
+            intrinsic: (3,3), (B,3,3) or B 3x3 at each image's original size (validated:
+                ``ego3d.validate_intrinsics``); None -> ``intrinsic_config``.
+            return_tensors: "pt" (default), "np" or None.
+            padding_side: "left" (default, generation) or "right" (the tokenizer's own setting wins over
+                the default).
+            padding: True / "longest" (default), "max_length" (to ``max_length``) or False / "do_not_pad"
+                (rows must then have equal lengths); ``pad_to_multiple_of`` rounds the length up. A row
+                longer than ``max_length`` raises: a prompt cannot be truncated (``truncation=True`` raises).
+            return_attention_mask / return_token_type_ids: False drops that output; ``return_token_type_ids
+                =True`` returns it without a suffix too (all 0).
+            lowercase: True (default) lower-cases the instructions.
+            depth_unit: "m" (default) or "mm" (integer depth requires "mm").
+            images_kwargs: image-processor options (e.g. ``resample``); those that change the pixel contract
+                (normalisation, rescale, size, crop, pad) raise.
 
         Returns:
             BatchFeature with ``input_ids`` (B,L) int64, ``attention_mask`` (B,L) int64, ``pixel_values``
-            (B,3,224,224) float32 in [0,1], ``intrinsic`` (B,3,3) float32 at 224, and with a suffix
-            ``token_type_ids`` (B,L) (1 on suffix tokens) and ``labels`` (B,L) (-100 off the suffix); with
-            depth ``depth`` (B,1,224,224) float32.
+            (B,3,224,224) float32 in [0,1], ``intrinsic`` (B,3,3) float32 at 224 (``model_input_names``), and
+            with a suffix ``token_type_ids`` (B,L) (1 on suffix tokens) and ``labels`` (B,L) (-100 off the
+            suffix); with depth ``depth`` (B,1,224,224) float32.
         """
-        if kwargs:
-            raise TypeError(
-                f"SpatialVLAProcessor.__call__() got unexpected keyword argument(s) {sorted(kwargs)}; "
-                f"accepted: {_CALL_ARGUMENTS}"
-            )
-        if padding_side not in ("left", "right"):
-            raise ValueError(f"padding_side must be 'left' or 'right', got {padding_side!r}")
-        pil = [_to_pil(im) for im in _as_list(images, "images")]
+        sample = {k: kwargs.pop(k) for k in _SAMPLE_KWARGS if k in kwargs}
+        self._check_call_keywords(kwargs)
+        merged = self._merge_kwargs(
+            SpatialVLAProcessorKwargs, tokenizer_init_kwargs=self.tokenizer.init_kwargs, **kwargs
+        )
+        text_kw = merged["text_kwargs"]
+        self._check_options(text_kw, merged)
+        return_tensors = text_kw.get("return_tensors")
+        lowercase = text_kw.get("lowercase", True)
+        depth_unit = merged.get("depth_unit", "m")
+        pil = [_to_pil(im, i) for i, im in enumerate(_as_list(images, "images"))]
         texts = _as_list(text, "text")
         if len(texts) != len(pil):
             raise ValueError(f"got {len(pil)} images and {len(texts)} instructions")
         b = len(pil)
-        keys = _per_sample_keys(unnorm_key, b)
+        keys = _per_sample_keys(sample.get("unnorm_key"), b)
         sizes = np.array([im.size for im in pil], dtype=np.int64)  # (B, 2) width, height
 
-        prompts = [self.build_prompt(t, lowercase) for t in texts]
+        prompts = [
+            self.build_prompt(self._check_instruction(t, i, lowercase), lowercase)
+            for i, t in enumerate(texts)
+        ]
         rows = self.tokenizer(prompts, add_special_tokens=False, padding=False)["input_ids"]
         suffix, suffix_labels = (None, None)
-        if suffix_actions is not None:
-            suffix, suffix_labels = self._suffix(suffix_actions, action_mask, b)
+        if sample.get("suffix_actions") is not None:
+            suffix, suffix_labels = self._suffix(sample["suffix_actions"], sample.get("action_mask"), b)
+        width = self._padded_length(rows, 0 if suffix is None else suffix.shape[1], text_kw)
         ids, prompt_mask, suffix_mask = _place_rows(
-            rows, suffix, self.tokenizer.pad_token_id, padding_side == "left"
+            rows, suffix, self.tokenizer.pad_token_id, text_kw.get("padding_side") == "left", width
         )
 
-        data = {
-            "input_ids": ids,
-            "attention_mask": (prompt_mask | suffix_mask).astype(np.int64),
-            "pixel_values": self._pixel_values(pil).numpy(),
-            "intrinsic": self._intrinsics(intrinsic, sizes, keys),
-        }
+        data = {"input_ids": ids}
+        if text_kw.get("return_attention_mask") is not False:
+            data["attention_mask"] = (prompt_mask | suffix_mask).astype(np.int64)
+        data["pixel_values"] = self._pixel_values(pil, merged["images_kwargs"]).numpy()
+        data["intrinsic"] = self._intrinsics(sample.get("intrinsic"), sizes, keys)
+        want_types = text_kw.get("return_token_type_ids")
+        if want_types or (suffix is not None and want_types is not False):
+            data["token_type_ids"] = suffix_mask.astype(np.int64)
         if suffix is not None:
             labels = np.full_like(ids, IGNORE_INDEX)
             labels[suffix_mask] = suffix_labels.reshape(-1)
-            data["token_type_ids"] = suffix_mask.astype(np.int64)
             data["labels"] = labels
-        if depth is not None:
-            data["depth"] = self._depth(depth, b).numpy()
+        if sample.get("depth") is not None:
+            data["depth"] = self._depth(sample["depth"], sizes, depth_unit).numpy()
         return BatchFeature(data=data, tensor_type=return_tensors)
+
+    def _check_call_keywords(self, kwargs: dict) -> None:
+        """Unknown keywords raise ``TypeError`` listing the accepted ones; the documented option values are
+        checked with their own messages (before ``_merge_kwargs``, whose validators raise library errors)."""
+        accepted = set(_call_arguments(self))
+        unknown = sorted(k for k in kwargs if k not in accepted)
+        if unknown:
+            raise TypeError(
+                f"SpatialVLAProcessor.__call__() got unexpected keyword argument(s) {unknown}; accepted: "
+                f"{_call_arguments(self)}"
+            )
+        for group in ("videos_kwargs", "audio_kwargs"):
+            if kwargs.get(group):
+                raise ValueError(f"{group} given, but SpatialVLA takes images and text only")
+        for group in ("text_kwargs", "images_kwargs", "common_kwargs"):
+            if group in kwargs and not isinstance(kwargs[group], dict):
+                raise TypeError(f"{group} must be a dict of keyword arguments, got {describe(kwargs[group])}")
+        views = [kwargs, *(kwargs.get(g) or {} for g in ("text_kwargs", "images_kwargs", "common_kwargs"))]
+        for view in views:
+            self._check_option_values(view)
+
+    @staticmethod
+    def _check_option_values(options: dict) -> None:
+        """``padding_side``, ``return_tensors``, ``lowercase`` and ``depth_unit`` of one keyword group."""
+        if "padding_side" in options and options["padding_side"] not in ("left", "right"):
+            raise ValueError(f"padding_side must be 'left' or 'right', got {options['padding_side']!r}")
+        if "return_tensors" in options and options["return_tensors"] not in RETURN_TENSORS:
+            raise ValueError(
+                f"return_tensors must be one of {list(RETURN_TENSORS)}, got {options['return_tensors']!r}"
+            )
+        if "lowercase" in options and not isinstance(options["lowercase"], bool):
+            raise TypeError(f"lowercase must be True or False, got {describe(options['lowercase'])}")
+        if "depth_unit" in options and options["depth_unit"] not in DEPTH_UNITS:
+            raise ValueError(f"depth_unit must be one of {list(DEPTH_UNITS)}, got {options['depth_unit']!r}")
+
+    def _check_options(self, text_kw: dict, merged: dict) -> None:
+        """The merged options (after the tokenizer's settings) are ones this processor honours: text options
+        outside ``_HONOURED_TEXT_KWARGS`` and multimodal extras may only be off; ``truncation`` and
+        ``add_special_tokens`` would change the fixed prompt layout (docs/ARCHITECTURE.md, "Token layout")."""
+        self._check_option_values(text_kw)
+        self._check_option_values(merged)
+        off = (None, False, 0, "do_not_truncate")
+        ignored = sorted(k for k, v in text_kw.items() if k not in _HONOURED_TEXT_KWARGS and v not in off)
+        ignored += sorted(
+            k for k in ("return_mm_token_type_ids", "return_text_replacement_offsets") if merged.get(k)
+        )
+        if ignored:
+            raise ValueError(
+                f"text option(s) {ignored} are not supported by SpatialVLAProcessor (its prompt is "
+                "[<image> x N][<bos>][instruction][\\n][action suffix]); supported: "
+                f"{list(_HONOURED_TEXT_KWARGS)}"
+            )
+        if text_kw.get("truncation") not in off:
+            raise ValueError(
+                f"truncation={text_kw['truncation']!r} is not supported: truncating would cut the <image> tokens "
+                "or the action suffix; shorten the instruction instead"
+            )
+        if text_kw.get("add_special_tokens"):
+            raise ValueError("add_special_tokens=True is not supported: the prompt already holds its <bos>")
+        if text_kw.get("padding") not in _PADDING and not hasattr(text_kw.get("padding"), "value"):
+            raise ValueError(
+                f"padding must be True / 'longest', 'max_length' or False / 'do_not_pad', got {text_kw['padding']!r}"
+            )
+
+    @staticmethod
+    def _padded_length(rows: list[list[int]], suffix_len: int, text_kw: dict) -> int:
+        """Row length L of the batch from the padding options (``padding``, ``max_length``,
+        ``pad_to_multiple_of``); raises naming the sample when a row cannot fit."""
+        padding = text_kw.get("padding")
+        padding = _PADDING[getattr(padding, "value", padding)]
+        lengths = [len(r) + suffix_len for r in rows]
+        longest = max(lengths)
+        max_length = text_kw.get("max_length")
+        if max_length is not None and longest > max_length:
+            i = int(np.argmax(lengths))
+            raise ValueError(
+                f"sample {i} has {longest} tokens (prompt + suffix), more than max_length={max_length}; a SpatialVLA "
+                "prompt cannot be truncated (its <image> tokens and action suffix are fixed): raise max_length"
+            )
+        if padding == "max_length":
+            if max_length is None:
+                raise ValueError("padding='max_length' needs max_length")
+            width = int(max_length)
+        elif padding == "do_not_pad":
+            if len(set(lengths)) > 1:
+                raise ValueError(
+                    f"padding=False: the rows have different lengths {sorted(set(lengths))} and cannot form a "
+                    "batch; pad them (padding=True, the default)"
+                )
+            width = longest
+        else:
+            width = longest
+        multiple = text_kw.get("pad_to_multiple_of")
+        if multiple:
+            width = int(math.ceil(width / multiple) * multiple)
+        return width
+
+    def _check_instruction(self, text, index: int, lowercase: bool) -> str:
+        """``text`` must be a str without the prompt's reserved tokens (``<image>``, ``<bos>``, actions, ...)."""
+        if not isinstance(text, str):
+            raise TypeError(f"text[{index}] must be a str instruction, got {describe(text)}")
+        pattern = self._reserved_tokens
+        match = pattern.search(text.lower() if lowercase else text) if pattern is not None else None
+        if match:
+            raise ValueError(
+                f"text[{index}] contains the reserved token {match.group(0)!r} (the processor writes the "
+                f"<image>, <bos> and action tokens itself); remove it from the instruction: {text!r}"
+            )
+        return text
 
     # ---------------------------------------------------------------- decoding
     def _require_actions(self) -> None:
@@ -579,9 +1095,10 @@ class SpatialVLAProcessor(ProcessorMixin):
                 every id is clipped into its slot's range.
 
         Returns:
-            dict with ``actions`` (B,T,7) un-normalised, ``actions_norm`` (B,T,7) and ``action_token_ids``
-            (B,T,k) absolute ids (after the lenient length fix). numpy float64 for numpy input; for torch
-            input torch tensors (float32 actions) on the input's device. A (k*T,) input gives B = 1.
+            :class:`SpatialVLADecodedActions` (``out.actions`` or ``out["actions"]``) with ``actions`` (B,T,7)
+            un-normalised, ``actions_norm`` (B,T,7) and ``action_token_ids`` (B,T,k) absolute ids (after the
+            lenient length fix). numpy float64 for numpy input; for torch input torch tensors (float32
+            actions) on the input's device. A (k*T,) input gives B = 1.
         """
         if on_invalid not in ("raise", "clip"):
             raise ValueError(f"on_invalid must be 'raise' or 'clip', got {on_invalid!r}")
@@ -590,7 +1107,10 @@ class SpatialVLAProcessor(ProcessorMixin):
         k = layout.tokens_per_step
         is_torch = isinstance(token_ids, torch.Tensor)
         device = token_ids.device if is_torch else None
-        ids = _to_numpy(token_ids).astype(np.int64)
+        ids = _to_numpy(token_ids)
+        if ids.dtype.kind not in "iu":
+            raise TypeError(f"token_ids must be integer token ids, got {describe(ids)}")
+        ids = ids.astype(np.int64)
         if ids.ndim == 1:
             ids = ids[None]
         if ids.ndim != 2:
@@ -614,20 +1134,24 @@ class SpatialVLAProcessor(ProcessorMixin):
             actions = self.unnormalize(norm, keys[0])
         else:
             actions = np.stack([self.unnormalize(norm[i], k) for i, k in enumerate(keys)])
-        out = {"actions": actions, "actions_norm": norm, "action_token_ids": ids}
         if is_torch:
-            out = {
-                "actions": torch.from_numpy(actions).to(device=device, dtype=torch.float32),
-                "actions_norm": torch.from_numpy(norm).to(device=device, dtype=torch.float32),
-                "action_token_ids": torch.from_numpy(ids).to(device),
-            }
-        return out
+            return SpatialVLADecodedActions(
+                actions=torch.from_numpy(actions).to(device=device, dtype=torch.float32),
+                actions_norm=torch.from_numpy(norm).to(device=device, dtype=torch.float32),
+                action_token_ids=torch.from_numpy(ids).to(device),
+            )
+        return SpatialVLADecodedActions(actions=actions, actions_norm=norm, action_token_ids=ids)
 
 
-_CALL_ARGUMENTS = [
-    name
-    for name, p in inspect.signature(SpatialVLAProcessor.__call__).parameters.items()
-    if name != "self" and p.kind is not inspect.Parameter.VAR_KEYWORD
-]
+def _call_arguments(processor) -> list[str]:
+    """Every keyword ``SpatialVLAProcessor.__call__`` accepts: ``images``, ``text``, the per-sample inputs and
+    options of :class:`SpatialVLAProcessorKwargs`, the keyword groups, and the text / image options (also
+    the image processor's own)."""
+    image_processor = getattr(processor, "image_processor", None)
+    image_options = getattr(getattr(image_processor, "valid_kwargs", None), "__annotations__", {})
+    names = ["images", "text", *SpatialVLAProcessorKwargs.__annotations__, "common_kwargs"]
+    names += [*SpatialVLATextKwargs.__annotations__, *ImagesKwargs.__annotations__, *image_options]
+    return list(dict.fromkeys(names))
+
 
 SpatialVLAProcessor.register_for_auto_class("AutoProcessor")
