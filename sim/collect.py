@@ -32,7 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .metaworld_env import CameraSpec, MetaWorldEnv
+from ..train.lerobot_dataset import depth_to_mm
+from .metaworld_env import ACTION_SCALE_M, CameraSpec, MetaWorldEnv
 
 __all__ = ["collect", "main", "dataset_features", "rollout_expert", "parse_crop", "parse_episodes"]
 
@@ -57,13 +58,6 @@ def dataset_features(image_size: int) -> dict[str, dict]:
     }
 
 
-def depth_to_mm(depth_m: np.ndarray) -> np.ndarray:
-    """Metres (0 = invalid) -> uint16 millimetres (0 = invalid); raises if a depth exceeds 65.535 m."""
-    if np.nanmax(depth_m, initial=0.0) > 65.535:
-        raise ValueError("depth beyond 65.535 m cannot be stored as uint16 millimetres")
-    return np.round(np.nan_to_num(depth_m, nan=0.0) * 1000.0).astype(np.uint16)
-
-
 def rollout_expert(
     env: MetaWorldEnv,
     config_index: int,
@@ -77,8 +71,6 @@ def rollout_expert(
     (clipped to the action box) while recording the expert's clean action (DART-style noise injection: the
     demos then cover the small drifts a learned policy makes, each labelled with the expert's correction).
     """
-    from .metaworld_env import ACTION_SCALE_M
-
     if action_noise_m < 0:
         raise ValueError(f"action_noise_m must be >= 0 metres, got {action_noise_m}")
     if action_noise_m > 0 and rng is None:
@@ -115,14 +107,12 @@ def _collect_task(job: dict) -> tuple[list[dict[str, np.ndarray]], dict]:
     """
     import zlib
 
-    from .metaworld_env import CameraSpec as _Spec
-
     task, episodes, attempts = job["task"], job["episodes"], job["attempts"]
     env = MetaWorldEnv(
         task,
         job["seed"],
         "train",
-        _Spec(**job["spec"]),
+        CameraSpec(**job["spec"]),
         max_episode_steps=job["max_steps"],
         num_configurations=attempts,
     )

@@ -38,7 +38,10 @@ from typing import Any
 
 import numpy as np
 
-from .lerobot_dataset import LeRobotWriter, write_synthetic_dataset
+from ..ego3d import validate_intrinsics
+from ..validation import check_finite
+from .lerobot_dataset import LeRobotWriter, depth_to_mm, write_synthetic_dataset
+from .stats import ACTION_DIM_NAMES
 
 __all__ = ["convert_npz_folder", "dataset_info", "load_npz_episode", "main"]
 
@@ -53,13 +56,6 @@ IMAGE_KEY, DEPTH_KEY, K_KEY, STATE_KEY = (
 
 
 # ------------------------------------------------------------------------------------------ convert
-def _finite_or_raise(values: np.ndarray, where: str) -> None:
-    bad = ~np.isfinite(values)
-    if bad.any():
-        frame = int(np.argwhere(bad)[0][0])
-        raise ValueError(f"{where}: {int(bad.sum())} non-finite values (first at frame {frame})")
-
-
 def load_npz_episode(path: str | Path) -> dict[str, Any]:
     """One source episode -> {"image", "action", "instruction", optional "depth_mm", "intrinsic",
     "state"} validated (shapes agree, finite, units explicit). Raises ValueError naming file and key."""
@@ -82,7 +78,7 @@ def load_npz_episode(path: str | Path) -> dict[str, Any]:
         raise ValueError(
             f"{path.name}: action must be ({length}, 7) float, got {action.shape} {action.dtype}"
         )
-    _finite_or_raise(action, f"{path.name}: action")
+    check_finite(f"{path.name}: action", action, axis_names=("frame", "dim"), dim_names=ACTION_DIM_NAMES)
     instruction = data["instruction"]
     if instruction.ndim != 0 or instruction.dtype.kind != "U" or not str(instruction).strip():
         raise ValueError(f"{path.name}: instruction must be a non-empty string, got {instruction!r}")
@@ -101,7 +97,7 @@ def load_npz_episode(path: str | Path) -> dict[str, Any]:
         state = data["state"]
         if state.ndim != 2 or state.shape[0] != length:
             raise ValueError(f"{path.name}: state must be ({length}, S), got {state.shape}")
-        _finite_or_raise(state, f"{path.name}: state")
+        check_finite(f"{path.name}: state", state, axis_names=("frame", "dim"))
         out["state"] = state.astype(np.float32)
     return out
 
@@ -123,9 +119,10 @@ def _depth_mm(data: dict[str, np.ndarray], name: str, shape: tuple[int, int, int
         )
     if np.isinf(depth).any() or (depth < 0).any():
         raise ValueError(f"{name}: depth_m has negative or infinite values (0 or NaN mark invalid pixels)")
-    if np.nanmax(depth, initial=0.0) > 65.535:
-        raise ValueError(f"{name}: depth_m above 65.535 m cannot be stored as uint16 millimetres")
-    return np.round(np.nan_to_num(depth, nan=0.0) * 1000.0).astype(np.uint16)
+    try:
+        return depth_to_mm(depth)
+    except ValueError as err:
+        raise ValueError(f"{name}: depth_m: {err}") from None
 
 
 def _intrinsics(K: np.ndarray, name: str, length: int) -> np.ndarray:
@@ -133,10 +130,7 @@ def _intrinsics(K: np.ndarray, name: str, length: int) -> np.ndarray:
         K = np.broadcast_to(K, (length, 3, 3))
     if K.shape != (length, 3, 3):
         raise ValueError(f"{name}: intrinsic must be (3, 3) or ({length}, 3, 3), got {K.shape}")
-    _finite_or_raise(K.reshape(length, 9), f"{name}: intrinsic")
-    bottom_ok = np.allclose(K[:, 2], [0.0, 0.0, 1.0])
-    if not bottom_ok or (K[:, 0, 0] <= 0).any() or (K[:, 1, 1] <= 0).any():
-        raise ValueError(f"{name}: intrinsic must be [[fx,0,cx],[0,fy,cy],[0,0,1]] with fx, fy > 0 pixels")
+    validate_intrinsics(K, name=f"{name}: intrinsic")
     return np.ascontiguousarray(K, dtype=np.float32)
 
 

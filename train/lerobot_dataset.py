@@ -125,6 +125,14 @@ def aggregate_stats(per_feature_values: Mapping[str, np.ndarray], features: Mapp
 
 
 # ---------------------------------------------------------------------------------------------- writer
+def depth_to_mm(depth_m: np.ndarray) -> np.ndarray:
+    """Metres (0 / NaN = invalid) -> the stored depth format, uint16 millimetres (0 = invalid); raises if a
+    depth exceeds 65.535 m."""
+    if np.nanmax(depth_m, initial=0.0) > 65.535:
+        raise ValueError("depth beyond 65.535 m cannot be stored as uint16 millimetres")
+    return np.round(np.nan_to_num(depth_m, nan=0.0) * 1000.0).astype(np.uint16)
+
+
 def encode_png(image: np.ndarray) -> bytes:
     """(H,W,3) uint8 -> PNG bytes (lossless)."""
     buf = io.BytesIO()
