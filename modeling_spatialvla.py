@@ -77,7 +77,13 @@ from .action_tokenizer import ActionTokenLayout, build_action_tokenizer
 from .configuration_spatialvla import SpatialVLAConfig
 from .depth_zoe import ZOEDEPTH_KEY_MAPPING, estimate_depth
 from .ego3d import Ego3DPositionEncoding, backproject_patches, validate_intrinsics
-from .validation import check_weights_folder, describe, folder_listing, local_folder, positive_int
+from .validation import (
+    check_weights_folder,
+    describe,
+    local_folder,
+    positive_int,
+    require_json_file,
+)
 
 #: tolerance of the [0, 1] pixel range check (bf16 rounding of the processor's values stays inside)
 PIXEL_RANGE_TOL = 1e-3
@@ -479,17 +485,8 @@ class SpatialVLAForConditionalGeneration(SpatialVLAPreTrainedModel, GenerationMi
     def _check_checkpoint_folder(folder: Path, kwargs: dict) -> None:
         """Fail fast, naming the file: ``config.json`` must exist and parse (unless a config is passed) and the
         weights must be complete safetensors files (``validation.check_weights_folder``; no pickle)."""
-        config = folder / "config.json"
         if kwargs.get("config") is None:
-            if not config.is_file():
-                raise FileNotFoundError(
-                    f"{folder} has no config.json, so it is not a SpatialVLA checkpoint folder; it holds: "
-                    f"{folder_listing(folder)}"
-                )
-            try:
-                json.loads(config.read_text())
-            except ValueError as err:
-                raise ValueError(f"corrupt {config}: {err}") from None
+            require_json_file(folder, "config.json", ", so it is not a SpatialVLA checkpoint folder")
         if kwargs.get("use_safetensors", True) is False:
             raise ValueError("use_safetensors=False would unpickle weight files: only safetensors are loaded")
         check_weights_folder(folder)

@@ -566,20 +566,9 @@ class SpatialVLAProcessor(ProcessorMixin):
     def _check_processor_folder(folder, need_tokenizer: bool = True) -> None:
         """A local processor folder needs ``processor_config.json`` (the statistics, grids and cameras) and a
         tokenizer; both are named with the folder's files when missing, and the JSON must parse."""
-        import json
+        from .validation import folder_listing, require_json_file
 
-        from .validation import folder_listing
-
-        config = folder / "processor_config.json"
-        if not config.is_file():
-            raise FileNotFoundError(
-                f"{folder} has no processor_config.json (statistics, bin_policy, intrinsics); it holds: "
-                f"{folder_listing(folder)}"
-            )
-        try:
-            json.loads(config.read_text())
-        except ValueError as err:
-            raise ValueError(f"corrupt {config}: {err}") from None
+        require_json_file(folder, "processor_config.json", " (statistics, bin_policy, intrinsics)")
         if need_tokenizer and not (folder / "tokenizer.json").is_file():
             raise FileNotFoundError(
                 f"{folder} has no tokenizer.json (the tokenizer, with its action tokens, is loaded verbatim from "

@@ -168,6 +168,18 @@ def folder_listing(folder: Path, limit: int = 20) -> str:
     return ", ".join(names[:limit]) + more
 
 
+def require_json_file(folder: Path, name: str, why: str) -> None:
+    """``folder / name`` must exist (else FileNotFoundError ``"{folder} has no {name}{why}; it holds: ..."``)
+    and parse as JSON (else ValueError naming the file)."""
+    path = Path(folder) / name
+    if not path.is_file():
+        raise FileNotFoundError(f"{folder} has no {name}{why}; it holds: {folder_listing(folder)}")
+    try:
+        json.loads(path.read_text())
+    except ValueError as err:
+        raise ValueError(f"corrupt {path}: {err}") from None
+
+
 def local_folder(path: Any, what: str, hub_kwargs: Mapping[str, Any] | None = None) -> Path | None:
     """The local folder ``path`` names, or None when it is a Hub repo id to leave to transformers.
 
