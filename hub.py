@@ -39,7 +39,7 @@ tags:
 
 # {title}
 
-SpatialVLA vision-language-action policy (PaliGemma2 backbone, Ego3D position encoding from depth,
+SpatialVLA vision-language-action policy (PaliGemma2 backbone, {ego3d_phrase},
 {grid_kind}: {tokens_per_step} tokens per action step, chunks of {chunk} steps).
 
 | field | value |
@@ -113,6 +113,7 @@ def render_model_card(
     attention_mode: str,
     use_vision_zoe: bool,
     unnorm_keys: list[str],
+    use_ego3d: bool = True,
     provenance: str = "Written by `spatialvla`.",
     license: str = "mit",
     extra_tags: list[str] | None = None,
@@ -122,11 +123,12 @@ def render_model_card(
     ``layout``: the checkpoint's ``ActionTokenLayout`` (tokens per step, slot names and sizes)."""
     shared = len(set(layout.slot_ranges)) == 1
     tags = "".join(f"- {t}\n" for t in (extra_tags or []))
-    depth_source = (
-        "built-in ZoeDepth (frozen) or sensor depth"
-        if use_vision_zoe
-        else "sensor depth only (no depth model)"
-    )
+    if not use_ego3d:
+        depth_source = "not used: no Ego3D position encoding (the ablation variant)"
+    elif use_vision_zoe:
+        depth_source = "built-in ZoeDepth (frozen) or sensor depth"
+    else:
+        depth_source = "sensor depth only (no depth model)"
     return _CARD_TEMPLATE.format(
         title=title,
         repo_id=repo_id,
@@ -139,6 +141,9 @@ def render_model_card(
         num_tokens=layout.tokens_per_step * chunk,
         attention_mode=attention_mode,
         depth_source=depth_source,
+        ego3d_phrase="Ego3D position encoding from depth"
+        if use_ego3d
+        else "without the Ego3D position encoding",
         unnorm_keys=", ".join(f"`{k}`" for k in unnorm_keys) or "(none)",
         unnorm_key=unnorm_keys[0] if unnorm_keys else None,
         provenance=provenance,
@@ -166,6 +171,7 @@ def save_hub_folder(
         chunk=processor.action_chunk_size,
         attention_mode=getattr(config, "attention_mode", "causal"),
         use_vision_zoe=bool(getattr(config, "use_vision_zoe", False)),
+        use_ego3d=bool(getattr(config, "use_ego3d", True)),
         unnorm_keys=list(processor.statistics),
         **card_kwargs,
     )

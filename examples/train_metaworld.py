@@ -34,7 +34,7 @@ TASKS = ["reach", "push", "button-press-topdown", "drawer-close", "window-open"]
 COLLECT = {
     # more configurations for the tasks whose targets move most (session-2 run with 80 each: the policy
     # memorised configurations; reach 10%, push 0%)
-    "episodes": ["140", "reach=220", "push=220", "window-open=100"],
+    "episodes": ["140", "reach=220", "push=220", "window-open=200"],
     "action_noise_m": 0.002,
     "workers": 2,
     "seed": 0,
@@ -94,41 +94,37 @@ def _run(argv: list[str], env: dict | None = None) -> None:
     subprocess.run(argv, check=True, env={**os.environ, **(env or {})})
 
 
-def stage_collect(work: Path) -> Path:
-    data = work / "data"
-    if (data / "meta" / "info.json").exists():
-        print(f"collect: {data} exists, skipped")
-        return data
+def collect_dataset(
+    out: Path,
+    tasks: list[str],
+    episodes: list[str],
+    camera: str,
+    crop: tuple[float, float, float, float] | None,
+    action_scale_m: float | None = None,
+) -> Path:
+    """``spatialvla-collect`` into ``out`` with the shipped recipe's noise, workers, seed, image size and
+    episode limit (skipped when ``out`` already holds a dataset). ``action_scale_m``: the robot's largest
+    step (None: MetaWorld's)."""
+    if (out / "meta" / "info.json").exists():
+        print(f"collect: {out} exists, skipped")
+        return out
     c = COLLECT
-    _run(
-        [
-            sys.executable,
-            "-m",
-            "spatialvla.sim.collect",
-            "--tasks",
-            *TASKS,
-            "--episodes",
-            *c["episodes"],
-            "--action-noise-m",
-            str(c["action_noise_m"]),
-            "--workers",
-            str(c["workers"]),
-            "--seed",
-            str(c["seed"]),
-            "--image-size",
-            str(c["image_size"]),
-            "--camera",
-            c["camera"],
-            "--crop",
-            ",".join(str(v) for v in c["crop"]),
-            "--max-steps",
-            str(c["max_steps"]),
-            "--out",
-            str(data),
-            "--overwrite",
-        ]
-    )
-    return data
+    argv = [
+        sys.executable, "-m", "spatialvla.sim.collect", "--tasks", *tasks, "--episodes", *episodes,
+        "--action-noise-m", str(c["action_noise_m"]), "--workers", str(c["workers"]), "--seed", str(c["seed"]),
+        "--image-size", str(c["image_size"]), "--camera", camera, "--max-steps", str(c["max_steps"]),
+        "--out", str(out), "--overwrite",
+    ]  # fmt: skip
+    if crop is not None:
+        argv += ["--crop", ",".join(str(v) for v in crop)]
+    if action_scale_m is not None:
+        argv += ["--action-scale-m", str(action_scale_m)]
+    _run(argv)
+    return out
+
+
+def stage_collect(work: Path) -> Path:
+    return collect_dataset(work / "data", TASKS, COLLECT["episodes"], COLLECT["camera"], COLLECT["crop"])
 
 
 def stage_train(work: Path, data: Path, max_steps: int, seed: int, threads: int) -> Path:
@@ -152,15 +148,26 @@ def demo_counts() -> dict[str, int]:
     return parse_episodes(COLLECT["episodes"], TASKS)
 
 
-def write_camera(folder: Path) -> None:
-    """``metaworld.json``: the camera the policy was trained with (``spatialvla-eval`` reads it)."""
+def write_camera(
+    folder: Path,
+    tasks: list[str] | None = None,
+    camera: str | None = None,
+    crop: tuple[float, float, float, float] | None = None,
+    unnorm_key: str = DATASET_KEY,
+    action_scale_m: float | None = None,
+) -> None:
+    """``metaworld.json``: the camera (and robot step) the policy was trained with (``spatialvla-eval``
+    reads it); defaults: the shipped policy's."""
     c = COLLECT
+    name, crop = (camera, crop) if camera else (c["camera"], c["crop"])
     meta = {
-        "tasks": TASKS,
-        "camera": {"name": c["camera"], "image_size": c["image_size"], "crop": list(c["crop"])},
+        "tasks": list(tasks or TASKS),
+        "camera": {"name": name, "image_size": c["image_size"], "crop": list(crop) if crop else None},
         "max_steps": c["max_steps"],
-        "unnorm_key": DATASET_KEY,
+        "unnorm_key": unnorm_key,
     }
+    if action_scale_m is not None:
+        meta["action_scale_m"] = float(action_scale_m)
     (folder / "metaworld.json").write_text(json.dumps(meta, indent=2))
 
 
@@ -416,9 +423,9 @@ def stage_export(work: Path, policy: Path, final: dict, export: Path, budget: di
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--workdir", default="runs/metaworld", help="data, checkpoints and evaluations go here")
-    p.add_argument("--max-steps", type=int, default=9000, help="training steps (batch 32)")
+    p.add_argument("--max-steps", type=int, default=12000, help="training steps (batch 32)")
     p.add_argument("--seed", type=int, default=0, help="training seed")
-    p.add_argument("--threads", type=int, default=1, help="OMP threads of the training process")
+    p.add_argument("--threads", type=int, default=2, help="OMP threads of the training process")
     p.add_argument("--curve-episodes", type=int, default=6, help="held-out episodes per task and checkpoint")
     p.add_argument("--curve-every", type=int, default=3000, help="evaluate checkpoints at multiples of this")
     p.add_argument("--final-episodes", type=int, default=50, help="held-out episodes per task, final model")

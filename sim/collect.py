@@ -89,7 +89,7 @@ def rollout_expert(
         if action_noise_m > 0:
             executed = action.copy()
             noise = rng.normal(0.0, action_noise_m, size=3)
-            executed[:3] = np.clip(action[:3] + noise, -ACTION_SCALE_M, ACTION_SCALE_M)
+            executed[:3] = np.clip(action[:3] + noise, -env.action_scale_m, env.action_scale_m)
         obs, _, terminated, truncated, info = env.step(executed)
         if info["success"]:
             success = True
@@ -115,6 +115,7 @@ def _collect_task(job: dict) -> tuple[list[dict[str, np.ndarray]], dict]:
         CameraSpec(**job["spec"]),
         max_episode_steps=job["max_steps"],
         num_configurations=attempts,
+        action_scale_m=job["action_scale_m"],
     )
     kept: list[dict[str, np.ndarray]] = []
     dropped: list[int] = []
@@ -199,12 +200,14 @@ def collect(
     progress: bool = True,
     action_noise_m: float = 0.0,
     workers: int = 1,
+    action_scale_m: float = ACTION_SCALE_M,
 ) -> dict:
     """Collect successful expert demos per task into a LeRobot v3 dataset at ``out``.
 
     ``episodes``: one count for every task, {task: count}, or ``--episodes`` strings (see
     ``parse_episodes``). ``workers`` > 1 rolls tasks out in that many processes (rendering and the expert
     run there; the writer, video encoding included, stays here), the dataset identical to ``workers=1``.
+    ``action_scale_m``: the robot's largest step in metres (``MetaWorldEnv``; another value = another robot).
     Returns the summary written to ``meta/collect.json`` (kept / dropped per task, frames, seconds).
     """
     from tqdm.auto import tqdm
@@ -229,6 +232,7 @@ def collect(
             "spec": {"name": spec.name, "image_size": spec.image_size, "crop": spec.crop},
             "max_steps": max_steps,
             "action_noise_m": float(action_noise_m),
+            "action_scale_m": float(action_scale_m),
         }
         for task in tasks
     ]
@@ -241,6 +245,7 @@ def collect(
         "crop": crop,
         "max_steps": max_steps,
         "action_noise_m": float(action_noise_m),
+        "action_scale_m": float(action_scale_m),
         "split": "train",
     }
     t0 = time.perf_counter()
@@ -307,6 +312,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.0,
         help="std (metres/step) of Gaussian noise added to the executed xyz; the clean expert action is stored",
     )
+    p.add_argument(
+        "--action-scale-m",
+        type=float,
+        default=ACTION_SCALE_M,
+        help="metres the hand moves per unit MetaWorld action (its largest step; MetaWorld's 0.01): another robot",
+    )
     p.add_argument("--workers", type=int, default=1, help="processes rolling tasks out in parallel")
     p.add_argument("--out", required=True, help="output dataset folder")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --out")
@@ -328,6 +339,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         overwrite=args.overwrite,
         action_noise_m=args.action_noise_m,
         workers=args.workers,
+        action_scale_m=args.action_scale_m,
     )
     print(json.dumps(summary))
     return 0

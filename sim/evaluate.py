@@ -11,8 +11,9 @@ of a task runs held-out configuration ``e`` of ``--seed`` (``split="heldout"``: 
 calls the model once per step for all of them that need a chunk; the model is batch-invariant, so the
 per-episode results equal one-at-a-time evaluation (``--num-envs 1``).
 
-The camera (name, image size, crop) defaults to the checkpoint's ``metaworld.json`` (written by the
-shipped policy's training script) and else to ``--camera`` / ``--image-size`` / ``--crop``.
+The camera (name, image size, crop) and the robot's largest step (``action_scale_m``) default to the
+checkpoint's ``metaworld.json`` (written by the shipped policy's training script) and else to ``--camera`` /
+``--image-size`` / ``--crop`` / ``--action-scale-m``.
 
 ``DIR/report.json``: ``{"tasks": {TASK: {"success_rate", "ci95", "episodes", "successes",
 "mean_steps_to_success", "mean_return", "episode_success", "episode_steps", "episode_returns"}}, "policy",
@@ -33,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .metaworld_env import CameraSpec, make_envs
+from .metaworld_env import ACTION_SCALE_M, CameraSpec, make_envs
 from .policies import EXECUTIONS, ExpertPolicy, ModelBatchPolicy, PerEnvPolicy, RandomPolicy
 
 __all__ = ["wilson_interval", "evaluate_task", "evaluate", "TaskResult", "load_model_policy", "main"]
@@ -93,13 +94,17 @@ def evaluate_task(
     videos: int = 0,
     video_dir: Path | None = None,
     progress=None,
+    action_scale_m: float = ACTION_SCALE_M,
 ) -> TaskResult:
-    """Run ``episodes`` held-out episodes of ``task`` with a batch policy (``reset(n, ids)`` / ``act``)."""
+    """Run ``episodes`` held-out episodes of ``task`` with a batch policy (``reset(n, ids)`` / ``act``);
+    ``action_scale_m``: the robot's largest step (``MetaWorldEnv``)."""
     from .video import annotate, write_gif, write_mp4
 
     camera = camera or CameraSpec()
     n_envs = max(1, min(int(num_envs), int(episodes)))
-    envs = make_envs(task, n_envs, seed, "heldout", camera, max_steps, num_configurations=max(episodes, 1))
+    envs = make_envs(
+        task, n_envs, seed, "heldout", camera, max_steps, max(episodes, 1), action_scale_m=action_scale_m
+    )
     result = TaskResult(task)
     outcomes: dict[int, tuple[bool, int, float]] = {}
     try:
@@ -170,6 +175,16 @@ def camera_for_policy(policy: str, camera: str, image_size: int, crop) -> Camera
     return CameraSpec(name=camera, image_size=image_size, crop=crop)
 
 
+def action_scale_for_policy(policy: str, action_scale_m: float | None) -> float:
+    """``--action-scale-m`` when given, else the checkpoint's ``metaworld.json`` value, else MetaWorld's."""
+    if action_scale_m is not None:
+        return float(action_scale_m)
+    meta = Path(policy) / "metaworld.json"
+    if meta.is_file():
+        return float(json.loads(meta.read_text()).get("action_scale_m", ACTION_SCALE_M))
+    return ACTION_SCALE_M
+
+
 def make_policy(args) -> object:
     """``expert`` | ``random`` | checkpoint folder -> a batch policy; with ``--server`` the chunks come
     from that policy server (``--policy`` then only names the checkpoint for the camera and the report)."""
@@ -214,13 +229,17 @@ def evaluate(args) -> dict:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     camera = camera_for_policy(args.policy, args.camera, args.image_size, args.crop)
+    scale_m = action_scale_for_policy(args.policy, args.action_scale_m)
     policy = make_policy(args)
     t0 = time.perf_counter()
     report: dict = {"tasks": {}}
     bar = tqdm(total=args.episodes * len(args.tasks), desc="eval", unit="ep", disable=args.quiet)
     for task in args.tasks:
         bar.set_postfix(task=task)
-        task_policy = PerEnvPolicy(lambda e, t=task: ExpertPolicy(t)) if args.policy == "expert" else policy
+        if args.policy == "expert":
+            task_policy = PerEnvPolicy(lambda e, t=task: ExpertPolicy(t, action_scale_m=scale_m))
+        else:
+            task_policy = policy
         res = evaluate_task(
             task,
             task_policy,
@@ -232,6 +251,7 @@ def evaluate(args) -> dict:
             videos=args.videos,
             video_dir=out / "videos",
             progress=bar,
+            action_scale_m=scale_m,
         )
         report["tasks"][task] = res.summary()
     bar.close()
@@ -249,6 +269,7 @@ def evaluate(args) -> dict:
         num_envs=args.num_envs,
         max_steps=args.max_steps,
         camera={"name": camera.name, "image_size": camera.image_size, "crop": camera.crop},
+        action_scale_m=scale_m,
         mean_success_rate=float(np.mean(rates)) if rates else 0.0,
         seconds=round(seconds, 2),
         episodes_per_min=round(60 * args.episodes * len(args.tasks) / max(seconds, 1e-9), 2),
@@ -285,6 +306,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--max-steps", type=int, default=200, help="episode length limit")
     p.add_argument("--camera", default="corner4")
+    p.add_argument(
+        "--action-scale-m",
+        type=float,
+        default=None,
+        help="metres per unit MetaWorld action (default: the checkpoint's metaworld.json, else 0.01)",
+    )
     p.add_argument("--image-size", type=int, default=224)
     p.add_argument("--crop", type=parse_crop, default=None, help="top,left,height,width fractions")
     p.add_argument("--videos", type=int, default=2, help="episodes per task recorded as MP4 + GIF")

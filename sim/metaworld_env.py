@@ -113,8 +113,9 @@ def task_instruction(task: str) -> str:
 
 
 # ------------------------------------------------------------------------------------------------ actions
-def to_metaworld_action(action_7d: np.ndarray) -> np.ndarray:
-    """Our 7-D action(s) ``(..., 7)`` -> MetaWorld's ``(..., 4)`` float32 (see module docstring)."""
+def to_metaworld_action(action_7d: np.ndarray, scale_m: float = ACTION_SCALE_M) -> np.ndarray:
+    """Our 7-D action(s) ``(..., 7)`` -> MetaWorld's ``(..., 4)`` float32 (see module docstring);
+    ``scale_m``: metres per unit MetaWorld action of the environment (``MetaWorldEnv.action_scale_m``)."""
     a = np.asarray(action_7d, dtype=np.float64)
     if a.shape[-1] != 7:
         raise ValueError(
@@ -122,19 +123,19 @@ def to_metaworld_action(action_7d: np.ndarray) -> np.ndarray:
         )
     if not np.isfinite(a).all():
         raise ValueError(f"action has non-finite values: {a.tolist()}")
-    xyz = a[..., :3] / ACTION_SCALE_M
+    xyz = a[..., :3] / scale_m
     effort = 1.0 - 2.0 * a[..., 6:7]
     return np.concatenate([xyz, effort], axis=-1).astype(np.float32)
 
 
-def from_metaworld_action(action_4d: np.ndarray) -> np.ndarray:
+def from_metaworld_action(action_4d: np.ndarray, scale_m: float = ACTION_SCALE_M) -> np.ndarray:
     """MetaWorld action(s) ``(..., 4)`` -> our 7-D float32; clipped to MetaWorld's box [-1, 1] first
     (what the simulator executes: scripted experts can exceed it)."""
     a = np.clip(np.asarray(action_4d, dtype=np.float64), -1.0, 1.0)
     if a.shape[-1] != 4:
         raise ValueError(f"expected MetaWorld 4-D actions [dx, dy, dz, effort], got shape {a.shape}")
     out = np.zeros((*a.shape[:-1], 7), dtype=np.float64)
-    out[..., :3] = a[..., :3] * ACTION_SCALE_M
+    out[..., :3] = a[..., :3] * scale_m
     out[..., 6] = (1.0 - a[..., 3]) / 2.0
     return out.astype(np.float32)
 
@@ -351,6 +352,9 @@ class MetaWorldEnv(_gym().Env):
         camera: a :class:`CameraSpec` or a camera name (then ``image_size`` applies).
         max_episode_steps: truncation (MetaWorld's own is 500; its experts succeed in 48-96 steps).
         terminate_on_success: end the episode at the first ``info["success"]``.
+        action_scale_m: metres the hand moves per unit MetaWorld action, i.e. the largest step (MetaWorld's
+            0.01). Another value is another robot: e.g. 0.015 moves up to 1.5 cm per step, and the scripted
+            expert's actions (P-controllers clipped to the box) change their distribution, not only their unit.
 
     ``reset(options={"config_index": i})`` starts configuration ``i`` (default: the next one, cycling).
     """
@@ -368,8 +372,12 @@ class MetaWorldEnv(_gym().Env):
         terminate_on_success: bool = True,
         num_configurations: int = 50,
         renderer: RGBDRenderer | None = None,
+        action_scale_m: float = ACTION_SCALE_M,
     ) -> None:
         gym = _gym()
+        if not (np.isfinite(action_scale_m) and action_scale_m > 0):
+            raise ValueError(f"action_scale_m must be a positive number of metres, got {action_scale_m!r}")
+        self.action_scale_m = float(action_scale_m)
         self.env_name = metaworld_env_name(task)
         self.task = self.env_name[: -len("-v3")]
         self.instruction = task_instruction(self.task)
@@ -380,6 +388,7 @@ class MetaWorldEnv(_gym().Env):
 
         self._env = ALL_V3_ENVIRONMENTS[self.env_name]()
         self._env.max_path_length = max(int(max_episode_steps), 1)
+        self._env.action_scale = self.action_scale_m
         self._env.set_task(self.configurations[0])
         spec = camera if isinstance(camera, CameraSpec) else CameraSpec(name=camera, image_size=image_size)
         # envs of one task share the model structure, so one renderer (one GL context) can draw them all
@@ -398,8 +407,8 @@ class MetaWorldEnv(_gym().Env):
             }
         )
         # our 7-D action: metres per step, radians per step (ignored), gripper in [0, 1] (1 = open)
-        high = np.array([ACTION_SCALE_M] * 3 + [np.pi] * 3 + [1.0], np.float32)
-        low = np.array([-ACTION_SCALE_M] * 3 + [-np.pi] * 3 + [0.0], np.float32)
+        high = np.array([self.action_scale_m] * 3 + [np.pi] * 3 + [1.0], np.float32)
+        low = np.array([-self.action_scale_m] * 3 + [-np.pi] * 3 + [0.0], np.float32)
         self.action_space = gym.spaces.Box(low, high, dtype=np.float32)
         self._next_config = 0
         self.config_index = 0
@@ -447,7 +456,7 @@ class MetaWorldEnv(_gym().Env):
     def step(self, action_7d: np.ndarray):
         if self._raw_obs is None:
             raise RuntimeError("call reset() before step()")
-        raw, reward, _, truncated, info = self._env.step(to_metaworld_action(action_7d))
+        raw, reward, _, truncated, info = self._env.step(to_metaworld_action(action_7d, self.action_scale_m))
         self._raw_obs = raw
         self.steps += 1
         success = bool(info.get("success", 0.0) > 0)
@@ -461,7 +470,7 @@ class MetaWorldEnv(_gym().Env):
         from .policies import ExpertPolicy
 
         if not hasattr(self, "_expert"):
-            self._expert = ExpertPolicy(self.task)
+            self._expert = ExpertPolicy(self.task, action_scale_m=self.action_scale_m)
         return self._expert.select_action({"state": self._raw_obs})  # the full-precision state
 
     def render(self) -> np.ndarray:
@@ -482,10 +491,17 @@ def make_envs(
     camera: CameraSpec,
     max_episode_steps: int,
     num_configurations: int,
+    action_scale_m: float = ACTION_SCALE_M,
 ) -> Sequence[MetaWorldEnv]:
     """``n`` independent environments of one task sharing one renderer (lockstep batched evaluation)."""
     first = MetaWorldEnv(
-        task, seed, split, camera, max_episode_steps=max_episode_steps, num_configurations=num_configurations
+        task,
+        seed,
+        split,
+        camera,
+        max_episode_steps=max_episode_steps,
+        num_configurations=num_configurations,
+        action_scale_m=action_scale_m,
     )
     rest = [
         MetaWorldEnv(
@@ -496,6 +512,7 @@ def make_envs(
             max_episode_steps=max_episode_steps,
             num_configurations=num_configurations,
             renderer=first.renderer,
+            action_scale_m=action_scale_m,
         )
         for _ in range(n - 1)
     ]

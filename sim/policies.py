@@ -44,14 +44,16 @@ class Policy(Protocol):
 
 
 class ExpertPolicy:
-    """MetaWorld's scripted expert for ``task`` on our observation's ``state`` vector, as a 7-D action."""
+    """MetaWorld's scripted expert for ``task`` on our observation's ``state`` vector, as a 7-D action
+    (metres per step for an environment moving ``action_scale_m`` metres per unit MetaWorld action)."""
 
-    def __init__(self, task: str) -> None:
+    def __init__(self, task: str, action_scale_m: float | None = None) -> None:
         from metaworld.policies import ENV_POLICY_MAP
 
-        from .metaworld_env import metaworld_env_name
+        from .metaworld_env import ACTION_SCALE_M, metaworld_env_name
 
         self.expert = ENV_POLICY_MAP[metaworld_env_name(task)]()
+        self.action_scale_m = ACTION_SCALE_M if action_scale_m is None else float(action_scale_m)
 
     def reset(self) -> None:
         pass
@@ -63,7 +65,8 @@ class ExpertPolicy:
 
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", message="Constant")  # gains beyond the box: clipped
-            return from_metaworld_action(self.expert.get_action(np.asarray(obs["state"], np.float64)))
+            mw_action = self.expert.get_action(np.asarray(obs["state"], np.float64))
+            return from_metaworld_action(mw_action, self.action_scale_m)
 
 
 class RandomPolicy:

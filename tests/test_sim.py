@@ -271,3 +271,32 @@ def test_noisy_rollout_labels_each_visited_state_with_the_clean_expert_action():
     assert np.abs(noisy["action"][:, :3]).max() <= ACTION_SCALE_M
     with pytest.raises(ValueError, match="needs an rng"):
         rollout_expert(MetaWorldEnv("reach", 0, "train", CameraSpec("corner4", 32)), 0, 5, 0.003)
+
+
+# ------------------------------------------------------------------------------------ another robot's step
+def test_action_mapping_follows_the_robot_step():
+    mw = np.random.default_rng(1).uniform(-1, 1, size=(100, 4)).astype(np.float32)
+    ours = from_metaworld_action(mw, scale_m=0.015)
+    np.testing.assert_allclose(ours[:, :3], mw[:, :3] * 0.015, rtol=1e-6)
+    np.testing.assert_allclose(to_metaworld_action(ours, scale_m=0.015), mw, atol=1e-5)
+
+
+def test_faster_robot_moves_further_per_step_and_its_expert_still_solves_reach(tmp_path):
+    from spatialvla.sim.evaluate import evaluate
+    from spatialvla.sim.metaworld_env import MetaWorldEnv
+
+    moved = {}
+    for scale in (0.01, 0.015):
+        env = MetaWorldEnv("reach", image_size=32, action_scale_m=scale)
+        assert env.unwrapped_metaworld.action_scale == scale and env.action_space.high[0] == np.float32(scale)
+        obs, _ = env.reset(options={"config_index": 0})
+        start = obs["state"][:3].copy()
+        for _ in range(15):  # a full-box step along +x: the mocap target moves `scale` metres per step
+            obs, *_ = env.step(np.array([1.0, 0, 0, 0, 0, 0, 1.0]))
+        moved[scale] = float(obs["state"][0] - start[0])
+        env.close()
+    assert moved[0.015] / moved[0.01] == pytest.approx(1.5, rel=0.15)
+    with pytest.raises(ValueError, match="action_scale_m must be a positive number of metres"):
+        MetaWorldEnv("reach", image_size=32, action_scale_m=0.0)
+    report = evaluate(_eval_args(tmp_path, episodes=3, num_envs=3, image_size=48, videos=0, action_scale_m=0.015))
+    assert report["tasks"]["reach"]["success_rate"] == 1.0 and report["action_scale_m"] == 0.015

@@ -143,6 +143,13 @@ class ModelArguments:
             "help": "bin_policy.json written by spatialvla-grids: use these grids instead of fitting (--grid)"
         },
     )
+    no_ego3d: bool = field(
+        default=False,
+        metadata={
+            "help": "a new model without the Ego3D position encoding (the ablation; depth and intrinsics are "
+            "then unused, and no depth model is built)"
+        },
+    )
 
 
 def parse_dataset_spec(spec: str) -> tuple[str, Path]:
@@ -372,6 +379,7 @@ def tiny_model_and_processor(
     attention_mode: str = "causal",
     chunk: int = 4,
     preset: str = "tiny",
+    use_ego3d: bool = True,
 ):
     """A small random SpatialVLA (sizes of ``train/presets.py``'s ``preset``) + processor whose tokenizer
     knows the datasets' words."""
@@ -396,6 +404,7 @@ def tiny_model_and_processor(
         text_layers=sizes.text_layers,
         vision_hidden_size=sizes.vision_hidden_size,
         vision_layers=sizes.vision_layers,
+        use_ego3d=use_ego3d,
     )
     config.vision_config.image_size = sizes.image_size
     config.vision_config.patch_size = sizes.patch_size

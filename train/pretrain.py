@@ -45,7 +45,7 @@ def build(model_args: ModelArguments, data_args: DataArguments, training_args: T
     if model_args.tiny and model_args.preset not in (None, "tiny"):
         raise ValueError(f"give one of --tiny and --preset {model_args.preset}")
     preset = "tiny" if model_args.tiny else model_args.preset
-    if preset and not model_args.tiny_depth_model and data_args.depth_key is None:
+    if preset and not (model_args.tiny_depth_model or model_args.no_ego3d) and data_args.depth_key is None:
         raise ValueError(
             f"--preset {preset} has no depth model: give --depth_key (sensor depth) or add --tiny_depth_model "
             "(tiny ZoeDepth)"
@@ -55,13 +55,24 @@ def build(model_args: ModelArguments, data_args: DataArguments, training_args: T
             f"--grid {model_args.grid} picks the tokenizer of a new model (--preset / --tiny / --base_vlm); "
             "a --model checkpoint keeps its grids (change them with --refit_grids or --grids FILE)"
         )
+    if model_args.no_ego3d and model_args.model:
+        raise ValueError("--no_ego3d builds a new model (--preset / --tiny / --base_vlm); a --model checkpoint "
+                         "keeps its structure")  # fmt: skip
+    if model_args.no_ego3d and (model_args.tiny_depth_model or model_args.depth_model):
+        raise ValueError("--no_ego3d uses no depth: drop --tiny_depth_model / --depth_model")
     set_seed(training_args.seed)  # the tiny model's random init is part of the run's seed
     frames = build_frame_datasets(data_args, horizon=chunk, seed=training_args.seed)
     actions_norm = pooled_actions_norm(frames)
     if preset:
         grids = run_action_tokenizer(model_args, actions_norm, get_preset(preset).num_bins)
         model, processor = tiny_model_and_processor(
-            frames, grids, model_args.tiny_depth_model, model_args.attention_mode, chunk, preset=preset
+            frames,
+            grids,
+            model_args.tiny_depth_model,
+            model_args.attention_mode,
+            chunk,
+            preset=preset,
+            use_ego3d=not model_args.no_ego3d,
         )
     elif model_args.base_vlm:
         from .base_vlm import spatialvla_from_paligemma
@@ -81,6 +92,7 @@ def build(model_args: ModelArguments, data_args: DataArguments, training_args: T
             attention_mode=model_args.attention_mode,
             min_sigma=model_args.min_sigma,
             seed=training_args.seed,
+            use_ego3d=not model_args.no_ego3d,
         )
         register_datasets(processor, frames)
     elif model_args.model:
