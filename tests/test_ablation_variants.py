@@ -132,3 +132,27 @@ def test_model_card_says_when_there_is_no_ego3d():
     plain = render_model_card(**common, use_ego3d=False)
     assert "without the Ego3D position encoding" in plain and "depth | not used" in plain
     assert "Ego3D position encoding from depth" in render_model_card(**common)
+
+
+def test_grid_kind_is_recorded_round_trips_and_is_validated():
+    from spatialvla.action_tokenizer import SpatialActionTokenizer, build_action_tokenizer
+    from spatialvla.train.presets import TINY_NUM_BINS
+
+    actions = np.random.default_rng(0).uniform(-1, 1, (500, 7))
+    kinds = {
+        "uniform": SpatialActionTokenizer.uniform(TINY_NUM_BINS),
+        "quantile": SpatialActionTokenizer.from_quantiles(actions, TINY_NUM_BINS),
+        "gaussian": SpatialActionTokenizer.from_gaussians(
+            SpatialActionTokenizer.fit_gaussians(actions), TINY_NUM_BINS
+        ),
+    }
+    for kind, tok in kinds.items():
+        assert tok.distribution == kind and tok.action_config["distribution"] == kind
+        assert SpatialActionTokenizer.from_dict(tok.to_dict()).distribution == kind
+        assert build_action_tokenizer(tok.bin_policy, tok.action_config).distribution == kind
+    released = {k: v for k, v in kinds["uniform"].action_config.items() if k != "distribution"}
+    assert build_action_tokenizer(kinds["uniform"].bin_policy, released).distribution == "gaussian"
+    with pytest.raises(
+        ValueError, match=r"distribution must be one of \['gaussian', 'uniform', 'quantile'\]"
+    ):
+        SpatialActionTokenizer(kinds["uniform"].edges, distribution="octree")

@@ -298,5 +298,7 @@ def test_faster_robot_moves_further_per_step_and_its_expert_still_solves_reach(t
     assert moved[0.015] / moved[0.01] == pytest.approx(1.5, rel=0.15)
     with pytest.raises(ValueError, match="action_scale_m must be a positive number of metres"):
         MetaWorldEnv("reach", image_size=32, action_scale_m=0.0)
-    report = evaluate(_eval_args(tmp_path, episodes=3, num_envs=3, image_size=48, videos=0, action_scale_m=0.015))
+    report = evaluate(
+        _eval_args(tmp_path, episodes=3, num_envs=3, image_size=48, videos=0, action_scale_m=0.015)
+    )
     assert report["tasks"]["reach"]["success_rate"] == 1.0 and report["action_scale_m"] == 0.015

@@ -77,6 +77,13 @@ def test_grid_choice_builds_that_tokenizer(files, grid):
             roll = np.clip(trainer.train_dataset.actions_norm[:, 3], -1, 1)
             np.testing.assert_allclose(tok.edges["roll"][1:-1], np.quantile(roll, [0.25, 0.5, 0.75]))
     assert trainer.model.config.action_token_layout == processor.action_token_layout.to_dict()
+    # the grid kind is recorded (processor_config.json action_config) and survives a save / load
+    expected = {"uniform": "uniform", "quantile": "quantile", "linear256": "linear"}[grid]
+    assert processor.action_config["distribution"] == expected
+    processor.save_pretrained(files["tmp"] / f"saved-{grid}")
+    reloaded = type(processor).from_pretrained(files["tmp"] / f"saved-{grid}")
+    assert reloaded.action_config["distribution"] == expected
+    assert getattr(reloaded.action_tokenizer, "distribution", "linear") == expected
 
 
 @pytest.mark.parametrize(

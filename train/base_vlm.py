@@ -244,11 +244,7 @@ def spatialvla_from_paligemma(
         statistics=dict(statistics or {}),
         bin_policy=action_tokenizer.bin_policy,
         intrinsic_config=dict(intrinsic_config),
-        action_config={
-            "num_bins": dict(action_tokenizer.num_bins),
-            "distribution": "gaussian",
-            "use_spherical": bool(getattr(action_tokenizer, "use_spherical", True)),
-        },
+        action_config=dict(action_tokenizer.action_config),
         action_chunk_size=action_chunk_size,
         min_sigma=min_sigma,
     )

@@ -337,7 +337,7 @@ def set_processor_grids(processor, action_tokenizer: SpatialActionTokenizer, min
         )
     processor.action_tokenizer = action_tokenizer
     processor.bin_policy = action_tokenizer.bin_policy
-    processor.action_config = {**processor.action_config, "num_bins": dict(action_tokenizer.num_bins)}
+    processor.action_config = {**processor.action_config, **action_tokenizer.action_config}
     processor.min_sigma = float(min_sigma)
 
 
