@@ -320,7 +320,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--workdir", default="runs/ablation", help="data, runs, evaluations and results go here")
     p.add_argument("--seeds", type=int, nargs="+", default=[0], help="training seeds (one full pass each)")
-    p.add_argument("--steps", type=int, default=3000, help="pre-training steps per variant (batch 32)")
+    p.add_argument("--steps", type=int, default=2500, help="pre-training steps per variant (batch 32)")
     p.add_argument("--adapt-steps", type=int, default=600, help="post-training steps on the new setup")
     p.add_argument("--episodes", type=int, default=EPISODES, help="held-out episodes per task and run")
     p.add_argument(
