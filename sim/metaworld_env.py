@@ -494,26 +494,11 @@ def make_envs(
     action_scale_m: float = ACTION_SCALE_M,
 ) -> Sequence[MetaWorldEnv]:
     """``n`` independent environments of one task sharing one renderer (lockstep batched evaluation)."""
-    first = MetaWorldEnv(
-        task,
-        seed,
-        split,
-        camera,
-        max_episode_steps=max_episode_steps,
-        num_configurations=num_configurations,
-        action_scale_m=action_scale_m,
-    )
-    rest = [
-        MetaWorldEnv(
-            task,
-            seed,
-            split,
-            camera,
-            max_episode_steps=max_episode_steps,
-            num_configurations=num_configurations,
-            renderer=first.renderer,
-            action_scale_m=action_scale_m,
-        )
-        for _ in range(n - 1)
-    ]
+    options = {
+        "max_episode_steps": max_episode_steps,
+        "num_configurations": num_configurations,
+        "action_scale_m": action_scale_m,
+    }
+    first = MetaWorldEnv(task, seed, split, camera, **options)
+    rest = [MetaWorldEnv(task, seed, split, camera, renderer=first.renderer, **options) for _ in range(n - 1)]
     return [first, *rest]
