@@ -19,8 +19,9 @@ finished evaluation is appended to ``results.jsonl`` as it comes. Order (the mos
 4. ``report``: ``results.md`` (success per task with Wilson 95% intervals, the mean over tasks and seeds)
    and ``results.png`` (bars with the intervals), from every cached evaluation.
 
-Budget per run (``train_runtime`` of the Trainer, recorded in the table): see ``--steps``; the development
-machine (2 cores) trains the shipped preset at about 3.1 steps/s with 2 threads.
+Budget per run: ``--steps`` (2,500 of batch 32 by default, about 17 minutes on the 2-core development
+machine at 2.4 steps/s with 2 threads); the table records each run's training wall time, summed over
+resumed invocations (``study_time.json`` in the run folder).
 """
 
 from __future__ import annotations
@@ -95,10 +96,16 @@ def finished(out: Path) -> bool:
 
 
 def _train(module: str, argv: list[str], out: Path, threads: int) -> None:
+    """Run (or resume) one training; its wall time is summed over invocations in ``study_time.json`` (the
+    Trainer's ``train_runtime`` only counts the last one)."""
     if finished(out):
         print(f"train: {out} done, skipped")
         return
+    t0 = time.perf_counter()
     _run([sys.executable, "-m", module, *argv], env={"OMP_NUM_THREADS": str(threads)})
+    timing = out / "study_time.json"
+    spent = json.loads(timing.read_text())["train_wall_s"] if timing.exists() else 0.0
+    timing.write_text(json.dumps({"train_wall_s": round(spent + time.perf_counter() - t0, 1)}))
 
 
 def _common_train_options(steps: int, learning_rate: str, warmup: int) -> dict[str, str]:
@@ -174,11 +181,13 @@ def evaluate_run(
 def record(work: Path, group: str, name: str, seed: int, policy: Path, tasks: dict) -> dict:
     """One result row; appended to ``results.jsonl`` the first time it is seen."""
     train = json.loads((policy / "train_results.json").read_text())
+    timing = policy / "study_time.json"
     row = {
         "group": group,
         "run": name,
         "seed": seed,
         "train_runtime_s": round(float(train.get("train_runtime", 0.0)), 1),
+        "train_wall_s": json.loads(timing.read_text())["train_wall_s"] if timing.exists() else None,
         "tasks": {
             t: {k: r[k] for k in ("successes", "episodes", "success_rate", "ci95")} for t, r in tasks.items()
         },
@@ -208,7 +217,7 @@ def _cell(successes: int, episodes: int) -> str:
 def results_table(rows: list[dict]) -> str:
     """Markdown: one line per run, success per task and over all tasks (pooled over seeds, Wilson 95%)."""
     lines = [
-        "| group | run | seeds | " + " | ".join(STUDY_TASKS) + " | all tasks | train min |",
+        "| group | run | seeds | " + " | ".join(STUDY_TASKS) + " | all tasks | longest run, min |",
         "|---|---|---|" + "---|" * (len(STUDY_TASKS) + 2),
     ]
     order = list(VARIANTS) + list(ADAPTATIONS)
@@ -217,7 +226,7 @@ def results_table(rows: list[dict]) -> str:
         if not mine:
             continue
         cells = [_cell(*pooled(mine, t)) for t in STUDY_TASKS]
-        minutes = sum(r["train_runtime_s"] for r in mine) / len(mine) / 60
+        minutes = max(r.get("train_wall_s") or r["train_runtime_s"] for r in mine) / 60
         seeds = ",".join(str(r["seed"]) for r in sorted(mine, key=lambda r: r["seed"]))
         lines.append(
             f"| {mine[0]['group']} | {LABELS[name]} | {seeds} | " + " | ".join(cells)
