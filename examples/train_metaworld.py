@@ -32,8 +32,8 @@ DEFAULT_EXPORT = HERE / "metaworld_policy"
 
 TASKS = ["reach", "push", "button-press-topdown", "drawer-close", "window-open"]
 COLLECT = {
-    # more configurations for the tasks whose targets move most (session-2 run with 80 each: the policy
-    # memorised configurations; reach 10%, push 0%)
+    # more configurations for the tasks whose targets move most (a run with 80 each memorised
+    # configurations: reach 10%, push 0%) and for window-open (100 demos gave 0.76, 200 gave 0.96)
     "episodes": ["140", "reach=220", "push=220", "window-open=200"],
     "action_noise_m": 0.002,
     "workers": 2,

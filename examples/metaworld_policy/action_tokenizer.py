@@ -44,6 +44,7 @@ import torch
 
 __all__ = [
     "DEFAULT_NUM_BINS",
+    "GRID_DISTRIBUTIONS",
     "GRID_SLOT_NAMES",
     "LINEAR_SLOT_NAMES",
     "VARIABLE_RANGES",
@@ -81,6 +82,9 @@ DEFAULT_NUM_BINS: dict[str, Any] = {
     "gripper": 2,
     "total": 8194,
 }
+
+#: how the edges of :class:`SpatialActionTokenizer` grids were made (``action_config["distribution"]``)
+GRID_DISTRIBUTIONS = ("gaussian", "uniform", "quantile")
 
 #: slot names of the adaptive grids (3 tokens per step) and of the linear baseline (7 tokens per step)
 GRID_SLOT_NAMES = ("translation", "rotation", "gripper")
@@ -502,12 +506,17 @@ class SpatialActionTokenizer:
         edges: ``{variable: float64 (M+1,) strictly increasing edges}`` for the 3 translation
             variables (theta, phi, r or x, y, z) and roll, pitch, yaw.
         use_spherical: translation grid over (theta, phi, r) (released) or (x, y, z).
+        distribution: how the edges were made, recorded as ``action_config["distribution"]``: one of
+            :data:`GRID_DISTRIBUTIONS` (the released files say ``"gaussian"``). Not part of equality.
     """
 
     tokens_per_step = 3
     slot_names = GRID_SLOT_NAMES
 
-    def __init__(self, edges: Mapping[str, Any], use_spherical: bool = True):
+    def __init__(self, edges: Mapping[str, Any], use_spherical: bool = True, distribution: str = "gaussian"):
+        if distribution not in GRID_DISTRIBUTIONS:
+            raise ValueError(f"distribution must be one of {list(GRID_DISTRIBUTIONS)}, got {distribution!r}")
+        self.distribution = distribution
         self.use_spherical = bool(use_spherical)
         self.translation_names = _translation_names(self.use_spherical)
         self.variable_names = self.translation_names + ROTATION_NAMES
@@ -552,7 +561,11 @@ class SpatialActionTokenizer:
 
     @classmethod
     def from_bin_policy(
-        cls, bin_policy: Mapping[str, Any], num_bins: Mapping | None = None, use_spherical: bool = True
+        cls,
+        bin_policy: Mapping[str, Any],
+        num_bins: Mapping | None = None,
+        use_spherical: bool = True,
+        distribution: str = "gaussian",
     ) -> SpatialActionTokenizer:
         """Load the ``processor_config.json`` ``bin_policy`` edge lists (never recomputed).
 
@@ -562,7 +575,7 @@ class SpatialActionTokenizer:
         trans, rot = bin_policy["translation"], bin_policy["rotation"]
         edges = {n: trans[f"{n}_bins"] for n in names}
         edges.update({n: rot[f"{n}_bins"] for n in ROTATION_NAMES})
-        tok = cls(edges, use_spherical=use_spherical)
+        tok = cls(edges, use_spherical=use_spherical, distribution=distribution)
         if num_bins is not None:
             expected = _parse_num_bins(num_bins, use_spherical)
             if expected != tok.bins:
@@ -574,7 +587,7 @@ class SpatialActionTokenizer:
         """Uniform edges on every variable's range."""
         bins = _parse_num_bins(num_bins, use_spherical)
         edges = {n: _uniform_edges(*VARIABLE_RANGES[n], m) for n, m in bins.items()}
-        return cls(edges, use_spherical=use_spherical)
+        return cls(edges, use_spherical=use_spherical, distribution="uniform")
 
     @classmethod
     def from_quantiles(
@@ -587,7 +600,7 @@ class SpatialActionTokenizer:
         bins = _parse_num_bins(num_bins, use_spherical)
         values = cls._grid_variables(_clipped_actions(actions_norm).reshape(-1, 7), use_spherical)
         edges = {n: _quantile_edges(values[n], *VARIABLE_RANGES[n], m, n) for n, m in bins.items()}
-        return cls(edges, use_spherical=use_spherical)
+        return cls(edges, use_spherical=use_spherical, distribution="quantile")
 
     @staticmethod
     def fit_gaussians(actions_norm: Any) -> dict[str, dict[str, float]]:
@@ -662,7 +675,11 @@ class SpatialActionTokenizer:
     @property
     def action_config(self) -> dict[str, Any]:
         """The processor's ``action_config`` dict for these grids (``processor_config.json``)."""
-        return {"num_bins": self.num_bins, "distribution": "gaussian", "use_spherical": self.use_spherical}
+        return {
+            "num_bins": self.num_bins,
+            "distribution": self.distribution,
+            "use_spherical": self.use_spherical,
+        }
 
     def token_layout(self, action_token_begin_idx: int) -> ActionTokenLayout:
         """The :class:`ActionTokenLayout` of these grids with offset 0 at ``action_token_begin_idx``."""
@@ -671,6 +688,7 @@ class SpatialActionTokenizer:
     def to_dict(self) -> dict[str, Any]:
         return {
             "type": "spatial",
+            "distribution": self.distribution,
             "use_spherical": self.use_spherical,
             "num_bins": self.num_bins,
             "bin_policy": self.bin_policy,
@@ -681,7 +699,10 @@ class SpatialActionTokenizer:
         if data.get("type", "spatial") != "spatial":
             raise ValueError(f"not a spatial tokenizer dict: type={data.get('type')!r}")
         return cls.from_bin_policy(
-            data["bin_policy"], num_bins=data.get("num_bins"), use_spherical=data.get("use_spherical", True)
+            data["bin_policy"],
+            num_bins=data.get("num_bins"),
+            use_spherical=data.get("use_spherical", True),
+            distribution=data.get("distribution", "gaussian"),
         )
 
     def to_json(self) -> str:
@@ -1004,7 +1025,10 @@ def build_action_tokenizer(
     if num_bins is None:
         raise ValueError("action_config['num_bins'] is required together with bin_policy")
     use_spherical = bool(action_config.get("use_spherical", True))
-    return SpatialActionTokenizer.from_bin_policy(bin_policy, num_bins=num_bins, use_spherical=use_spherical)
+    distribution = action_config.get("distribution", "gaussian")
+    return SpatialActionTokenizer.from_bin_policy(
+        bin_policy, num_bins=num_bins, use_spherical=use_spherical, distribution=distribution
+    )
 
 
 # ----------------------------------------------------------------------------------------------

@@ -259,6 +259,9 @@ class SpatialVLAConfig(PretrainedConfig):
         n_freqs (`int`): number of sinusoid frequencies of the Ego3D encoding.
         use_spatial_token (`bool`): action-token input embeddings from the separate table.
         use_vision_zoe (`bool`): build the ZoeDepth model (otherwise depth must be passed by the caller).
+        use_ego3d (`bool`): add the Ego3D position encoding to the SigLIP features (default True). False is
+            the ablation without it: no ``position_embedding_3d`` module, depth and intrinsics are neither
+            needed nor used (then ``use_vision_zoe`` must be False too: ZoeDepth only feeds Ego3D).
         tie_word_embeddings (`bool`): must be False (the output head is untied; True raises ``ValueError``).
     """
 
@@ -286,6 +289,7 @@ class SpatialVLAConfig(PretrainedConfig):
     ego3d_patch_reso: int = 2
     n_freqs: int = 8
     use_vision_zoe: bool = True
+    use_ego3d: bool = True
     bos_token_id: int | None = 2
     eos_token_id: int | None = 1
     pad_token_id: int | None = 0
@@ -306,6 +310,10 @@ class SpatialVLAConfig(PretrainedConfig):
         self.text_config = _as_config(_resolve_legacy(text, _GEMMA2_447_DEFAULTS), Gemma2Config)
         vision = self.vision_config if self.vision_config is not None else _released_vision_config()
         self.vision_config = _as_config(_resolve_legacy(vision, _SIGLIP_447_DEFAULTS), SiglipVisionConfig)
+        if not self.use_ego3d and self.use_vision_zoe:
+            raise ValueError(
+                "use_ego3d=False needs use_vision_zoe=False: the ZoeDepth model only feeds the Ego3D encoding"
+            )
         zoe = self.vision_zoe_config
         if zoe is None and self.use_vision_zoe:
             zoe = zoedepth_config_dict("released")

@@ -458,8 +458,15 @@ class SpatialVLAForConditionalGeneration(SpatialVLAPreTrainedModel, GenerationMi
             self.vision_zoe_model = None
             # sensor-depth deployments may load a released checkpoint and drop its depth model
             self._keys_to_ignore_on_load_unexpected = [r"vision_zoe_model\."]
-        self.position_embedding_3d = Ego3DPositionEncoding(
-            reso=config.ego3d_patch_reso, hidden_size=config.vision_config.hidden_size, n_freqs=config.n_freqs
+        # use_ego3d=False (the ablation): no module, so its absence is visible in the state dict too
+        self.position_embedding_3d = (
+            Ego3DPositionEncoding(
+                reso=config.ego3d_patch_reso,
+                hidden_size=config.vision_config.hidden_size,
+                n_freqs=config.n_freqs,
+            )
+            if config.use_ego3d
+            else None
         )
         self.spatial_embed_tokens = nn.Embedding(config.spatial_token_num, text_cfg.hidden_size)
         self.post_init()
@@ -675,16 +682,19 @@ class SpatialVLAForConditionalGeneration(SpatialVLAPreTrainedModel, GenerationMi
             pixel_values=x, output_attentions=output_attentions, output_hidden_states=output_hidden_states
         )
         feats = vision.last_hidden_state
-        if depth is None:
-            depth = self.estimate_depth(pixel_values)
-        depth = depth.to(device=feats.device, dtype=torch.float32)
-        points = backproject_patches(
-            depth,
-            intrinsic.to(device=feats.device, dtype=torch.float32),
-            patch_size=self.config.vision_config.patch_size,
-            reso=self.config.ego3d_patch_reso,
-        )
-        projected = self.multi_modal_projector(feats + self.position_embedding_3d(points).to(feats.dtype))
+        if self.position_embedding_3d is None:  # use_ego3d=False: depth and K are not used
+            projected = self.multi_modal_projector(feats)
+        else:
+            if depth is None:
+                depth = self.estimate_depth(pixel_values)
+            depth = depth.to(device=feats.device, dtype=torch.float32)
+            points = backproject_patches(
+                depth,
+                intrinsic.to(device=feats.device, dtype=torch.float32),
+                patch_size=self.config.vision_config.patch_size,
+                reso=self.config.ego3d_patch_reso,
+            )
+            projected = self.multi_modal_projector(feats + self.position_embedding_3d(points).to(feats.dtype))
         return SpatialVLAImageOutput(
             last_hidden_state=feats,
             pooler_output=projected / (self.config.text_config.hidden_size**0.5),
@@ -708,7 +718,7 @@ class SpatialVLAForConditionalGeneration(SpatialVLAPreTrainedModel, GenerationMi
                 f"pixel_values (B, 3, {size}, {size}) in [0, 1] are required (the processor's output): the policy "
                 "cannot act without an image"
             )
-        if intrinsic is None:
+        if intrinsic is None and self.config.use_ego3d:
             raise ValueError("intrinsic (B, 3, 3) scaled to the model input is required with pixel_values")
         if not isinstance(pixel_values, torch.Tensor):
             raise TypeError(
@@ -725,9 +735,9 @@ class SpatialVLAForConditionalGeneration(SpatialVLAPreTrainedModel, GenerationMi
                 "processor, which rescales by 1/255)"
             )
         b = pixel_values.shape[0]
-        if not isinstance(intrinsic, torch.Tensor):
+        if intrinsic is not None and not isinstance(intrinsic, torch.Tensor):
             raise TypeError(f"intrinsic must be a torch tensor (B, 3, 3), got {describe(intrinsic)}")
-        if tuple(intrinsic.shape) not in ((b, 3, 3), (3, 3)):
+        if intrinsic is not None and tuple(intrinsic.shape) not in ((b, 3, 3), (3, 3)):
             raise ValueError(f"intrinsic must have shape ({b}, 3, 3) or (3, 3), got {tuple(intrinsic.shape)}")
         if depth is not None:
             if not isinstance(depth, torch.Tensor):
@@ -753,14 +763,16 @@ class SpatialVLAForConditionalGeneration(SpatialVLAPreTrainedModel, GenerationMi
         inputs' device and one device-to-host copy (comparisons with NaN are False, so NaN counts as bad)."""
         with torch.no_grad():
             dev = pixel_values.device
-            k = intrinsic.detach().reshape(-1, 9).to(device=dev, dtype=torch.float32)
-            k_lo, k_hi, c_lo, c_hi = self._intrinsic_bounds(dev, size)
-            k_ok = ((k >= k_lo) & (k <= k_hi)).all(1) & (k[:, 3].abs() <= 1e-6 * k[:, 4].abs().clamp_min(1.0))
-            centre_ok = ((k >= c_lo) & (k <= c_hi)).all()
-            parts = [
-                torch.stack(torch.aminmax(pixel_values.detach())).float(),
-                torch.stack([k_ok.all(), centre_ok]),
-            ]
+            if intrinsic is None:  # only a use_ego3d=False model accepts none
+                k_checks = torch.ones(2, dtype=torch.bool, device=dev)
+            else:
+                k = intrinsic.detach().reshape(-1, 9).to(device=dev, dtype=torch.float32)
+                k_lo, k_hi, c_lo, c_hi = self._intrinsic_bounds(dev, size)
+                k_ok = ((k >= k_lo) & (k <= k_hi)).all(1) & (
+                    k[:, 3].abs() <= 1e-6 * k[:, 4].abs().clamp_min(1.0)
+                )
+                k_checks = torch.stack([k_ok.all(), ((k >= c_lo) & (k <= c_hi)).all()])
+            parts = [torch.stack(torch.aminmax(pixel_values.detach())).float(), k_checks]
             if depth is not None:
                 parts.append(torch.stack(torch.aminmax(depth.detach())).float().to(dev))
             if input_ids is not None:
