@@ -13,6 +13,10 @@ import numpy as np
 import pytest
 import torch
 
+# MuJoCo picks its OpenGL backend when it is first imported (any test importing metaworld first would
+# otherwise get GLFW, which needs a display): headless EGL for the whole session, as the package sets it
+os.environ.setdefault("MUJOCO_GL", "egl")
+
 SHARED_DIR = Path(os.environ.get("SPATIALVLA_SHARED", Path(__file__).resolve().parents[1].parent / "shared"))
 FIXTURE_DIR = SHARED_DIR / "fixtures" / "official_a"
 FIXTURE_CHECKPOINT = FIXTURE_DIR / "checkpoint"

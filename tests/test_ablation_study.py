@@ -4,9 +4,11 @@ pre-training / LoRA runs, real closed-loop evaluation, the cached resume and the
 from __future__ import annotations
 
 import json
+import os
 
 import pytest
 
+os.environ.setdefault("MUJOCO_GL", "egl")  # before metaworld imports mujoco (see conftest.py)
 pytest.importorskip("metaworld")
 pytest.importorskip("matplotlib")
 
