@@ -34,7 +34,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..sim.evaluate import wilson_interval
+from ..sim.evaluate import policy_metaworld_json, wilson_interval
 from .train_metaworld import (
     COLLECT,
     DATASET_KEY,
@@ -108,13 +108,9 @@ def _train(module: str, argv: list[str], out: Path, threads: int) -> None:
     timing.write_text(json.dumps({"train_wall_s": round(spent + time.perf_counter() - t0, 1)}))
 
 
-def _common_train_options(steps: int, learning_rate: str, warmup: int) -> dict[str, str]:
-    return {
-        "--max_steps": str(steps),
-        "--learning_rate": learning_rate,
-        "--warmup_steps": str(warmup),
-        "--save_steps": str(max(steps // 5, 1)),
-    }
+def _save_steps(steps: int) -> str:
+    """Checkpoint every fifth of a run (what a resumed run loses at most)."""
+    return str(max(steps // 5, 1))
 
 
 def _with_options(argv: list[str], options: dict[str, str]) -> list[str]:
@@ -131,7 +127,7 @@ def _with_options(argv: list[str], options: dict[str, str]) -> list[str]:
 def train_variant(work: Path, data: Path, name: str, seed: int, steps: int, threads: int) -> Path:
     out = run_dir(work, name, seed)
     argv = train_argv(data, out, steps, seed) + VARIANTS[name]
-    argv = _with_options(argv, {"--save_steps": str(max(steps // 5, 1))})
+    argv = _with_options(argv, {"--save_steps": _save_steps(steps)})
     _train("spatialvla.train.pretrain", argv, out, threads)
     write_camera(out, STUDY_TASKS, PRETRAIN_SETUP.camera, PRETRAIN_SETUP.crop, DATASET_KEY)
     return out
@@ -140,22 +136,23 @@ def train_variant(work: Path, data: Path, name: str, seed: int, steps: int, thre
 def train_adaptation(
     work: Path, new_data: Path, base: Path, name: str, seed: int, steps: int, threads: int
 ) -> Path:
-    """One post-training run on the new setup's few demos (same steps, batch, learning rate, seed)."""
+    """One post-training run on the new setup's few demos: the shipped recipe's command line (same batch,
+    scheduler, seed) with the same steps and learning rate for all three; ``scratch`` keeps
+    ``--preset metaworld`` (a new model), the LoRA runs start from ``base`` instead."""
     out = run_dir(work, name, seed)
-    options = _common_train_options(steps, "2e-3", max(steps // 20, 1))
-    if name == "scratch":
-        argv = _with_options(train_argv(new_data, out, steps, seed), options)
-        argv[argv.index("--dataset") + 1] = f"{NEW_KEY}={new_data}"
-        module = "spatialvla.train.pretrain"
-    else:
-        argv = [
-            "--model", str(base), "--dataset", f"{NEW_KEY}={new_data}", "--depth_key", "observation.depth",
-            "--intrinsic_feature", "observation.intrinsic", "--preload_frames", "--output_dir", str(out),
-            "--per_device_train_batch_size", "32", "--lr_scheduler_type", "linear", "--weight_decay", "0.0",
-            "--use_cpu", "--logging_steps", "25", "--seed", str(seed), "--report_to", "none",
-            "--resume_from_checkpoint", "last",
-        ]  # fmt: skip
-        argv = _with_options(argv, options) + (["--adapt_grids"] if name == "lora_adapt" else [])
+    options = {
+        "--dataset": f"{NEW_KEY}={new_data}",
+        "--max_steps": str(steps),
+        "--learning_rate": "2e-3",
+        "--warmup_steps": str(max(steps // 20, 1)),
+        "--save_steps": _save_steps(steps),
+    }
+    argv = _with_options(train_argv(new_data, out, steps, seed), options)
+    module = "spatialvla.train.pretrain"
+    if name != "scratch":
+        at = argv.index("--preset")
+        argv[at : at + 2] = ["--model", str(base)]
+        argv += ["--adapt_grids"] if name == "lora_adapt" else []
         module = "spatialvla.train.finetune"
     _train(module, argv, out, threads)
     write_camera(out, STUDY_TASKS, NEW_SETUP.camera, NEW_SETUP.crop, NEW_KEY, NEW_SETUP.action_scale_m)
@@ -167,7 +164,7 @@ def evaluate_run(
 ) -> dict:
     """Every study task on the same held-out configurations (seed :data:`EVAL_SEED`), one cached report
     per task, ``jobs`` tasks at a time, episodes of at most ``max_steps``; returns ``{task: task report}``."""
-    unnorm = json.loads((policy / "metaworld.json").read_text())["unnorm_key"]
+    unnorm = policy_metaworld_json(str(policy))["unnorm_key"]
 
     def one(task: str) -> dict:
         out = work / "eval" / f"{name}-s{seed}" / task
@@ -192,10 +189,8 @@ def record(work: Path, group: str, name: str, seed: int, policy: Path, tasks: di
             t: {k: r[k] for k in ("successes", "episodes", "success_rate", "ci95")} for t, r in tasks.items()
         },
     }
-    log = work / "results.jsonl"
-    seen = [json.loads(line) for line in log.read_text().splitlines()] if log.exists() else []
-    if not any(r["run"] == name and r["seed"] == seed for r in seen):
-        with log.open("a") as f:
+    if not any(r["run"] == name and r["seed"] == seed for r in _all_rows(work)):
+        with (work / "results.jsonl").open("a") as f:
             f.write(json.dumps(row) + "\n")
     return row
 

@@ -162,11 +162,17 @@ def load_model_policy(path: str | Path, **policy_kwargs) -> ModelBatchPolicy:
     return ModelBatchPolicy(model, processor, **policy_kwargs)
 
 
+def policy_metaworld_json(policy: str) -> dict | None:
+    """The checkpoint folder's ``metaworld.json`` (its training setup), or None without one."""
+    meta = Path(policy) / "metaworld.json"
+    return json.loads(meta.read_text()) if meta.is_file() else None
+
+
 def camera_for_policy(policy: str, camera: str, image_size: int, crop) -> CameraSpec:
     """The checkpoint's ``metaworld.json`` camera when it has one, else the command line's."""
-    meta = Path(policy) / "metaworld.json"
-    if meta.is_file():
-        cam = json.loads(meta.read_text())["camera"]
+    meta = policy_metaworld_json(policy)
+    if meta is not None:
+        cam = meta["camera"]
         return CameraSpec(
             name=cam["name"],
             image_size=int(cam["image_size"]),
@@ -179,10 +185,8 @@ def action_scale_for_policy(policy: str, action_scale_m: float | None) -> float:
     """``--action-scale-m`` when given, else the checkpoint's ``metaworld.json`` value, else MetaWorld's."""
     if action_scale_m is not None:
         return float(action_scale_m)
-    meta = Path(policy) / "metaworld.json"
-    if meta.is_file():
-        return float(json.loads(meta.read_text()).get("action_scale_m", ACTION_SCALE_M))
-    return ACTION_SCALE_M
+    meta = policy_metaworld_json(policy) or {}
+    return float(meta.get("action_scale_m", ACTION_SCALE_M))
 
 
 def make_policy(args) -> object:

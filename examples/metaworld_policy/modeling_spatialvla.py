@@ -735,10 +735,13 @@ class SpatialVLAForConditionalGeneration(SpatialVLAPreTrainedModel, GenerationMi
                 "processor, which rescales by 1/255)"
             )
         b = pixel_values.shape[0]
-        if intrinsic is not None and not isinstance(intrinsic, torch.Tensor):
-            raise TypeError(f"intrinsic must be a torch tensor (B, 3, 3), got {describe(intrinsic)}")
-        if intrinsic is not None and tuple(intrinsic.shape) not in ((b, 3, 3), (3, 3)):
-            raise ValueError(f"intrinsic must have shape ({b}, 3, 3) or (3, 3), got {tuple(intrinsic.shape)}")
+        if intrinsic is not None:  # None only reaches here for a use_ego3d=False model
+            if not isinstance(intrinsic, torch.Tensor):
+                raise TypeError(f"intrinsic must be a torch tensor (B, 3, 3), got {describe(intrinsic)}")
+            if tuple(intrinsic.shape) not in ((b, 3, 3), (3, 3)):
+                raise ValueError(
+                    f"intrinsic must have shape ({b}, 3, 3) or (3, 3), got {tuple(intrinsic.shape)}"
+                )
         if depth is not None:
             if not isinstance(depth, torch.Tensor):
                 raise TypeError(
