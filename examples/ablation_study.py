@@ -134,7 +134,7 @@ def train_variant(work: Path, data: Path, name: str, seed: int, steps: int, thre
 
 
 def train_adaptation(
-    work: Path, new_data: Path, base: Path, name: str, seed: int, steps: int, threads: int
+    work: Path, new_data: Path, base: Path | None, name: str, seed: int, steps: int, threads: int
 ) -> Path:
     """One post-training run on the new setup's few demos: the shipped recipe's command line (same batch,
     scheduler, seed) with the same steps and learning rate for all three; ``scratch`` keeps
@@ -351,6 +351,9 @@ def main(argv: list[str] | None = None) -> int:
         data = collect_dataset(work / "data", STUDY_TASKS, list(PRETRAIN_SETUP.episodes),
                                PRETRAIN_SETUP.camera, PRETRAIN_SETUP.crop)  # fmt: skip
         new_data = None
+        if args.adaptations:  # up front, so that study processes started later find both datasets
+            new_data = collect_dataset(work / "data_new", STUDY_TASKS, list(NEW_SETUP.episodes),
+                                       NEW_SETUP.camera, NEW_SETUP.crop, NEW_SETUP.action_scale_m)  # fmt: skip
         plan = [("grid", v, s) for s in args.seeds for v in args.variants]
         plan += [("adapt", a, s) for s in args.seeds for a in args.adaptations]
         bar = tqdm(plan, desc="study", unit="run")
@@ -358,11 +361,12 @@ def main(argv: list[str] | None = None) -> int:
             bar.set_postfix(run=f"{name}-s{seed}")
             if group == "grid":
                 policy = train_variant(work, data, name, seed, args.steps, args.threads)
-            else:
-                if new_data is None:
-                    new_data = collect_dataset(work / "data_new", STUDY_TASKS, list(NEW_SETUP.episodes),
-                                               NEW_SETUP.camera, NEW_SETUP.crop, NEW_SETUP.action_scale_m)  # fmt: skip
-                base = train_variant(work, data, "gaussian", seed, args.steps, args.threads)
+            else:  # the LoRA runs start from the seed's Gaussian model; scratch needs none
+                base = (
+                    None
+                    if name == "scratch"
+                    else train_variant(work, data, "gaussian", seed, args.steps, args.threads)
+                )
                 policy = train_adaptation(work, new_data, base, name, seed, args.adapt_steps, args.threads)
             tasks = evaluate_run(work, policy, name, seed, args.episodes, args.eval_jobs, args.episode_steps)
             record(work, group, name, seed, policy, tasks)
