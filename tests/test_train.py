@@ -188,8 +188,12 @@ def test_pretrain_reaches_accuracy_and_checkpoint_predicts_back(pretrained, data
     diff = np.abs(bins_true - bins_pred)
     n_phi = num_bins["translation"]["phi_bins"]
     diff[..., 1] = np.minimum(diff[..., 1], n_phi - diff[..., 1])  # phi is periodic
-    assert diff[mask].max() <= 1, diff[mask].max(axis=0)
-    assert (diff[..., 6][mask] == 0).all()  # gripper exact
+    # only where all 3 tokens of the step were predicted right: a wrong token (up to 5% allowed above) may
+    # land anywhere on its grid, and that is the accuracy check's business, not the decoding's
+    right = mask & (pred == targets).all(axis=-1)
+    assert right.mean() >= 0.9 * mask.mean()
+    assert diff[right].max() <= 1, diff[right].max(axis=0)
+    assert (diff[..., 6][right] == 0).all()  # gripper exact
 
 
 def test_checkpoint_resume_after_sigkill_continues_data_order(data, tmp_path):
