@@ -350,10 +350,9 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.perf_counter()
         data = collect_dataset(work / "data", STUDY_TASKS, list(PRETRAIN_SETUP.episodes),
                                PRETRAIN_SETUP.camera, PRETRAIN_SETUP.crop)  # fmt: skip
-        new_data = None
-        if args.adaptations:  # up front, so that study processes started later find both datasets
-            new_data = collect_dataset(work / "data_new", STUDY_TASKS, list(NEW_SETUP.episodes),
-                                       NEW_SETUP.camera, NEW_SETUP.crop, NEW_SETUP.action_scale_m)  # fmt: skip
+        # up front, so that study processes started later on the same workdir find both datasets
+        new_data = collect_dataset(work / "data_new", STUDY_TASKS, list(NEW_SETUP.episodes), NEW_SETUP.camera,
+                                   NEW_SETUP.crop, NEW_SETUP.action_scale_m) if args.adaptations else None  # fmt: skip
         plan = [("grid", v, s) for s in args.seeds for v in args.variants]
         plan += [("adapt", a, s) for s in args.seeds for a in args.adaptations]
         bar = tqdm(plan, desc="study", unit="run")
