@@ -6,10 +6,14 @@ Stages (each resumable; re-running the command continues where it stopped):
 
 1. ``collect``: scripted-expert demos with ``spatialvla-collect`` (train split of seed 0).
 2. ``train``: ``spatialvla.train.pretrain --preset metaworld`` from scratch, ``--resume_from_checkpoint last``.
-3. ``curve``: every checkpoint closed-loop on held-out configurations of seed 1 (``--curve-episodes`` per
-   task; seed 1 so that checkpoint selection never looks at the final test configurations).
-4. ``final``: the last checkpoint on ``--final-episodes`` held-out configurations of seed 0, the vision
-   check (``--blank-image``) on reach and push, and the chunk-execution comparison.
+3. ``curve``: the checkpoints at multiples of ``--curve-every`` steps, plus the uniform weight average of
+   the last ``--average-last`` saved checkpoints, closed-loop on held-out configurations of seed 1
+   (``--curve-episodes`` per task). Seed 1 is the validation seed: the shipped candidate is chosen on it
+   (most tasks at >= 80%, then the higher mean success, then the later step; ``curve/selection.json``),
+   so selection never looks at the final test configurations.
+4. ``final``: the chosen candidate on ``--final-episodes`` held-out configurations of seed 0, the vision
+   check (``--blank-image``) on reach and push, the chunk-execution comparison, and the last plain
+   checkpoint on the same episodes (what the run gives without selection).
 5. ``export``: the Hub folder (model, processor, remote code, ``metaworld.json`` camera, model card with the
    measured table) and ``learning_curve.png``.
 
@@ -22,9 +26,11 @@ import argparse
 import json
 import os
 import re
+import shutil
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -45,7 +51,18 @@ COLLECT = {
 }
 VISION_CHECK_TASKS = ["reach", "push"]
 CURVE_SEED, FINAL_SEED = 1, 0
-FINAL_FOLDERS = {"main": "chunk", "blank": "blank", "receding": "receding", "ensemble": "ensemble"}
+FINAL_FOLDERS = {
+    "main": "chunk",
+    "blank": "blank",
+    "receding": "receding",
+    "ensemble": "ensemble",
+    "last": "last_checkpoint",
+}
+SELECT_TARGET = 0.8  # the issue's per-task bar; selection counts the tasks at or above it
+SELECT_RULE = (
+    f"most tasks at >= {SELECT_TARGET:.0%} success, then the higher mean success, then the later step, "
+    "then a plain checkpoint over an average"
+)
 DATASET_KEY = "metaworld"
 
 
@@ -193,50 +210,176 @@ def eval_argv(policy: Path, tasks: list[str], episodes: int, seed: int, out: Pat
 
 
 def cached_eval(policy: Path, tasks: list[str], episodes: int, seed: int, out: Path, *extra: str) -> dict:
+    """``spatialvla-eval`` into ``out`` (1 thread), skipped when ``out/report.json`` already holds the same
+    policy, tasks, episode count and seed."""
     report = out / "report.json"
-    if not report.exists():
-        _run(eval_argv(policy, tasks, episodes, seed, out, *extra), env={"OMP_NUM_THREADS": "1"})
+    if report.exists():
+        cached = json.loads(report.read_text())
+        same = (
+            cached.get("seed") == seed
+            and Path(cached.get("policy", "")).resolve() == policy.resolve()
+            and sorted(cached["tasks"]) == sorted(tasks)
+            and all(r["episodes"] == episodes for r in cached["tasks"].values())
+        )
+        if same:
+            return cached
+        print(f"eval: {report} was for another policy, seed or episode count; re-running")
+    _run(eval_argv(policy, tasks, episodes, seed, out, *extra), env={"OMP_NUM_THREADS": "1"})
     return json.loads(report.read_text())
 
 
-def stage_curve(work: Path, train_dir: Path, episodes: int, every: int) -> list[dict]:
-    """Checkpoints at multiples of ``every`` steps (and the last) on held-out configurations of seed 1."""
+def parallel(jobs: int, calls: list) -> list:
+    """Run the zero-argument ``calls`` (each starts its own evaluation process) ``jobs`` at a time, in order."""
+    with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
+        return list(pool.map(lambda call: call(), calls))
+
+
+def average_checkpoints(ckpts: list[Path], out: Path) -> Path:
+    """A Hub folder at ``out`` whose weights are the uniform average of ``ckpts``' ``model.safetensors``.
+
+    Floating-point tensors are averaged in float32 and cast back to their dtype; other tensors (none in
+    this model) come from the last checkpoint, as do config, processor and remote-code files. Every
+    checkpoint must hold the same tensor names and shapes. Skipped when ``out`` already averages the same
+    checkpoints (``out/averaged_from.json``)."""
+    import torch
+    from safetensors.torch import load_file, save_file
+
+    if not ckpts:
+        raise ValueError("average_checkpoints: no checkpoints given")
+    names = [c.name for c in ckpts]
+    record = out / "averaged_from.json"
+    if record.exists() and json.loads(record.read_text()) == names:
+        return out
+    states = [load_file(str(c / "model.safetensors")) for c in ckpts]
+    keys = set(states[-1])
+    for c, st in zip(ckpts, states):
+        if set(st) != keys or any(st[k].shape != states[-1][k].shape for k in keys):
+            raise ValueError(f"average_checkpoints: {c} holds other tensors than {ckpts[-1]}")
+    averaged = {}
+    for key, last in states[-1].items():
+        if last.is_floating_point():
+            mean = torch.stack([st[key].to(torch.float32) for st in states]).mean(0)
+            averaged[key] = mean.to(last.dtype).contiguous()
+        else:
+            averaged[key] = last
+    if out.exists():
+        shutil.rmtree(out)
+    skip = {"model.safetensors", "optimizer.pt", "scheduler.pt", "rng_state.pth", "trainer_state.json"}
+    shutil.copytree(ckpts[-1], out, ignore=lambda _dir, files: [f for f in files if f in skip])
+    save_file(averaged, str(out / "model.safetensors"), metadata={"format": "pt"})
+    record.write_text(json.dumps(names))
+    return out
+
+
+def select_candidate(points: list[dict], target: float = SELECT_TARGET) -> dict:
+    """The validation point to ship: the most tasks at ``>= target`` success, then the higher mean success,
+    then the later step, then a plain checkpoint over an average (``points``: ``stage_curve``'s)."""
+    if not points:
+        raise ValueError("select_candidate: no evaluated candidates (run the curve stage first)")
+
+    def score(p: dict) -> tuple:
+        at_target = sum(v >= target for v in p["success"].values())
+        return at_target, p["mean_success"], p["step"], p.get("kind") == "checkpoint"
+
+    return max(points, key=score)
+
+
+def _step(ckpt: Path) -> int:
+    return int(ckpt.name.split("-")[1])
+
+
+def curve_candidates(
+    work: Path, train_dir: Path, every: int, average_last: int
+) -> list[tuple[str, int, Path]]:
+    """``(kind, step, folder)``: the checkpoints at multiples of ``every`` steps and the last one
+    (``"checkpoint"``), and the average of the last ``average_last`` saved checkpoints (``"average"``, at
+    the last step; none when ``average_last < 2``)."""
     ckpts = checkpoints(train_dir)
-    picked = [c for c in ckpts if int(c.name.split("-")[1]) % every == 0 or c == ckpts[-1]]
-    points = []
-    for ckpt in picked:
-        write_camera(ckpt)
-        extra = ("--videos", "0", "--quiet")
-        rep = cached_eval(ckpt, TASKS, episodes, CURVE_SEED, work / "curve" / ckpt.name, *extra)
-        points.append(
-            {
-                "step": int(ckpt.name.split("-")[1]),
-                "success": {t: r["success_rate"] for t, r in rep["tasks"].items()},
-                "mean_success": rep["mean_success_rate"],
-            }
-        )
+    if not ckpts:
+        raise FileNotFoundError(f"no checkpoint-N folders in {train_dir} (run the train stage first)")
+    out = [("checkpoint", _step(c), c) for c in ckpts if _step(c) % every == 0 or c == ckpts[-1]]
+    if average_last >= 2:
+        tail = ckpts[-average_last:]
+        name = f"average-{_step(tail[0])}-{_step(tail[-1])}"
+        out.append(("average", _step(tail[-1]), average_checkpoints(tail, work / "averaged" / name)))
+    return out
+
+
+def stage_curve(
+    work: Path, train_dir: Path, episodes: int, every: int, average_last: int, jobs: int
+) -> list[dict]:
+    """The candidates (``curve_candidates``) on held-out configurations of seed 1, ``jobs`` evaluations at
+    a time; writes ``curve/curve.json`` and ``curve/selection.json`` (``select_candidate``'s choice)."""
+    candidates = curve_candidates(work, train_dir, every, average_last)
+    extra = ("--videos", "0", "--quiet")
+    for _, _, folder in candidates:
+        write_camera(folder)
+    reports = parallel(
+        jobs,
+        [
+            (lambda f=folder: cached_eval(f, TASKS, episodes, CURVE_SEED, work / "curve" / f.name, *extra))
+            for _, _, folder in candidates
+        ],
+    )
+    points = [
+        {
+            "kind": kind,
+            "step": step,
+            "folder": str(folder),
+            "success": {t: r["success_rate"] for t, r in rep["tasks"].items()},
+            "mean_success": rep["mean_success_rate"],
+        }
+        for (kind, step, folder), rep in zip(candidates, reports)
+    ]
     (work / "curve" / "curve.json").write_text(json.dumps(points, indent=2))
+    chosen = select_candidate(points)
+    (work / "curve" / "selection.json").write_text(
+        json.dumps({**chosen, "rule": SELECT_RULE, "target": SELECT_TARGET}, indent=2)
+    )
+    print(f"curve: chose {chosen['kind']} {Path(chosen['folder']).name} (validation {chosen['success']})")
     return points
 
 
-def stage_final(work: Path, policy: Path, episodes: int, compare_episodes: int, names: list[str]) -> dict:
-    """The shipped setting (chunk execution) on ``episodes`` per task; the vision check (``--blank-image``)
-    and the other chunk executions on ``compare_episodes`` per task (the first configurations of the same
-    held-out list). ``names``: which of main / blank / receding / ensemble to run (cached per run). The
-    vision check runs on the tasks whose goal or object moves in the image (reach, push)."""
+def selected_policy(work: Path, train_dir: Path) -> Path:
+    """The candidate ``stage_curve`` chose (``curve/selection.json``), else the last checkpoint."""
+    selection = work / "curve" / "selection.json"
+    if selection.exists():
+        return Path(json.loads(selection.read_text())["folder"])
+    print("no curve/selection.json (curve stage not run): using the last checkpoint")
+    return checkpoints(train_dir)[-1]
+
+
+def stage_final(
+    work: Path,
+    policy: Path,
+    last: Path,
+    episodes: int,
+    compare_episodes: int,
+    names: list[str],
+    jobs: int = 1,
+) -> dict:
+    """The shipped setting (chunk execution) of ``policy`` on ``episodes`` per task; the vision check
+    (``--blank-image``) and the other chunk executions on ``compare_episodes`` per task (the first
+    configurations of the same held-out list); ``last`` (the last plain checkpoint) in the shipped setting
+    on the same ``episodes`` (skipped when it is ``policy``). ``names``: which of main / blank / receding /
+    ensemble / last to run (cached per run), ``jobs`` at a time. The vision check runs on the tasks whose
+    goal or object moves in the image (reach, push)."""
     write_camera(policy)
+    write_camera(last)
     final = work / "final"
     runs = {
-        "main": (TASKS, episodes, ["--videos", "2"]),
-        "blank": (VISION_CHECK_TASKS, compare_episodes, ["--blank-image", "--videos", "1"]),
-        "receding": (TASKS, compare_episodes, ["--execution", "receding", "--videos", "0"]),
-        "ensemble": (TASKS, compare_episodes, ["--execution", "ensemble", "--videos", "0"]),
+        "main": (policy, TASKS, episodes, ["--videos", "2"]),
+        "blank": (policy, VISION_CHECK_TASKS, compare_episodes, ["--blank-image", "--videos", "1"]),
+        "receding": (policy, TASKS, compare_episodes, ["--execution", "receding", "--videos", "0"]),
+        "ensemble": (policy, TASKS, compare_episodes, ["--execution", "ensemble", "--videos", "0"]),
+        "last": (last, TASKS, episodes, ["--videos", "0"]),
     }
-    out = {}
-    for name in names:
-        tasks, n, extra = runs[name]
-        out[name] = cached_eval(policy, tasks, n, FINAL_SEED, final / FINAL_FOLDERS[name], *extra)
-    return out
+    names = [n for n in names if not (n == "last" and last.resolve() == policy.resolve())]
+    calls = [
+        (lambda r=runs[n], n=n: cached_eval(r[0], r[1], r[2], FINAL_SEED, final / FINAL_FOLDERS[n], *r[3]))
+        for n in names
+    ]
+    return dict(zip(names, parallel(jobs, calls)))
 
 
 def plot_learning_curve(work: Path, train_dir: Path, points: list[dict], path: Path) -> Path | None:
@@ -252,12 +395,26 @@ def plot_learning_curve(work: Path, train_dir: Path, points: list[dict], path: P
     state = json.loads((checkpoints(train_dir)[-1] / "trainer_state.json").read_text())
     logs = [r for r in state["log_history"] if "loss" in r]
     fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(11, 4))
-    steps = [p["step"] for p in points]
+    plain = [p for p in points if p.get("kind", "checkpoint") == "checkpoint"]
+    steps = [p["step"] for p in plain]
     for task in TASKS:
-        ax0.plot(steps, [p["success"][task] for p in points], marker="o", label=task)
-    ax0.plot(steps, [p["mean_success"] for p in points], "k--", lw=2, label="mean")
+        (line,) = ax0.plot(steps, [p["success"][task] for p in plain], marker="o", label=task)
+        for avg in (p for p in points if p.get("kind") == "average"):
+            ax0.plot([avg["step"]], [avg["success"][task]], marker="*", ms=11, color=line.get_color())
+    ax0.plot(steps, [p["mean_success"] for p in plain], "k--", lw=2, label="mean")
+    for avg in (p for p in points if p.get("kind") == "average"):
+        ax0.plot(
+            [avg["step"]], [avg["mean_success"]], "k*", ms=13, label=f"{Path(avg['folder']).name} (stars)"
+        )
+    selection = work / "curve" / "selection.json"
+    if selection.exists():
+        chosen = json.loads(selection.read_text())
+        ax0.axvline(chosen["step"], color="grey", lw=0.8, ls=":")
+        ax0.annotate(
+            f"shipped: {Path(chosen['folder']).name}", (chosen["step"], 0.02), fontsize=7, ha="right"
+        )
     ax0.set(
-        xlabel="training step", ylabel="held-out success (seed 1)", ylim=(-0.02, 1.02), title="closed loop"
+        xlabel="training step", ylabel="validation success (seed 1)", ylim=(-0.02, 1.02), title="closed loop"
     )
     ax0.legend(fontsize=8)
     ax1.plot([r["step"] for r in logs], [r["loss"] for r in logs], label="loss")
@@ -288,16 +445,17 @@ def results_table(final: dict) -> str:
 
     lines = [
         f"| task | {head('main', 'success, chunk')} | Wilson 95% | mean steps to success "
-        f"| {head('receding', 'receding k=2')} | {head('ensemble', 'ensemble')} | {head('blank', 'blank image')} |",
-        "|---|---|---|---|---|---|---|",
+        f"| {head('last', 'last checkpoint')} | {head('receding', 'receding k=2')} "
+        f"| {head('ensemble', 'ensemble')} | {head('blank', 'blank image')} |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for task, r in final["main"]["tasks"].items():
         lo, hi = r["ci95"]
         steps = "-" if r["mean_steps_to_success"] is None else f"{r['mean_steps_to_success']:.0f}"
         lines.append(
             f"| {task} | {r['successes']}/{r['episodes']} = {r['success_rate']:.2f} | [{lo:.2f}, {hi:.2f}] | {steps} "
-            f"| {_rate(final.get('receding'), task)} | {_rate(final.get('ensemble'), task)} "
-            f"| {_rate(final.get('blank'), task)} |"
+            f"| {_rate(final.get('last'), task)} | {_rate(final.get('receding'), task)} "
+            f"| {_rate(final.get('ensemble'), task)} | {_rate(final.get('blank'), task)} |"
         )
     return "\n".join(lines)
 
@@ -359,9 +517,22 @@ def measured_budget(work: Path, train_dir: Path) -> dict:
     return out
 
 
-def stage_export(work: Path, policy: Path, final: dict, export: Path, budget: dict) -> Path:
-    import shutil
+def selection_text(work: Path) -> str:
+    """One sentence: which candidate was shipped and its validation (seed 1) success per task."""
+    selection = work / "curve" / "selection.json"
+    if not selection.exists():
+        return "Shipped: the last checkpoint (no validation curve was run)."
+    chosen = json.loads(selection.read_text())
+    points = json.loads((work / "curve" / "curve.json").read_text())
+    n = len(points)
+    scores = ", ".join(f"{t} {v:.2f}" for t, v in chosen["success"].items())
+    return (
+        f"Shipped: `{Path(chosen['folder']).name}` ({chosen['kind']}, step {chosen['step']}), chosen among {n} "
+        f"candidates on validation configurations of seed {CURVE_SEED} ({chosen['rule']}): {scores}."
+    )
 
+
+def stage_export(work: Path, policy: Path, final: dict, export: Path, budget: dict) -> Path:
     from transformers import AutoModel, AutoProcessor
 
     from ..hub import save_hub_folder
@@ -378,6 +549,7 @@ def stage_export(work: Path, policy: Path, final: dict, export: Path, budget: di
         "executed-action noise (clean expert labels), MT1 train configurations "
         f"of seed {COLLECT['seed']}, {COLLECT['camera']} camera, workspace crop {COLLECT['crop']} resized to "
         f"{COLLECT['image_size']} px, metric depth + per-frame K. Budget: {json.dumps(budget)}.\n\n"
+        f"{selection_text(work)}\n\n"
         f"Held-out success (MT1 held-out configurations of seed {FINAL_SEED}, {COLLECT['max_steps']} steps, "
         "Wilson 95% intervals; `spatialvla-eval --policy examples/metaworld_policy --tasks ... --episodes 50`):\n\n"
         f"{table}\n\n{summary_text(final)}\n\n![learning curve](learning_curve.png)\n"
@@ -426,8 +598,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-steps", type=int, default=12000, help="training steps (batch 32)")
     p.add_argument("--seed", type=int, default=0, help="training seed")
     p.add_argument("--threads", type=int, default=2, help="OMP threads of the training process")
-    p.add_argument("--curve-episodes", type=int, default=6, help="held-out episodes per task and checkpoint")
-    p.add_argument("--curve-every", type=int, default=3000, help="evaluate checkpoints at multiples of this")
+    p.add_argument(
+        "--curve-episodes", type=int, default=10, help="validation (seed 1) episodes per task and candidate"
+    )
+    p.add_argument("--curve-every", type=int, default=2000, help="evaluate checkpoints at multiples of this")
+    p.add_argument(
+        "--average-last",
+        type=int,
+        default=4,
+        help="also evaluate the weight average of the last N saved checkpoints (< 2: none)",
+    )
+    p.add_argument("--eval-jobs", type=int, default=2, help="evaluation processes at a time (1 thread each)")
     p.add_argument("--final-episodes", type=int, default=50, help="held-out episodes per task, final model")
     p.add_argument(
         "--compare-episodes", type=int, default=20, help="per task, for the other chunk executions"
@@ -435,9 +616,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--final-runs",
         nargs="+",
-        default=["main", "blank", "receding"],
+        default=["main", "last", "blank", "receding"],
         choices=list(FINAL_FOLDERS),
-        help="main: the shipped setting; blank: the vision check; receding / ensemble: chunk-execution comparisons",
+        help="main: the shipped setting; last: the last checkpoint, shipped setting; blank: the vision check; "
+        "receding / ensemble: chunk-execution comparisons",
     )
     p.add_argument("--export", default=str(DEFAULT_EXPORT), help="Hub folder to write")
     p.add_argument(
@@ -459,20 +641,27 @@ def main(argv: list[str] | None = None) -> int:
         elif stage == "train":
             train_dir = stage_train(work, data, args.max_steps, args.seed, args.threads)
         elif stage == "curve":
-            points = stage_curve(work, train_dir, args.curve_episodes, args.curve_every)
+            points = stage_curve(
+                work, train_dir, args.curve_episodes, args.curve_every, args.average_last, args.eval_jobs
+            )
             plot_learning_curve(work, train_dir, points, work / "learning_curve.png")
         elif stage == "final":
+            policy, last = selected_policy(work, train_dir), checkpoints(train_dir)[-1]
             stage_final(
-                work, checkpoints(train_dir)[-1], args.final_episodes, args.compare_episodes, args.final_runs
+                work,
+                policy,
+                last,
+                args.final_episodes,
+                args.compare_episodes,
+                args.final_runs,
+                args.eval_jobs,
             )
         elif stage == "export":
             reports = {k: work / "final" / f / "report.json" for k, f in FINAL_FOLDERS.items()}
             final = {k: json.loads(p.read_text()) for k, p in reports.items() if p.exists()}
             budget = measured_budget(work, train_dir)
-            export = stage_export(work, checkpoints(train_dir)[-1], final, Path(args.export), budget)
+            export = stage_export(work, selected_policy(work, train_dir), final, Path(args.export), budget)
             if (work / "learning_curve.png").exists():
-                import shutil
-
                 shutil.copy(work / "learning_curve.png", export / "learning_curve.png")
         timing[f"{stage}_s"] = round(timing.get(f"{stage}_s", 0) + time.perf_counter() - t0, 1)
         timing_path.write_text(json.dumps(timing, indent=2))

@@ -1,0 +1,122 @@
+"""The shipped policy's reproduction script: checkpoint averaging and validation-seed selection."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file, save_file
+
+from spatialvla.examples.train_metaworld import (
+    SELECT_TARGET,
+    average_checkpoints,
+    curve_candidates,
+    select_candidate,
+)
+
+
+def _point(step: int, success: dict[str, float], kind: str = "checkpoint") -> dict:
+    return {
+        "kind": kind,
+        "step": step,
+        "folder": f"/runs/{kind}-{step}",
+        "success": success,
+        "mean_success": sum(success.values()) / len(success),
+    }
+
+
+def test_selection_counts_tasks_at_target_before_the_mean():
+    three_at_bar = _point(6000, {"a": 0.8, "b": 0.9, "c": 0.8, "d": 0.0})  # mean 0.625
+    two_high = _point(12000, {"a": 1.0, "b": 1.0, "c": 0.7, "d": 0.7})  # mean 0.85, higher
+    assert select_candidate([two_high, three_at_bar]) is three_at_bar
+    assert SELECT_TARGET == 0.8  # the issue's bar; the 0.8 entries above count as at the bar
+
+
+def test_selection_ties_go_to_the_mean_then_the_later_step_then_a_plain_checkpoint():
+    low = _point(4000, {"a": 0.9, "b": 0.1})
+    high = _point(2000, {"a": 0.9, "b": 0.3})
+    assert select_candidate([low, high]) is high
+    early, late = _point(2000, {"a": 0.9, "b": 0.3}), _point(8000, {"a": 0.9, "b": 0.3})
+    assert select_candidate([late, early]) is late
+    plain, avg = _point(8000, {"a": 0.9, "b": 0.3}), _point(8000, {"a": 0.9, "b": 0.3}, kind="average")
+    assert select_candidate([avg, plain]) is plain
+    assert select_candidate([plain, avg]) is plain
+
+
+def test_selection_without_candidates_says_which_stage_is_missing():
+    with pytest.raises(ValueError, match="curve stage"):
+        select_candidate([])
+
+
+def _fake_checkpoint(train_dir: Path, step: int, seed: int) -> Path:
+    """A checkpoint folder holding a model.safetensors of random float and integer tensors, and the
+    side files a Trainer checkpoint has."""
+    folder = train_dir / f"checkpoint-{step}"
+    folder.mkdir(parents=True)
+    g = torch.Generator().manual_seed(seed)
+    tensors = {
+        "w": torch.randn(3, 4, generator=g),
+        "h": torch.randn(5, generator=g).to(torch.bfloat16),
+        "index": torch.randint(0, 100, (6,), generator=g),
+    }
+    save_file(tensors, str(folder / "model.safetensors"))
+    (folder / "config.json").write_text(json.dumps({"step": step}))
+    (folder / "optimizer.pt").write_bytes(b"not needed")
+    return folder
+
+
+def test_candidates_are_the_multiples_the_last_and_the_average_of_the_last_saves(tmp_path):
+    train_dir = tmp_path / "train"
+    folders = [_fake_checkpoint(train_dir, step, seed=step) for step in (1000, 2000, 3000, 4000, 5000)]
+    (train_dir / "checkpoint-5000-tmp").mkdir()  # not a checkpoint-N folder
+    candidates = curve_candidates(tmp_path, train_dir, every=2000, average_last=3)
+    assert [(kind, step) for kind, step, _ in candidates] == [
+        ("checkpoint", 2000),
+        ("checkpoint", 4000),
+        ("checkpoint", 5000),
+        ("average", 5000),
+    ]
+    avg_dir = candidates[-1][2]
+    assert avg_dir.name == "average-3000-5000"
+    states = [load_file(str(f / "model.safetensors")) for f in folders[-3:]]
+    avg = load_file(str(avg_dir / "model.safetensors"))
+    torch.testing.assert_close(avg["w"], (states[0]["w"] + states[1]["w"] + states[2]["w"]) / 3)
+    expected_h = torch.stack([st["h"].float() for st in states]).mean(0).to(torch.bfloat16)
+    assert avg["h"].dtype == torch.bfloat16 and torch.equal(avg["h"], expected_h)
+    assert torch.equal(avg["index"], states[-1]["index"])  # integers are not averaged
+    assert json.loads((avg_dir / "config.json").read_text()) == {"step": 5000}
+    assert not (avg_dir / "optimizer.pt").exists()
+    assert json.loads((avg_dir / "averaged_from.json").read_text()) == [f.name for f in folders[-3:]]
+    assert [k for k, _, _ in curve_candidates(tmp_path, train_dir, every=2000, average_last=1)] == [
+        "checkpoint"
+    ] * 3
+
+
+def test_averaging_checkpoints_with_other_tensors_is_refused(tmp_path):
+    a = _fake_checkpoint(tmp_path, 1000, seed=0)
+    b = tmp_path / "checkpoint-2000"
+    b.mkdir()
+    save_file({"w": torch.zeros(3, 5), "h": torch.zeros(5), "index": torch.zeros(6, dtype=torch.long)},
+              str(b / "model.safetensors"))  # fmt: skip
+    with pytest.raises(ValueError, match="other tensors"):
+        average_checkpoints([a, b], tmp_path / "avg")
+    with pytest.raises(FileNotFoundError, match="train stage"):
+        curve_candidates(tmp_path, tmp_path / "empty", every=1000, average_last=2)
+
+
+def test_average_of_two_saved_models_loads_and_holds_the_mean_weights(tmp_path, tiny_model_factory):
+    from spatialvla.modeling_spatialvla import SpatialVLAForConditionalGeneration
+
+    models = [tiny_model_factory(seed=s) for s in (0, 1)]
+    folders = []
+    for step, model in zip((1000, 2000), models):
+        folders.append(tmp_path / f"checkpoint-{step}")
+        model.save_pretrained(folders[-1])
+    out = average_checkpoints(folders, tmp_path / "avg")
+    loaded = SpatialVLAForConditionalGeneration.from_pretrained(out).state_dict()
+    first, second = (m.state_dict() for m in models)
+    assert set(loaded) == set(first)
+    for key, value in loaded.items():
+        torch.testing.assert_close(value, (first[key] + second[key]) / 2, msg=key)
