@@ -411,7 +411,10 @@ def plot_learning_curve(work: Path, train_dir: Path, points: list[dict], path: P
         chosen = json.loads(selection.read_text())
         ax0.axvline(chosen["step"], color="grey", lw=0.8, ls=":")
         ax0.annotate(
-            f"shipped: {Path(chosen['folder']).name}", (chosen["step"], 0.02), fontsize=7, ha="right"
+            f"chosen on validation: {Path(chosen['folder']).name}",
+            (chosen["step"], 0.02),
+            fontsize=7,
+            ha="right",
         )
     ax0.set(
         xlabel="training step", ylabel="validation success (seed 1)", ylim=(-0.02, 1.02), title="closed loop"

@@ -1,6 +1,6 @@
 """Is the shipped policy's reproduction deterministic? Two cheap checks against a finished run.
 
-    python scripts/check_reproducible.py --workdir runs/metaworld [--episodes 2] [--steps 50]
+    python scripts/check_reproducible.py --workdir runs/metaworld [--episodes 2] [--steps 50] [--threads 2]
 
 1. Collection: the first ``--episodes`` demos of every task, collected again from nothing with the
    reproduction script's settings, equal the run's dataset (actions, states, depth, K) bit for bit.
@@ -58,7 +58,7 @@ def check_collection(work: Path, episodes: int) -> dict:
     return {"episodes_compared": len(equal), "all_equal": all(equal.values()), "per_episode": equal}
 
 
-def check_training(work: Path, steps: int) -> dict:
+def check_training(work: Path, steps: int, threads: int) -> dict:
     from spatialvla.examples.train_metaworld import train_argv
 
     state = json.loads(sorted((work / "train").glob("checkpoint-*/trainer_state.json"),
@@ -68,7 +68,7 @@ def check_training(work: Path, steps: int) -> dict:
         argv = train_argv(work / "data", Path(tmp) / "train", state["max_steps"], 0)
         proc = subprocess.Popen(
             [sys.executable, "-m", "spatialvla.train.pretrain", *argv, "--disable_tqdm", "true"],
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"},
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env={**os.environ, "OMP_NUM_THREADS": str(threads)},
         )  # fmt: skip
         again: dict[int, float] = {}
         logged = 0
@@ -94,13 +94,14 @@ def main(argv=None) -> int:
     p.add_argument("--episodes", type=int, default=2)
     p.add_argument("--steps", type=int, default=50)
     p.add_argument("--skip", choices=["collection", "training"], default=None)
+    p.add_argument("--threads", type=int, default=2, help="OMP threads of the training (the run's: 2)")
     args = p.parse_args(argv)
     work = Path(args.workdir).resolve()
     out = {}
     if args.skip != "collection":
         out["collection"] = check_collection(work, args.episodes)
     if args.skip != "training":
-        out["training"] = check_training(work, args.steps)
+        out["training"] = check_training(work, args.steps, args.threads)
     print(json.dumps(out, indent=1))
     return 0
 
