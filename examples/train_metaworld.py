@@ -153,9 +153,14 @@ def stage_train(work: Path, data: Path, max_steps: int, seed: int, threads: int)
     return out
 
 
+def _step(ckpt: Path) -> int:
+    """N of a ``checkpoint-N`` folder."""
+    return int(ckpt.name.split("-")[1])
+
+
 def checkpoints(train_dir: Path) -> list[Path]:
     found = [p for p in train_dir.glob("checkpoint-*") if re.fullmatch(r"checkpoint-\d+", p.name)]
-    return sorted(found, key=lambda p: int(p.name.split("-")[1]))
+    return sorted(found, key=_step)
 
 
 def demo_counts() -> dict[str, int]:
@@ -284,10 +289,6 @@ def select_candidate(points: list[dict], target: float = SELECT_TARGET) -> dict:
     return max(points, key=score)
 
 
-def _step(ckpt: Path) -> int:
-    return int(ckpt.name.split("-")[1])
-
-
 def curve_candidates(
     work: Path, train_dir: Path, every: int, average_last: int
 ) -> list[tuple[str, int, Path]]:
@@ -340,11 +341,17 @@ def stage_curve(
     return points
 
 
-def selected_policy(work: Path, train_dir: Path) -> Path:
-    """The candidate ``stage_curve`` chose (``curve/selection.json``), else the last checkpoint."""
+def read_selection(work: Path) -> dict | None:
+    """``curve/selection.json`` (the candidate ``stage_curve`` chose), or None before the curve stage."""
     selection = work / "curve" / "selection.json"
-    if selection.exists():
-        return Path(json.loads(selection.read_text())["folder"])
+    return json.loads(selection.read_text()) if selection.exists() else None
+
+
+def selected_policy(work: Path, train_dir: Path) -> Path:
+    """The candidate ``stage_curve`` chose, else the last checkpoint."""
+    chosen = read_selection(work)
+    if chosen is not None:
+        return Path(chosen["folder"])
     print("no curve/selection.json (curve stage not run): using the last checkpoint")
     return checkpoints(train_dir)[-1]
 
@@ -396,19 +403,19 @@ def plot_learning_curve(work: Path, train_dir: Path, points: list[dict], path: P
     logs = [r for r in state["log_history"] if "loss" in r]
     fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(11, 4))
     plain = [p for p in points if p.get("kind", "checkpoint") == "checkpoint"]
+    averages = [p for p in points if p.get("kind") == "average"]
     steps = [p["step"] for p in plain]
     for task in TASKS:
         (line,) = ax0.plot(steps, [p["success"][task] for p in plain], marker="o", label=task)
-        for avg in (p for p in points if p.get("kind") == "average"):
+        for avg in averages:
             ax0.plot([avg["step"]], [avg["success"][task]], marker="*", ms=11, color=line.get_color())
     ax0.plot(steps, [p["mean_success"] for p in plain], "k--", lw=2, label="mean")
-    for avg in (p for p in points if p.get("kind") == "average"):
+    for avg in averages:
         ax0.plot(
             [avg["step"]], [avg["mean_success"]], "k*", ms=13, label=f"{Path(avg['folder']).name} (stars)"
         )
-    selection = work / "curve" / "selection.json"
-    if selection.exists():
-        chosen = json.loads(selection.read_text())
+    chosen = read_selection(work)
+    if chosen is not None:
         ax0.axvline(chosen["step"], color="grey", lw=0.8, ls=":")
         ax0.annotate(
             f"chosen on validation: {Path(chosen['folder']).name}",
@@ -522,10 +529,9 @@ def measured_budget(work: Path, train_dir: Path) -> dict:
 
 def selection_text(work: Path) -> str:
     """One sentence: which candidate was shipped and its validation (seed 1) success per task."""
-    selection = work / "curve" / "selection.json"
-    if not selection.exists():
+    chosen = read_selection(work)
+    if chosen is None:
         return "Shipped: the last checkpoint (no validation curve was run)."
-    chosen = json.loads(selection.read_text())
     points = json.loads((work / "curve" / "curve.json").read_text())
     n = len(points)
     scores = ", ".join(f"{t} {v:.2f}" for t, v in chosen["success"].items())

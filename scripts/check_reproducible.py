@@ -59,10 +59,9 @@ def check_collection(work: Path, episodes: int) -> dict:
 
 
 def check_training(work: Path, steps: int, threads: int) -> dict:
-    from spatialvla.examples.train_metaworld import train_argv
+    from spatialvla.examples.train_metaworld import checkpoints, train_argv
 
-    state = json.loads(sorted((work / "train").glob("checkpoint-*/trainer_state.json"),
-                              key=lambda p: int(p.parent.name.split("-")[1]))[-1].read_text())  # fmt: skip
+    state = json.loads((checkpoints(work / "train")[-1] / "trainer_state.json").read_text())
     reference = {r["step"]: r["loss"] for r in state["log_history"] if "loss" in r and r["step"] <= steps}
     with tempfile.TemporaryDirectory() as tmp:
         argv = train_argv(work / "data", Path(tmp) / "train", state["max_steps"], 0)
