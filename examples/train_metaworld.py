@@ -5,12 +5,13 @@
 Stages (each resumable; re-running the command continues where it stopped):
 
 1. ``collect``: scripted-expert demos with ``spatialvla-collect`` (train split of seed 0).
-2. ``train``: ``spatialvla.train.pretrain --preset metaworld`` from scratch, ``--resume_from_checkpoint last``.
-3. ``curve``: the checkpoints at multiples of ``--curve-every`` steps, plus the uniform weight average of
-   the last ``--average-last`` saved checkpoints, closed-loop on held-out configurations of seed 1
-   (``--curve-episodes`` per task). Seed 1 is the validation seed: the shipped candidate is chosen on it
-   (most tasks at >= 80%, then the higher mean success, then the later step; ``curve/selection.json``),
-   so selection never looks at the final test configurations.
+2. ``train``: ``spatialvla.train.pretrain --preset metaworld`` from scratch, one run per training seed
+   (``--seeds``; the shipped recipe has one, seed 0) side by side, ``--resume_from_checkpoint last``.
+3. ``curve``: every seed's checkpoints at multiples of ``--curve-every`` steps, plus the uniform weight
+   average of its last ``--average-last`` saved checkpoints, closed-loop on held-out configurations of
+   seed 1 (``--curve-episodes`` per task). Seed 1 is the validation seed: the shipped candidate is chosen on
+   it among all seeds' candidates (most tasks at >= 80%, then the higher mean success, then the later
+   step; ``curve/selection.json``), so selection never looks at the final test configurations.
 4. ``final``: the chosen candidate on ``--final-episodes`` held-out configurations of seed 0, the vision
    check (``--blank-image``) on reach and push, the chunk-execution comparison, and the last plain
    checkpoint on the same episodes (what the run gives without selection).
@@ -64,6 +65,8 @@ SELECT_RULE = (
     "then a plain checkpoint over an average"
 )
 DATASET_KEY = "metaworld"
+# training seeds of the shipped recipe; several (--seeds 0 1) train side by side, the 2 cores shared
+SEEDS = (0,)
 
 
 def train_argv(data: Path, out: Path, max_steps: int, seed: int) -> list[str]:
@@ -118,17 +121,19 @@ def collect_dataset(
     camera: str,
     crop: tuple[float, float, float, float] | None,
     action_scale_m: float | None = None,
+    action_noise_m: float | None = None,
 ) -> Path:
-    """``spatialvla-collect`` into ``out`` with the shipped recipe's noise, workers, seed, image size and
-    episode limit (skipped when ``out`` already holds a dataset). ``action_scale_m``: the robot's largest
-    step (None: MetaWorld's)."""
+    """``spatialvla-collect`` into ``out`` with the shipped recipe's workers, seed, image size and episode
+    limit (skipped when ``out`` already holds a dataset). ``action_scale_m``: the robot's largest step
+    (None: MetaWorld's); ``action_noise_m``: executed-action noise (None: the recipe's)."""
     if (out / "meta" / "info.json").exists():
         print(f"collect: {out} exists, skipped")
         return out
     c = COLLECT
+    noise_m = c["action_noise_m"] if action_noise_m is None else action_noise_m
     argv = [
         sys.executable, "-m", "spatialvla.sim.collect", "--tasks", *tasks, "--episodes", *episodes,
-        "--action-noise-m", str(c["action_noise_m"]), "--workers", str(c["workers"]), "--seed", str(c["seed"]),
+        "--action-noise-m", str(noise_m), "--workers", str(c["workers"]), "--seed", str(c["seed"]),
         "--image-size", str(c["image_size"]), "--camera", camera, "--max-steps", str(c["max_steps"]),
         "--out", str(out), "--overwrite",
     ]  # fmt: skip
@@ -140,17 +145,46 @@ def collect_dataset(
     return out
 
 
-def stage_collect(work: Path) -> Path:
-    return collect_dataset(work / "data", TASKS, COLLECT["episodes"], COLLECT["camera"], COLLECT["crop"])
-
-
-def stage_train(work: Path, data: Path, max_steps: int, seed: int, threads: int) -> Path:
-    out = work / "train"
-    _run(
-        [sys.executable, "-m", "spatialvla.train.pretrain", *train_argv(data, out, max_steps, seed)],
-        env={"OMP_NUM_THREADS": str(threads)},
+def stage_collect(work: Path, action_noise_m: float | None = None) -> Path:
+    return collect_dataset(
+        work / "data",
+        TASKS,
+        COLLECT["episodes"],
+        COLLECT["camera"],
+        COLLECT["crop"],
+        action_noise_m=action_noise_m,
     )
-    return out
+
+
+def train_dirs(work: Path, seeds: list[int]) -> dict[int, Path]:
+    """{seed: training output folder}: ``train`` for the first seed (the single-seed layout), ``train-seedS``
+    for the others."""
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise ValueError(f"--seeds must be distinct training seeds, got {seeds}")
+    return {s: work / ("train" if i == 0 else f"train-seed{s}") for i, s in enumerate(seeds)}
+
+
+def stage_train(work: Path, data: Path, max_steps: int, seeds: list[int], threads: int) -> dict[int, Path]:
+    """One ``spatialvla.train.pretrain`` run per seed, all at once with ``threads`` OMP threads each (a
+    single seed streams its log; several write ``<folder>.log`` each). Raises naming the failed seeds."""
+    dirs = train_dirs(work, seeds)
+    argvs = {s: [sys.executable, "-m", "spatialvla.train.pretrain", *train_argv(data, d, max_steps, s)]
+             for s, d in dirs.items()}  # fmt: skip
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
+    if len(seeds) == 1:
+        _run(argvs[seeds[0]], env=env)
+        return dirs
+    procs = {}
+    for s, argv in argvs.items():
+        log = dirs[s].with_name(dirs[s].name + ".log")
+        print("+", " ".join(argv), f"> {log}", flush=True)
+        with open(log, "a") as fh:
+            procs[s] = subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, env=env)
+    failed = [s for s, proc in procs.items() if proc.wait() != 0]
+    if failed:
+        logs = ", ".join(str(dirs[s].with_name(dirs[s].name + ".log")) for s in failed)
+        raise RuntimeError(f"training failed for seeds {failed}; see {logs}")
+    return dirs
 
 
 def _step(ckpt: Path) -> int:
@@ -290,47 +324,65 @@ def select_candidate(points: list[dict], target: float = SELECT_TARGET) -> dict:
 
 
 def curve_candidates(
-    work: Path, train_dir: Path, every: int, average_last: int
+    work: Path, train_dir: Path, every: int, average_last: int, prefix: str = ""
 ) -> list[tuple[str, int, Path]]:
     """``(kind, step, folder)``: the checkpoints at multiples of ``every`` steps and the last one
     (``"checkpoint"``), and the average of the last ``average_last`` saved checkpoints (``"average"``, at
-    the last step; none when ``average_last < 2``)."""
+    the last step, in ``work/averaged/<prefix>average-A-B``; none when ``average_last < 2``)."""
     ckpts = checkpoints(train_dir)
     if not ckpts:
         raise FileNotFoundError(f"no checkpoint-N folders in {train_dir} (run the train stage first)")
     out = [("checkpoint", _step(c), c) for c in ckpts if _step(c) % every == 0 or c == ckpts[-1]]
     if average_last >= 2:
         tail = ckpts[-average_last:]
-        name = f"average-{_step(tail[0])}-{_step(tail[-1])}"
+        name = f"{prefix}average-{_step(tail[0])}-{_step(tail[-1])}"
         out.append(("average", _step(tail[-1]), average_checkpoints(tail, work / "averaged" / name)))
     return out
 
 
+def seed_prefix(seed: int, seeds: list[int]) -> str:
+    """Name prefix of a seed's candidates: none for the first seed (the single-seed names), else ``seedS-``."""
+    return "" if seed == seeds[0] else f"seed{seed}-"
+
+
+def candidate_label(prefix: str, folder: Path) -> str:
+    """A candidate's name across seeds (its evaluation folder under ``curve/``): ``prefix`` + folder name."""
+    return folder.name if folder.name.startswith(prefix) else prefix + folder.name
+
+
 def stage_curve(
-    work: Path, train_dir: Path, episodes: int, every: int, average_last: int, jobs: int
+    work: Path, dirs: dict[int, Path], episodes: int, every: int, average_last: int, jobs: int
 ) -> list[dict]:
-    """The candidates (``curve_candidates``) on held-out configurations of seed 1, ``jobs`` evaluations at
-    a time; writes ``curve/curve.json`` and ``curve/selection.json`` (``select_candidate``'s choice)."""
-    candidates = curve_candidates(work, train_dir, every, average_last)
+    """Every seed's candidates (``curve_candidates``; ``dirs``: {seed: training folder}) on held-out
+    configurations of seed 1, ``jobs`` evaluations at a time; writes ``curve/curve.json`` and
+    ``curve/selection.json`` (``select_candidate``'s choice among all seeds' candidates)."""
+    seeds = list(dirs)
+    candidates = [
+        (seed, seed_prefix(seed, seeds), *c)
+        for seed, d in dirs.items()
+        for c in curve_candidates(work, d, every, average_last, seed_prefix(seed, seeds))
+    ]
     extra = ("--videos", "0", "--quiet")
-    for _, _, folder in candidates:
+    for *_, folder in candidates:
         write_camera(folder)
+    outs = [work / "curve" / candidate_label(pre, folder) for _, pre, _, _, folder in candidates]
     reports = parallel(
         jobs,
         [
-            (lambda f=folder: cached_eval(f, TASKS, episodes, CURVE_SEED, work / "curve" / f.name, *extra))
-            for _, _, folder in candidates
+            (lambda f=folder, o=out: cached_eval(f, TASKS, episodes, CURVE_SEED, o, *extra))
+            for (*_, folder), out in zip(candidates, outs)
         ],
     )
     points = [
         {
             "kind": kind,
             "step": step,
+            "seed": seed,
             "folder": str(folder),
             "success": {t: r["success_rate"] for t, r in rep["tasks"].items()},
             "mean_success": rep["mean_success_rate"],
         }
-        for (kind, step, folder), rep in zip(candidates, reports)
+        for (seed, _, kind, step, folder), rep in zip(candidates, reports)
     ]
     (work / "curve" / "curve.json").write_text(json.dumps(points, indent=2))
     chosen = select_candidate(points)
@@ -389,8 +441,9 @@ def stage_final(
     return dict(zip(names, parallel(jobs, calls)))
 
 
-def plot_learning_curve(work: Path, train_dir: Path, points: list[dict], path: Path) -> Path | None:
-    """Closed-loop success per task vs step, and training loss / action-token accuracy."""
+def plot_learning_curve(work: Path, dirs: dict[int, Path], points: list[dict], path: Path) -> Path | None:
+    """Closed-loop success per task vs step (the chosen seed's run; the mean success of every other seed
+    dashed), and training loss / action-token accuracy of every seed (``dirs``: {seed: training folder})."""
     try:
         import matplotlib
 
@@ -399,40 +452,50 @@ def plot_learning_curve(work: Path, train_dir: Path, points: list[dict], path: P
     except ImportError:
         print("plot skipped: matplotlib is not installed (pip install matplotlib)")
         return None
-    state = json.loads((checkpoints(train_dir)[-1] / "trainer_state.json").read_text())
-    logs = [r for r in state["log_history"] if "loss" in r]
+    seeds = list(dirs)
+    chosen = read_selection(work)
+    shown = chosen.get("seed", seeds[0]) if chosen else seeds[0]
     fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(11, 4))
-    plain = [p for p in points if p.get("kind", "checkpoint") == "checkpoint"]
-    averages = [p for p in points if p.get("kind") == "average"]
+    of_seed = [p for p in points if p.get("seed", seeds[0]) == shown]
+    plain = [p for p in of_seed if p.get("kind", "checkpoint") == "checkpoint"]
+    averages = [p for p in of_seed if p.get("kind") == "average"]
     steps = [p["step"] for p in plain]
-    for task in TASKS:
+    for task in plain[0]["success"] if plain else []:
         (line,) = ax0.plot(steps, [p["success"][task] for p in plain], marker="o", label=task)
         for avg in averages:
             ax0.plot([avg["step"]], [avg["success"][task]], marker="*", ms=11, color=line.get_color())
-    ax0.plot(steps, [p["mean_success"] for p in plain], "k--", lw=2, label="mean")
+    mean_label = "mean" if len(seeds) == 1 else f"mean, training seed {shown}"
+    ax0.plot(steps, [p["mean_success"] for p in plain], "k--", lw=2, label=mean_label)
     for avg in averages:
         ax0.plot(
             [avg["step"]], [avg["mean_success"]], "k*", ms=13, label=f"{Path(avg['folder']).name} (stars)"
         )
-    chosen = read_selection(work)
+    for seed in seeds:
+        other = [
+            p
+            for p in points
+            if p.get("seed", seeds[0]) == seed and p.get("kind", "checkpoint") == "checkpoint"
+        ]
+        if seed != shown and other:
+            ax0.plot([p["step"] for p in other], [p["mean_success"] for p in other], ls="--", color="grey",
+                     lw=1.5, label=f"mean, training seed {seed}")  # fmt: skip
     if chosen is not None:
+        name = Path(chosen["folder"]).name + ("" if len(seeds) == 1 else f" of seed {shown}")
         ax0.axvline(chosen["step"], color="grey", lw=0.8, ls=":")
-        ax0.annotate(
-            f"chosen on validation: {Path(chosen['folder']).name}",
-            (chosen["step"], 0.02),
-            fontsize=7,
-            ha="right",
-        )
+        ax0.annotate(f"chosen on validation: {name}", (chosen["step"], 0.02), fontsize=7, ha="right")
     ax0.set(
         xlabel="training step", ylabel="validation success (seed 1)", ylim=(-0.02, 1.02), title="closed loop"
     )
     ax0.legend(fontsize=8)
-    ax1.plot([r["step"] for r in logs], [r["loss"] for r in logs], label="loss")
-    ax1.set(xlabel="training step", ylabel="loss", yscale="log", title="training")
     twin = ax1.twinx()
-    twin.plot(
-        [r["step"] for r in logs], [float(r["action_accuracy"]) for r in logs], "g", label="action accuracy"
-    )
+    for seed, d in dirs.items():
+        state = json.loads((checkpoints(d)[-1] / "trainer_state.json").read_text())
+        logs = [r for r in state["log_history"] if "loss" in r]
+        suffix = "" if len(seeds) == 1 else f", seed {seed}"
+        ax1.plot([r["step"] for r in logs], [r["loss"] for r in logs], lw=1, label=f"loss{suffix}")
+        twin.plot([r["step"] for r in logs], [float(r["action_accuracy"]) for r in logs], "g", lw=1,
+                  alpha=1.0 if seed == shown else 0.5, label=f"action accuracy{suffix}")  # fmt: skip
+    ax1.set(xlabel="training step", ylabel="loss", yscale="log", title="training")
     twin.set(ylabel="action-token accuracy", ylim=(0, 1))
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -514,16 +577,19 @@ def _first_n_successes(report: dict, task: str, n: int) -> int:
     return int(sum(bool(s) for s in report["tasks"][task]["episode_success"][:n]))
 
 
-def measured_budget(work: Path, train_dir: Path) -> dict:
-    """Seconds spent collecting (``meta/collect.json``) and training (the Trainer's ``train_runtime``)."""
+def measured_budget(work: Path, dirs: dict[int, Path]) -> dict:
+    """Seconds spent collecting (``meta/collect.json``) and training (the Trainer's ``train_runtime``; the
+    longest seed's, since the seeds train at the same time), and the number of training seeds."""
     out = {}
     collect = work / "data" / "meta" / "collect.json"
     if collect.exists():
         c = json.loads(collect.read_text())
         out.update(collect_s=c["seconds"], frames=c["frames"])
-    log = train_dir / "train_results.json"  # written by the Trainer at the end (runtime of this invocation)
-    if log.exists():
-        out.update(train_s=json.loads(log.read_text()).get("train_runtime"))
+    # written by the Trainer at the end (runtime of its last invocation)
+    runtimes = [json.loads(log.read_text()).get("train_runtime") for d in dirs.values()
+                if (log := d / "train_results.json").exists()]  # fmt: skip
+    if runtimes:
+        out.update(train_s=max(runtimes), training_seeds=len(dirs))
     return out
 
 
@@ -535,10 +601,21 @@ def selection_text(work: Path) -> str:
     points = json.loads((work / "curve" / "curve.json").read_text())
     n = len(points)
     scores = ", ".join(f"{t} {v:.2f}" for t, v in chosen["success"].items())
+    seeds = sorted({p.get("seed", 0) for p in points})
+    of_seed = f" of training seed {chosen['seed']}" if len(seeds) > 1 else ""
+    among = f"{n} candidates" + (f" from training seeds {seeds}" if len(seeds) > 1 else "")
     return (
-        f"Shipped: `{Path(chosen['folder']).name}` ({chosen['kind']}, step {chosen['step']}), chosen among {n} "
-        f"candidates on validation configurations of seed {CURVE_SEED} ({chosen['rule']}): {scores}."
+        f"Shipped: `{Path(chosen['folder']).name}`{of_seed} ({chosen['kind']}, step {chosen['step']}), chosen "
+        f"among {among} on validation configurations of seed {CURVE_SEED} ({chosen['rule']}): {scores}."
     )
+
+
+def collected_noise_m(work: Path) -> float:
+    """The executed-action noise (metres/step) the run's data was collected with (``meta/collect.json``)."""
+    summary = work / "data" / "meta" / "collect.json"
+    if not summary.exists():
+        raise FileNotFoundError(f"{summary} is missing: run the collect stage first")
+    return float(json.loads(summary.read_text())["action_noise_m"])
 
 
 def stage_export(work: Path, policy: Path, final: dict, export: Path, budget: dict) -> Path:
@@ -554,7 +631,7 @@ def stage_export(work: Path, policy: Path, final: dict, export: Path, budget: di
     provenance = (
         "Trained from scratch on CPU by this repository's own scripts on MetaWorld scripted-expert demos:\n\n"
         "```bash\npython -m spatialvla.examples.train_metaworld --workdir runs/metaworld\n```\n\n"
-        f"Data: successful demos per task {demo_counts()} with {COLLECT['action_noise_m'] * 1000:g} mm/step "
+        f"Data: successful demos per task {demo_counts()} with {collected_noise_m(work) * 1000:g} mm/step "
         "executed-action noise (clean expert labels), MT1 train configurations "
         f"of seed {COLLECT['seed']}, {COLLECT['camera']} camera, workspace crop {COLLECT['crop']} resized to "
         f"{COLLECT['image_size']} px, metric depth + per-frame K. Budget: {json.dumps(budget)}.\n\n"
@@ -605,8 +682,22 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--workdir", default="runs/metaworld", help="data, checkpoints and evaluations go here")
     p.add_argument("--max-steps", type=int, default=12000, help="training steps (batch 32)")
-    p.add_argument("--seed", type=int, default=0, help="training seed")
-    p.add_argument("--threads", type=int, default=2, help="OMP threads of the training process")
+    p.add_argument(
+        "--seeds",
+        type=int,
+        nargs="+",
+        default=list(SEEDS),
+        help="training seeds, trained at the same time; the curve stage chooses among all their candidates",
+    )
+    p.add_argument(
+        "--threads", type=int, default=None, help="OMP threads per training process (default: 2 cores shared)"
+    )
+    p.add_argument(
+        "--action-noise-m",
+        type=float,
+        default=COLLECT["action_noise_m"],
+        help="collect: std (metres/step) of the executed-action noise (the stored expert action stays clean)",
+    )
     p.add_argument(
         "--curve-episodes", type=int, default=10, help="validation (seed 1) episodes per task and candidate"
     )
@@ -642,20 +733,22 @@ def main(argv: list[str] | None = None) -> int:
     work.mkdir(parents=True, exist_ok=True)
     timing_path = work / "timing.json"
     timing = json.loads(timing_path.read_text()) if timing_path.exists() else {}
-    data, train_dir = work / "data", work / "train"
+    threads = args.threads or max(1, 2 // len(args.seeds))
+    data, dirs = work / "data", train_dirs(work, args.seeds)
+    first_dir = dirs[args.seeds[0]]
     for stage in args.stages:
         t0 = time.perf_counter()
         if stage == "collect":
-            data = stage_collect(work)
+            data = stage_collect(work, args.action_noise_m)
         elif stage == "train":
-            train_dir = stage_train(work, data, args.max_steps, args.seed, args.threads)
+            dirs = stage_train(work, data, args.max_steps, args.seeds, threads)
         elif stage == "curve":
             points = stage_curve(
-                work, train_dir, args.curve_episodes, args.curve_every, args.average_last, args.eval_jobs
+                work, dirs, args.curve_episodes, args.curve_every, args.average_last, args.eval_jobs
             )
-            plot_learning_curve(work, train_dir, points, work / "learning_curve.png")
+            plot_learning_curve(work, dirs, points, work / "learning_curve.png")
         elif stage == "final":
-            policy, last = selected_policy(work, train_dir), checkpoints(train_dir)[-1]
+            policy, last = selected_policy(work, first_dir), checkpoints(first_dir)[-1]
             stage_final(
                 work,
                 policy,
@@ -668,8 +761,8 @@ def main(argv: list[str] | None = None) -> int:
         elif stage == "export":
             reports = {k: work / "final" / f / "report.json" for k, f in FINAL_FOLDERS.items()}
             final = {k: json.loads(p.read_text()) for k, p in reports.items() if p.exists()}
-            budget = measured_budget(work, train_dir)
-            export = stage_export(work, selected_policy(work, train_dir), final, Path(args.export), budget)
+            budget = measured_budget(work, dirs)
+            export = stage_export(work, selected_policy(work, first_dir), final, Path(args.export), budget)
             if (work / "learning_curve.png").exists():
                 shutil.copy(work / "learning_curve.png", export / "learning_curve.png")
         timing[f"{stage}_s"] = round(timing.get(f"{stage}_s", 0) + time.perf_counter() - t0, 1)

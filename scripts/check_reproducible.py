@@ -41,7 +41,7 @@ def _episode_columns(root: Path, keys: list[str]) -> dict[tuple[str, int], dict[
 
 
 def check_collection(work: Path, episodes: int) -> dict:
-    from spatialvla.examples.train_metaworld import COLLECT, TASKS
+    from spatialvla.examples.train_metaworld import COLLECT, TASKS, collected_noise_m
     from spatialvla.sim.collect import collect
 
     keys = ["action", "observation.state", "observation.depth", "observation.intrinsic"]
@@ -49,7 +49,7 @@ def check_collection(work: Path, episodes: int) -> dict:
         collect(
             TASKS, episodes, Path(tmp) / "data", seed=COLLECT["seed"], image_size=COLLECT["image_size"],
             camera=COLLECT["camera"], crop=COLLECT["crop"], max_steps=COLLECT["max_steps"], progress=False,
-            action_noise_m=COLLECT["action_noise_m"], workers=COLLECT["workers"],
+            action_noise_m=collected_noise_m(work), workers=COLLECT["workers"],
         )  # fmt: skip
         again = _episode_columns(Path(tmp) / "data", keys)
     original = _episode_columns(work / "data", keys)
@@ -93,8 +93,17 @@ def main(argv=None) -> int:
     p.add_argument("--episodes", type=int, default=2)
     p.add_argument("--steps", type=int, default=50)
     p.add_argument("--skip", choices=["collection", "training"], default=None)
-    p.add_argument("--threads", type=int, default=2, help="OMP threads of the training (the run's: 2)")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="OMP threads of the training (default: the recipe's per seed)",
+    )
     args = p.parse_args(argv)
+    if args.threads is None:
+        from spatialvla.examples.train_metaworld import SEEDS
+
+        args.threads = max(1, 2 // len(SEEDS))
     work = Path(args.workdir).resolve()
     out = {}
     if args.skip != "collection":

@@ -1,4 +1,5 @@
-"""The shipped policy's reproduction script: checkpoint averaging and validation-seed selection."""
+"""The shipped policy's reproduction script: training seeds, checkpoint averaging and validation-seed
+selection."""
 
 from __future__ import annotations
 
@@ -12,8 +13,15 @@ from safetensors.torch import load_file, save_file
 from spatialvla.examples.train_metaworld import (
     SELECT_TARGET,
     average_checkpoints,
+    candidate_label,
+    collected_noise_m,
     curve_candidates,
+    measured_budget,
+    plot_learning_curve,
+    seed_prefix,
     select_candidate,
+    selection_text,
+    train_dirs,
 )
 
 
@@ -120,3 +128,81 @@ def test_average_of_two_saved_models_loads_and_holds_the_mean_weights(tmp_path, 
     assert set(loaded) == set(first)
     for key, value in loaded.items():
         torch.testing.assert_close(value, (first[key] + second[key]) / 2, msg=key)
+
+
+def test_each_training_seed_gets_its_own_folder_and_the_first_keeps_the_single_seed_layout(tmp_path):
+    assert train_dirs(tmp_path, [0]) == {0: tmp_path / "train"}
+    assert train_dirs(tmp_path, [3, 0]) == {3: tmp_path / "train", 0: tmp_path / "train-seed0"}
+    for bad in ([], [1, 1]):
+        with pytest.raises(ValueError, match="distinct"):
+            train_dirs(tmp_path, bad)
+
+
+def test_candidates_of_two_seeds_never_share_a_name(tmp_path):
+    seeds = [0, 1]
+    labels = []
+    for seed, folder in train_dirs(tmp_path, seeds).items():
+        for step in (1000, 2000):
+            _fake_checkpoint(folder, step, seed=10 * seed + step)
+        pre = seed_prefix(seed, seeds)
+        labels += [candidate_label(pre, f) for *_, f in curve_candidates(tmp_path, folder, 1000, 2, pre)]
+    assert labels == [
+        "checkpoint-1000",
+        "checkpoint-2000",
+        "average-1000-2000",
+        "seed1-checkpoint-1000",
+        "seed1-checkpoint-2000",
+        "seed1-average-1000-2000",
+    ]
+    # the two seeds' averages are different folders holding different weights
+    a = load_file(str(tmp_path / "averaged" / "average-1000-2000" / "model.safetensors"))
+    b = load_file(str(tmp_path / "averaged" / "seed1-average-1000-2000" / "model.safetensors"))
+    assert not torch.equal(a["w"], b["w"])
+
+
+def _write_run(work: Path, seeds: list[int], runtimes: list[float]) -> dict[int, Path]:
+    """Trainer outputs of finished runs: train_results.json and a last checkpoint's trainer_state.json."""
+    dirs = train_dirs(work, seeds)
+    for (seed, folder), runtime in zip(dirs.items(), runtimes):
+        ckpt = folder / "checkpoint-2000"
+        ckpt.mkdir(parents=True)
+        logs = [{"step": s, "loss": 1.0 / s + seed, "action_accuracy": 0.5} for s in (1000, 2000)]
+        (ckpt / "trainer_state.json").write_text(json.dumps({"log_history": logs}))
+        (folder / "train_results.json").write_text(json.dumps({"train_runtime": runtime}))
+    return dirs
+
+
+def test_budget_counts_seeds_trained_side_by_side_once_and_reads_the_collected_noise(tmp_path):
+    dirs = _write_run(tmp_path, [0, 1], [3000.0, 3300.0])
+    meta = tmp_path / "data" / "meta"
+    meta.mkdir(parents=True)
+    (meta / "collect.json").write_text(json.dumps({"seconds": 900.0, "frames": 123, "action_noise_m": 0.005}))
+    assert measured_budget(tmp_path, dirs) == {
+        "collect_s": 900.0,
+        "frames": 123,
+        "train_s": 3300.0,
+        "training_seeds": 2,
+    }
+    assert collected_noise_m(tmp_path) == 0.005
+    with pytest.raises(FileNotFoundError, match="collect stage"):
+        collected_noise_m(tmp_path / "elsewhere")
+
+
+def test_two_seed_curve_names_the_chosen_seed_in_the_card_and_the_plot(tmp_path):
+    pytest.importorskip("matplotlib")
+    dirs = _write_run(tmp_path, [0, 1], [1.0, 1.0])
+    points = [
+        {**_point(step, {"a": 0.1 * step / 1000 + 0.5 * seed, "b": 0.2}), "seed": seed}
+        for seed in (0, 1)
+        for step in (1000, 2000)
+    ]
+    chosen = select_candidate(points)
+    assert (chosen["seed"], chosen["step"]) == (1, 2000)
+    curve = tmp_path / "curve"
+    curve.mkdir()
+    (curve / "curve.json").write_text(json.dumps(points))
+    (curve / "selection.json").write_text(json.dumps({**chosen, "rule": "r"}))
+    text = selection_text(tmp_path)
+    assert "of training seed 1" in text and "4 candidates from training seeds [0, 1]" in text
+    out = plot_learning_curve(tmp_path, dirs, points, tmp_path / "curve.png")
+    assert out is not None and out.stat().st_size > 0

@@ -5,8 +5,8 @@ depth + K; no ZoeDepth at these sizes), a Gemma2 decoder, adaptive Gaussian grid
 tokens per step. Only widths, depths and the image / patch size change.
 
 - ``tiny``: the test size (224 px, patch 14, 256 image tokens, widths 32 / 64, 2 + 2 layers, ~0.3M).
-- ``metaworld``: the shipped MetaWorld policy (128 px workspace crop, patch 8 -> 256 image tokens so a
-  4-pixel goal marker still owns a patch, widths 64 / 128, 3 + 3 layers, 512 translation cells).
+- ``metaworld``: the shipped MetaWorld policy (128 px workspace crop, patch 16 -> 64 image tokens, widths
+  96 / 128, 4 + 4 layers, 512 translation cells).
 """
 
 from __future__ import annotations
