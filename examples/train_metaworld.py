@@ -174,16 +174,16 @@ def stage_train(work: Path, data: Path, max_steps: int, seeds: list[int], thread
     if len(seeds) == 1:
         _run(argvs[seeds[0]], env=env)
         return dirs
+    logs = {s: d.with_name(d.name + ".log") for s, d in dirs.items()}
     procs = {}
     for s, argv in argvs.items():
-        log = dirs[s].with_name(dirs[s].name + ".log")
-        print("+", " ".join(argv), f"> {log}", flush=True)
-        with open(log, "a") as fh:
+        print("+", " ".join(argv), f"> {logs[s]}", flush=True)
+        with open(logs[s], "a") as fh:
             procs[s] = subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, env=env)
     failed = [s for s, proc in procs.items() if proc.wait() != 0]
     if failed:
-        logs = ", ".join(str(dirs[s].with_name(dirs[s].name + ".log")) for s in failed)
-        raise RuntimeError(f"training failed for seeds {failed}; see {logs}")
+        names = ", ".join(str(logs[s]) for s in failed)
+        raise RuntimeError(f"training failed for seeds {failed}; see {names}")
     return dirs
 
 
