@@ -114,13 +114,15 @@ def render_model_card(
     use_vision_zoe: bool,
     unnorm_keys: list[str],
     use_ego3d: bool = True,
+    ego3d_sampling: tuple[int, int] | None = None,
     provenance: str = "Written by `spatialvla`.",
     license: str = "mit",
     extra_tags: list[str] | None = None,
 ) -> str:
     """The README.md text of a model folder (YAML metadata + a usage snippet that runs as written).
 
-    ``layout``: the checkpoint's ``ActionTokenLayout`` (tokens per step, slot names and sizes)."""
+    ``layout``: the checkpoint's ``ActionTokenLayout`` (tokens per step, slot names and sizes).
+    ``ego3d_sampling``: ``(ego3d_patch_reso, patch_size)``, named in the depth row when given."""
     shared = len(set(layout.slot_ranges)) == 1
     tags = "".join(f"- {t}\n" for t in (extra_tags or []))
     if not use_ego3d:
@@ -129,6 +131,12 @@ def render_model_card(
         depth_source = "built-in ZoeDepth (frozen) or sensor depth"
     else:
         depth_source = "sensor depth only (no depth model)"
+    if use_ego3d and ego3d_sampling is not None:
+        reso, patch = ego3d_sampling
+        depth_source += (
+            f"; Ego3D back-projects {reso} x {reso} block-mean depths per {patch} px patch "
+            f"({patch // reso} px blocks)"
+        )
     return _CARD_TEMPLATE.format(
         title=title,
         repo_id=repo_id,
@@ -172,6 +180,7 @@ def save_hub_folder(
         attention_mode=getattr(config, "attention_mode", "causal"),
         use_vision_zoe=bool(getattr(config, "use_vision_zoe", False)),
         use_ego3d=bool(getattr(config, "use_ego3d", True)),
+        ego3d_sampling=(int(config.ego3d_patch_reso), int(config.vision_config.patch_size)),
         unnorm_keys=list(processor.statistics),
         **card_kwargs,
     )

@@ -69,8 +69,9 @@ DATASET_KEY = "metaworld"
 SEEDS = (0,)
 
 
-def train_argv(data: Path, out: Path, max_steps: int, seed: int) -> list[str]:
-    """The pre-training command line of the shipped policy."""
+def train_argv(data: Path, out: Path, max_steps: int, seed: int, ego3d_reso: int | None = None) -> list[str]:
+    """The pre-training command line of the shipped policy (``ego3d_reso``: None keeps the preset's)."""
+    extra = [] if ego3d_reso is None else ["--ego3d_patch_reso", str(ego3d_reso)]
     return [
         "--preset",
         "metaworld",
@@ -106,6 +107,7 @@ def train_argv(data: Path, out: Path, max_steps: int, seed: int) -> list[str]:
         "none",
         "--resume_from_checkpoint",
         "last",
+        *extra,
     ]
 
 
@@ -164,11 +166,18 @@ def train_dirs(work: Path, seeds: list[int]) -> dict[int, Path]:
     return {s: work / ("train" if i == 0 else f"train-seed{s}") for i, s in enumerate(seeds)}
 
 
-def stage_train(work: Path, data: Path, max_steps: int, seeds: list[int], threads: int) -> dict[int, Path]:
+def stage_train(
+    work: Path,
+    data: Path,
+    max_steps: int,
+    seeds: list[int],
+    threads: int,
+    ego3d_reso: int | None = None,
+) -> dict[int, Path]:
     """One ``spatialvla.train.pretrain`` run per seed, all at once with ``threads`` OMP threads each (a
     single seed streams its log; several write ``<folder>.log`` each). Raises naming the failed seeds."""
     dirs = train_dirs(work, seeds)
-    argvs = {s: [sys.executable, "-m", "spatialvla.train.pretrain", *train_argv(data, d, max_steps, s)]
+    argvs = {s: [sys.executable, "-m", "spatialvla.train.pretrain", *train_argv(data, d, max_steps, s, ego3d_reso)]
              for s, d in dirs.items()}  # fmt: skip
     env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
     if len(seeds) == 1:
@@ -699,6 +708,13 @@ def main(argv: list[str] | None = None) -> int:
         help="collect: std (metres/step) of the executed-action noise (the stored expert action stays clean)",
     )
     p.add_argument(
+        "--ego3d-reso",
+        type=int,
+        default=None,
+        help="Ego3D sub-patch resolution r of the new model (r x r block-mean depths per 16-px patch; "
+        "default: the metaworld preset's)",
+    )
+    p.add_argument(
         "--curve-episodes", type=int, default=10, help="validation (seed 1) episodes per task and candidate"
     )
     p.add_argument("--curve-every", type=int, default=2000, help="evaluate checkpoints at multiples of this")
@@ -741,7 +757,7 @@ def main(argv: list[str] | None = None) -> int:
         if stage == "collect":
             data = stage_collect(work, args.action_noise_m)
         elif stage == "train":
-            dirs = stage_train(work, data, args.max_steps, args.seeds, threads)
+            dirs = stage_train(work, data, args.max_steps, args.seeds, threads, args.ego3d_reso)
         elif stage == "curve":
             points = stage_curve(
                 work, dirs, args.curve_episodes, args.curve_every, args.average_last, args.eval_jobs

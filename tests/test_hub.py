@@ -121,3 +121,14 @@ def test_card_describes_the_linear_layout():
     assert "7 tokens per action step" in card
     assert "256 shared by the 7 slots x / y / z / roll / pitch / yaw / gripper" in card
     assert "(1, 28)" in card
+
+
+def test_card_names_the_ego3d_sampling():
+    from spatialvla import LinearActionTokenizer
+    from spatialvla.hub import render_model_card
+
+    common = dict(title="t", repo_id="r", layout=LinearActionTokenizer(256).token_layout(1239), chunk=4,
+                  attention_mode="causal", use_vision_zoe=False, unnorm_keys=["a"], ego3d_sampling=(8, 16))  # fmt: skip
+    assert "| depth | sensor depth only (no depth model); Ego3D back-projects 8 x 8 block-mean depths per 16 px " \
+        "patch (2 px blocks) |" in render_model_card(**common)  # fmt: skip
+    assert "block-mean" not in render_model_card(**common, use_ego3d=False)

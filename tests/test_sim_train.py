@@ -55,6 +55,8 @@ def mw_checkpoint(mw_dataset, tmp_path_factory):
         "1",
         "--seed",
         "0",
+        "--ego3d_patch_reso",
+        "7",  # the tiny preset's patch 14 in 2-px depth blocks: the override end to end through the harness
     ]
     assert pretrain.main(argv) == 0
     (out / "metaworld.json").write_text(
@@ -120,6 +122,11 @@ def test_chunks_are_the_experts_true_future_actions(mw_dataset):
 
 def test_collected_dataset_trains_and_batched_eval_equals_one_at_a_time(mw_checkpoint, tmp_path):
     from spatialvla.sim.evaluate import build_parser, evaluate
+
+    assert json.loads((mw_checkpoint / "config.json").read_text())["ego3d_patch_reso"] == 7
+    assert (
+        "7 x 7 block-mean depths per 14 px patch (2 px blocks)" in (mw_checkpoint / "README.md").read_text()
+    )
 
     def run(num_envs: int, execution: str) -> dict:
         args = build_parser().parse_args(

@@ -489,3 +489,41 @@ def test_full_finetune_checkpoint_is_self_contained(pretrained, data, tmp_path):
     processor = AutoProcessor.from_pretrained(ckpt, trust_remote_code=True)
     assert sorted(processor.statistics) == ["new", "syn"] and "new" in processor.intrinsic_config
     assert model.config.action_token_begin_idx == processor.action_token_begin_idx
+
+
+def test_preset_ego3d_patch_reso_override_reaches_the_model_and_round_trips(data, tmp_path):
+    """``ego3d_patch_reso`` (the ``--ego3d_patch_reso`` of a ``--preset`` run) sizes the Ego3D head, survives
+    save / load, and a value that does not divide the patch size is refused naming the valid ones."""
+    from spatialvla.modeling_spatialvla import SpatialVLAForConditionalGeneration
+    from spatialvla.train.common import (
+        TINY_NUM_BINS,
+        fit_grids,
+        pooled_actions_norm,
+        tiny_model_and_processor,
+    )
+
+    frames = {"syn": _frames(data["syn"], "syn")}
+    grids = fit_grids(pooled_actions_norm(frames), TINY_NUM_BINS, 0.5)
+    default, _ = tiny_model_and_processor(frames, grids)
+    assert default.config.ego3d_patch_reso == 2  # the tiny preset's (the released value)
+    model, _ = tiny_model_and_processor(frames, grids, ego3d_patch_reso=7)  # patch 14: 2-px depth blocks
+    n_freqs = model.config.n_freqs
+    assert model.config.ego3d_patch_reso == 7
+    assert model.position_embedding_3d.position_embedding_head[0].in_features == 3 * 49 * (2 * n_freqs + 1)
+    model.save_pretrained(tmp_path)
+    loaded = SpatialVLAForConditionalGeneration.from_pretrained(tmp_path)
+    assert loaded.config.ego3d_patch_reso == 7
+    a = model.position_embedding_3d.state_dict()
+    assert all(torch.equal(a[k], v) for k, v in loaded.position_embedding_3d.state_dict().items())
+    with pytest.raises(ValueError, match=r"must divide preset 'tiny'.*patch_size 14; valid: \[1, 2, 7, 14\]"):
+        tiny_model_and_processor(frames, grids, ego3d_patch_reso=3)
+
+
+def test_ego3d_patch_reso_is_refused_for_a_checkpoint_start(data, tmp_path):
+    """Refused before anything loads: a checkpoint keeps its Ego3D head."""
+    from spatialvla.train import pretrain
+
+    argv = ["--model", str(tmp_path / "any-checkpoint"), "--dataset", f"syn={data['syn']}", *COMMON,
+            "--output_dir", "unused", "--ego3d_patch_reso", "7"]  # fmt: skip
+    with pytest.raises(ValueError, match="--ego3d_patch_reso sizes a new --preset / --tiny model"):
+        pretrain.main(argv)

@@ -121,6 +121,13 @@ class ModelArguments:
         metadata={"help": "start from a small random config: tiny | metaworld (train/presets.py)"},
     )
     tiny_depth_model: bool = field(default=False, metadata={"help": "tiny config with the ZoeDepth part"})
+    ego3d_patch_reso: int | None = field(
+        default=None,
+        metadata={
+            "help": "with --preset: Ego3D sub-patch resolution r (r x r block-mean depths per patch; "
+            "patch_size must be a multiple of r; default: the preset's)"
+        },
+    )
     min_sigma: float = field(default=0.5, metadata={"help": "Gaussian sigma floor of the fitted grids"})
     refit_grids: bool = field(
         default=False,
@@ -380,10 +387,18 @@ def tiny_model_and_processor(
     chunk: int = 4,
     preset: str = "tiny",
     use_ego3d: bool = True,
+    ego3d_patch_reso: int | None = None,
 ):
     """A small random SpatialVLA (sizes of ``train/presets.py``'s ``preset``) + processor whose tokenizer
-    knows the datasets' words."""
+    knows the datasets' words. ``ego3d_patch_reso``: None keeps the preset's."""
     sizes = get_preset(preset)
+    reso = sizes.ego3d_patch_reso if ego3d_patch_reso is None else int(ego3d_patch_reso)
+    if reso < 1 or sizes.patch_size % reso:
+        divisors = [r for r in range(1, sizes.patch_size + 1) if sizes.patch_size % r == 0]
+        raise ValueError(
+            f"ego3d_patch_reso {ego3d_patch_reso!r} must divide preset {preset!r}'s patch_size "
+            f"{sizes.patch_size}; valid: {divisors}"
+        )
     statistics = {k: d.statistics for k, d in frames.items()}
     processor = build_tiny_processor(
         action_tokenizer,
@@ -405,6 +420,7 @@ def tiny_model_and_processor(
         vision_hidden_size=sizes.vision_hidden_size,
         vision_layers=sizes.vision_layers,
         use_ego3d=use_ego3d,
+        ego3d_patch_reso=reso,
     )
     config.vision_config.image_size = sizes.image_size
     config.vision_config.patch_size = sizes.patch_size

@@ -28,6 +28,9 @@ class ModelPreset:
     text_layers: int
     #: grid sizes (``SpatialActionTokenizer.from_gaussians(num_bins=...)``)
     num_bins: dict = field(default_factory=dict)
+    #: Ego3D sub-patch resolution r: each patch is back-projected at r x r block-mean depths
+    #: (``patch_size / r`` pixels per block; the released model's r is 2)
+    ego3d_patch_reso: int = 2
 
     @property
     def num_image_tokens(self) -> int:
@@ -62,4 +65,6 @@ def get_preset(name: str) -> ModelPreset:
         raise ValueError(f"unknown --preset {name!r}; valid presets: {', '.join(sorted(PRESETS))}")
     if PRESETS[name].image_size % PRESETS[name].patch_size:
         raise ValueError(f"preset {name!r}: image_size must be a multiple of patch_size")
+    if PRESETS[name].patch_size % PRESETS[name].ego3d_patch_reso:
+        raise ValueError(f"preset {name!r}: patch_size must be a multiple of ego3d_patch_reso")
     return PRESETS[name]

@@ -55,6 +55,9 @@ def build(model_args: ModelArguments, data_args: DataArguments, training_args: T
             f"--grid {model_args.grid} picks the tokenizer of a new model (--preset / --tiny / --base_vlm); "
             "a --model checkpoint keeps its grids (change them with --refit_grids or --grids FILE)"
         )
+    if model_args.ego3d_patch_reso is not None and not preset:
+        raise ValueError("--ego3d_patch_reso sizes a new --preset / --tiny model; a --model or --base_vlm "
+                         "start keeps its checkpoint's Ego3D resolution")  # fmt: skip
     if model_args.no_ego3d and model_args.model:
         raise ValueError("--no_ego3d builds a new model (--preset / --tiny / --base_vlm); a --model checkpoint "
                          "keeps its structure")  # fmt: skip
@@ -73,6 +76,7 @@ def build(model_args: ModelArguments, data_args: DataArguments, training_args: T
             chunk,
             preset=preset,
             use_ego3d=not model_args.no_ego3d,
+            ego3d_patch_reso=model_args.ego3d_patch_reso,
         )
     elif model_args.base_vlm:
         from .base_vlm import spatialvla_from_paligemma
