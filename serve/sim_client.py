@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..sim.policies import ModelBatchPolicy, blank_image
+from ..sim.policies import ModelBatchPolicy
 from .client import PolicyClient, make_observation
 
 __all__ = ["ServerBatchPolicy"]
@@ -41,7 +41,7 @@ class ServerBatchPolicy(ModelBatchPolicy):
         api_key: the server's shared secret (None: none).
         unnorm_key: statistics key sent with each request (None: the server's default).
         policy_kwargs: ``execution``, ``replan_every``, ``ensemble_decay``, ``sticky_gripper``,
-            ``blank_images`` as for :class:`ModelBatchPolicy`.
+            ``blank_images``, ``blank_depths`` as for :class:`ModelBatchPolicy`.
     """
 
     def __init__(self, url: str, api_key: str | None = None, unnorm_key: str | None = None, **policy_kwargs):
@@ -65,8 +65,13 @@ class ServerBatchPolicy(ModelBatchPolicy):
     def predict_chunks(self, observations: Sequence[dict]) -> np.ndarray:
         """Chunks for B observations from the server: (B, T, 7) float64 un-normalised actions."""
         for i, o in enumerate(observations):
-            image = blank_image(o["image"]) if self.blank_images else o["image"]
-            obs = make_observation(image, o["instruction"], o["depth_m"], o["intrinsic"], self.unnorm_key)
+            obs = make_observation(
+                self.observed_image(o),
+                o["instruction"],
+                self.observed_depth(o),
+                o["intrinsic"],
+                self.unnorm_key,
+            )
             self._client(i).send(obs)
         chunks = []
         for i in range(len(observations)):

@@ -206,6 +206,7 @@ def make_policy(args) -> object:
             ensemble_decay=args.ensemble_decay,
             sticky_gripper=args.sticky_gripper,
             blank_images=args.blank_image,
+            blank_depths=args.blank_depth,
         )
     if args.policy == "expert":
         return None  # built per task
@@ -223,6 +224,7 @@ def make_policy(args) -> object:
         ensemble_decay=args.ensemble_decay,
         sticky_gripper=args.sticky_gripper,
         blank_images=args.blank_image,
+        blank_depths=args.blank_depth,
     )
 
 
@@ -270,6 +272,7 @@ def evaluate(args) -> dict:
         ensemble_decay=args.ensemble_decay if args.execution == "ensemble" else None,
         sticky_gripper=args.sticky_gripper,
         blank_image=bool(args.blank_image),
+        blank_depth=bool(args.blank_depth),
         num_envs=args.num_envs,
         max_steps=args.max_steps,
         camera={"name": camera.name, "image_size": camera.image_size, "crop": camera.crop},
@@ -302,6 +305,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ensemble-decay", type=float, default=0.8, help="ensemble: weight exp(-decay * age)")
     p.add_argument("--sticky-gripper", type=int, default=0, help="hold a gripper change this many steps")
     p.add_argument("--blank-image", action="store_true", help="replace every image by a constant one")
+    p.add_argument(
+        "--blank-depth",
+        action="store_true",
+        help="replace every depth map by a constant one (its median valid depth): the depth check",
+    )
     p.add_argument("--unnorm-key", default=None, help="statistics key (default: the checkpoint's only one)")
     p.add_argument(
         "--server",

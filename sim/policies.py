@@ -32,6 +32,7 @@ __all__ = [
     "ModelBatchPolicy",
     "EXECUTIONS",
     "blank_image",
+    "blank_depth",
 ]
 
 EXECUTIONS = ("chunk", "receding", "ensemble")
@@ -108,6 +109,16 @@ def blank_image(image: np.ndarray) -> np.ndarray:
     return np.full_like(image, 128)
 
 
+def blank_depth(depth_m: np.ndarray) -> np.ndarray:
+    """A constant depth map of the same shape: the median of the frame's valid (> 0, finite) pixels
+    everywhere, so Ego3D sees one plane facing the camera and no shapes (the depth check)."""
+    depth_m = np.asarray(depth_m, np.float32)
+    valid = depth_m[np.isfinite(depth_m) & (depth_m > 0)]
+    if valid.size == 0:
+        raise ValueError("blank_depth: the depth map has no valid pixel (all <= 0 or non-finite)")
+    return np.full_like(depth_m, np.median(valid))
+
+
 class ModelBatchPolicy:
     """A SpatialVLA (model + processor) driving ``num_envs`` environments with one batched call per step.
 
@@ -119,6 +130,7 @@ class ModelBatchPolicy:
         ensemble_decay: with ``ensemble``: the decay ``a`` (>= 0).
         sticky_gripper: hold a gripper change for this many steps (0: off).
         blank_images: replace every image by :func:`blank_image` (vision ablation).
+        blank_depths: replace every depth map by :func:`blank_depth` (depth ablation).
     """
 
     def __init__(
@@ -131,6 +143,7 @@ class ModelBatchPolicy:
         ensemble_decay: float = 0.8,
         sticky_gripper: int = 0,
         blank_images: bool = False,
+        blank_depths: bool = False,
     ) -> None:
         if execution not in EXECUTIONS:
             raise ValueError(f"execution must be one of {EXECUTIONS}, got {execution!r}")
@@ -150,6 +163,7 @@ class ModelBatchPolicy:
             raise ValueError(f"sticky_gripper must be >= 0 steps, got {sticky_gripper}")
         self.sticky_gripper = int(sticky_gripper)
         self.blank_images = bool(blank_images)
+        self.blank_depths = bool(blank_depths)
         self.num_model_calls = 0
         self.batch_sizes: list[int] = []
         self.reset(1)
@@ -164,16 +178,24 @@ class ModelBatchPolicy:
         self._grip_value: list[float | None] = [None] * n
 
     # ------------------------------------------------------------------ model
+    def observed_image(self, observation: dict) -> np.ndarray:
+        """The image the model is given (blanked for the vision check)."""
+        return blank_image(observation["image"]) if self.blank_images else observation["image"]
+
+    def observed_depth(self, observation: dict) -> np.ndarray:
+        """The depth map (metres) the model is given (blanked for the depth check)."""
+        return blank_depth(observation["depth_m"]) if self.blank_depths else observation["depth_m"]
+
     def predict_chunks(self, observations: Sequence[dict]) -> np.ndarray:
         """One batched model call: (B, T, 7) float64 un-normalised actions for B observations."""
         import torch
 
-        images = [blank_image(o["image"]) if self.blank_images else o["image"] for o in observations]
+        images = [self.observed_image(o) for o in observations]
         inputs = self.processor(
             images=images,
             text=[o["instruction"] for o in observations],
             unnorm_key=self.unnorm_key,
-            depth=[o["depth_m"] for o in observations],
+            depth=[self.observed_depth(o) for o in observations],
             intrinsic=np.stack([np.asarray(o["intrinsic"], np.float32) for o in observations]),
         )
         device = next(self.model.parameters()).device

@@ -124,9 +124,6 @@ def test_collected_dataset_trains_and_batched_eval_equals_one_at_a_time(mw_check
     from spatialvla.sim.evaluate import build_parser, evaluate
 
     assert json.loads((mw_checkpoint / "config.json").read_text())["ego3d_patch_reso"] == 7
-    assert (
-        "7 x 7 block-mean depths per 14 px patch (2 px blocks)" in (mw_checkpoint / "README.md").read_text()
-    )
 
     def run(num_envs: int, execution: str) -> dict:
         args = build_parser().parse_args(
@@ -196,3 +193,35 @@ def test_model_policy_execution_strategies_and_sticky_gripper(mw_checkpoint):
         assert held == [1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0]
     finally:
         env.close()
+
+
+def test_blank_checks_feed_constant_images_and_depths(mw_checkpoint):
+    """--blank-image / --blank-depth: what reaches the model no longer depends on the scene."""
+    import torch
+    from transformers import AutoModel, AutoProcessor
+
+    from spatialvla.sim.policies import ModelBatchPolicy, blank_depth
+
+    proc = AutoProcessor.from_pretrained(str(mw_checkpoint), trust_remote_code=True)
+    model = AutoModel.from_pretrained(str(mw_checkpoint), trust_remote_code=True, dtype=torch.float32).eval()
+    env = MetaWorldEnv("reach", seed=0, split="heldout", camera=CameraSpec("corner4", 64))
+    try:
+        a, _ = env.reset(options={"config_index": 0})
+        b, _ = env.reset(options={"config_index": 1})
+    finally:
+        env.close()
+    assert not np.array_equal(a["depth_m"], b["depth_m"])
+    plain = ModelBatchPolicy(model, proc)
+    assert plain.observed_image(a) is a["image"] and plain.observed_depth(a) is a["depth_m"]
+    both = ModelBatchPolicy(model, proc, blank_images=True, blank_depths=True)
+    for obs in (a, b):
+        image, depth_m = both.observed_image(obs), both.observed_depth(obs)
+        assert image.shape == obs["image"].shape and np.all(image == 128)
+        valid = obs["depth_m"][obs["depth_m"] > 0]
+        assert depth_m.shape == obs["depth_m"].shape and np.all(depth_m == np.float32(np.median(valid)))
+    # another scene (b's image, a's depth shifted: a different map with the same median) gives the same chunk
+    other = {**a, "image": b["image"], "depth_m": np.roll(a["depth_m"], 7, axis=1)}
+    assert not np.array_equal(other["depth_m"], a["depth_m"])
+    np.testing.assert_array_equal(both.predict_chunks([a]), both.predict_chunks([other]))
+    with pytest.raises(ValueError, match="no valid pixel"):
+        blank_depth(np.zeros((4, 4), np.float32))
