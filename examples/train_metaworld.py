@@ -55,6 +55,8 @@ CURVE_SEED, FINAL_SEED = 1, 0
 FINAL_FOLDERS = {
     "main": "chunk",
     "blank": "blank",
+    "blank_depth": "blank_depth",
+    "blank_both": "blank_both",
     "receding": "receding",
     "ensemble": "ensemble",
     "last": "last_checkpoint",
@@ -429,15 +431,23 @@ def stage_final(
     """The shipped setting (chunk execution) of ``policy`` on ``episodes`` per task; the vision check
     (``--blank-image``) and the other chunk executions on ``compare_episodes`` per task (the first
     configurations of the same held-out list); ``last`` (the last plain checkpoint) in the shipped setting
-    on the same ``episodes`` (skipped when it is ``policy``). ``names``: which of main / blank / receding /
-    ensemble / last to run (cached per run), ``jobs`` at a time. The vision check runs on the tasks whose
-    goal or object moves in the image (reach, push)."""
+    on the same ``episodes`` (skipped when it is ``policy``). ``names``: which of ``FINAL_FOLDERS`` to run
+    (cached per run), ``jobs`` at a time. The vision check, and the depth checks (``blank_depth``: a constant
+    depth map, image kept; ``blank_both``: both constant), run on the tasks whose goal or object moves in
+    the image (reach, push)."""
     write_camera(policy)
     write_camera(last)
     final = work / "final"
     runs = {
         "main": (policy, TASKS, episodes, ["--videos", "2"]),
         "blank": (policy, VISION_CHECK_TASKS, compare_episodes, ["--blank-image", "--videos", "1"]),
+        "blank_depth": (policy, VISION_CHECK_TASKS, compare_episodes, ["--blank-depth", "--videos", "0"]),
+        "blank_both": (
+            policy,
+            VISION_CHECK_TASKS,
+            compare_episodes,
+            ["--blank-image", "--blank-depth", "--videos", "0"],
+        ),
         "receding": (policy, TASKS, compare_episodes, ["--execution", "receding", "--videos", "0"]),
         "ensemble": (policy, TASKS, compare_episodes, ["--execution", "ensemble", "--videos", "0"]),
         "last": (last, TASKS, episodes, ["--videos", "0"]),
@@ -528,8 +538,9 @@ def results_table(final: dict) -> str:
     lines = [
         f"| task | {head('main', 'success, chunk')} | Wilson 95% | mean steps to success "
         f"| {head('last', 'last checkpoint')} | {head('receding', 'receding k=2')} "
-        f"| {head('ensemble', 'ensemble')} | {head('blank', 'blank image')} |",
-        "|---|---|---|---|---|---|---|---|",
+        f"| {head('ensemble', 'ensemble')} | {head('blank', 'blank image')} "
+        f"| {head('blank_depth', 'blank depth')} | {head('blank_both', 'blank image + depth')} |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for task, r in final["main"]["tasks"].items():
         lo, hi = r["ci95"]
@@ -537,7 +548,8 @@ def results_table(final: dict) -> str:
         lines.append(
             f"| {task} | {r['successes']}/{r['episodes']} = {r['success_rate']:.2f} | [{lo:.2f}, {hi:.2f}] | {steps} "
             f"| {_rate(final.get('last'), task)} | {_rate(final.get('receding'), task)} "
-            f"| {_rate(final.get('ensemble'), task)} | {_rate(final.get('blank'), task)} |"
+            f"| {_rate(final.get('ensemble'), task)} | {_rate(final.get('blank'), task)} "
+            f"| {_rate(final.get('blank_depth'), task)} | {_rate(final.get('blank_both'), task)} |"
         )
     return "\n".join(lines)
 
@@ -552,17 +564,19 @@ def summary_text(final: dict, target: float = 0.8) -> str:
         f"Tasks at >= {target:.0%} held-out success: {', '.join(good) or 'none'}"
         + (f"; below: {', '.join(f'{t} {v:.2f}' for t, v in below.items())}." if below else ".")
     ]
-    blank = final.get("blank")
-    if blank:
-        n = next(iter(blank["tasks"].values()))["episodes"]
-        pairs = []
-        for t, r in blank["tasks"].items():
-            first = _first_n_successes(final["main"], t, n)
-            pairs.append(f"{t} {first}/{n} -> {r['successes']}/{n}")
-        lines.append(
-            "Vision check (a constant image, depth and instruction kept; first "
-            f"{n} episodes of each task, real image -> blank): " + ", ".join(pairs) + "."
-        )
+    checks = {
+        "blank": "Vision check (a constant image, depth and instruction kept",
+        "blank_depth": "Depth check (a constant depth map, image and instruction kept",
+        "blank_both": "Instruction only (constant image and depth",
+    }
+    for name, words in checks.items():
+        rep = final.get(name)
+        if not rep:
+            continue
+        n = next(iter(rep["tasks"].values()))["episodes"]
+        pairs = [f"{t} {_first_n_successes(final['main'], t, n)}/{n} -> {r['successes']}/{n}"
+                 for t, r in rep["tasks"].items()]  # fmt: skip
+        lines.append(f"{words}; first {n} episodes of each task, real -> blanked): " + ", ".join(pairs) + ".")
     totals = {
         name: sum(r["successes"] for r in rep["tasks"].values())
         for name, rep in final.items()
@@ -677,6 +691,7 @@ def stage_export(work: Path, policy: Path, final: dict, export: Path, budget: di
                     },
                     "execution": v["execution"],
                     "blank_image": v["blank_image"],
+                    "blank_depth": v.get("blank_depth", False),  # reports before --blank-depth lack it
                     "seed": v["seed"],
                 }
                 for k, v in final.items()
@@ -735,6 +750,7 @@ def main(argv: list[str] | None = None) -> int:
         default=["main", "last", "blank", "receding"],
         choices=list(FINAL_FOLDERS),
         help="main: the shipped setting; last: the last checkpoint, shipped setting; blank: the vision check; "
+        "blank_depth / blank_both: constant depth (image kept) / both constant; "
         "receding / ensemble: chunk-execution comparisons",
     )
     p.add_argument("--export", default=str(DEFAULT_EXPORT), help="Hub folder to write")

@@ -18,9 +18,11 @@ from spatialvla.examples.train_metaworld import (
     curve_candidates,
     measured_budget,
     plot_learning_curve,
+    results_table,
     seed_prefix,
     select_candidate,
     selection_text,
+    summary_text,
     train_dirs,
 )
 
@@ -206,3 +208,33 @@ def test_two_seed_curve_names_the_chosen_seed_in_the_card_and_the_plot(tmp_path)
     assert "of training seed 1" in text and "4 candidates from training seeds [0, 1]" in text
     out = plot_learning_curve(tmp_path, dirs, points, tmp_path / "curve.png")
     assert out is not None and out.stat().st_size > 0
+
+
+def _report(successes: dict[str, list[bool]]) -> dict:
+    tasks = {}
+    for task, flags in successes.items():
+        k, n = sum(flags), len(flags)
+        tasks[task] = {"episodes": n, "successes": k, "success_rate": k / n, "ci95": [0.0, 1.0],
+                       "mean_steps_to_success": 50.0, "episode_success": flags}  # fmt: skip
+    return {"tasks": tasks}
+
+
+def test_card_text_reports_the_depth_checks_against_the_same_first_episodes():
+    main = _report({"reach": [True, True, False, True], "push": [False, True, True, False]})
+    final = {
+        "main": main,
+        "blank": _report({"reach": [True, False], "push": [False, False]}),
+        "blank_depth": _report({"reach": [False, False], "push": [True, False]}),
+        "blank_both": _report({"reach": [False, False], "push": [False, False]}),
+    }
+    text = summary_text(final)
+    # the first 2 main episodes: reach 2/2, push 1/2
+    assert "Vision check (a constant image, depth and instruction kept; first 2 episodes" in text
+    assert "Depth check (a constant depth map, image and instruction kept; first 2 episodes of each task, " \
+        "real -> blanked): reach 2/2 -> 0/2, push 1/2 -> 1/2." in text  # fmt: skip
+    assert "Instruction only (constant image and depth; first 2 episodes of each task, real -> blanked): " \
+        "reach 2/2 -> 0/2, push 1/2 -> 0/2." in text  # fmt: skip
+    header, rule, *rows = results_table(final).splitlines()
+    assert "blank depth (2 ep.)" in header and "blank image + depth (2 ep.)" in header
+    assert header.count("|") == rule.count("|") == rows[0].count("|")
+    assert "Depth check" not in summary_text({"main": main})
