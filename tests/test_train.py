@@ -103,6 +103,14 @@ def _frames(root: Path, key: str):
     )
 
 
+def _syn_frames_and_grids(data):
+    """({"syn": frames}, Gaussian grids fitted on them) for building tiny models in-process."""
+    from spatialvla.train.common import TINY_NUM_BINS, fit_grids, pooled_actions_norm
+
+    frames = {"syn": _frames(data["syn"], "syn")}
+    return frames, fit_grids(pooled_actions_norm(frames), TINY_NUM_BINS, 0.5)
+
+
 def _bin_indices(actions_norm: np.ndarray, bin_policy: dict, num_bins: dict) -> np.ndarray:
     """(..., 7) normalised actions -> (..., 7) per-axis bin indices (theta, phi, r, roll, pitch, yaw, grip)."""
     a = np.clip(actions_norm, -1.0, 1.0)
@@ -440,16 +448,10 @@ def test_lora_targets_never_the_depth_model_nor_the_head(data):
     """With the ZoeDepth part present: LoRA wraps the four trainable parts' Linears, not ZoeDepth / lm_head."""
     from peft.tuners.lora import LoraLayer
 
-    from spatialvla.train.common import (
-        TINY_NUM_BINS,
-        fit_grids,
-        pooled_actions_norm,
-        tiny_model_and_processor,
-    )
+    from spatialvla.train.common import tiny_model_and_processor
     from spatialvla.train.finetune import FinetuneArguments, apply_lora, count_parameters
 
-    frames = {"syn": _frames(data["syn"], "syn")}
-    grids = fit_grids(pooled_actions_norm(frames), TINY_NUM_BINS, 0.5)
+    frames, grids = _syn_frames_and_grids(data)
     model, _ = tiny_model_and_processor(frames, grids, use_vision_zoe=True)
     model.freeze_text_embeddings()
     model.freeze_depth_model()
@@ -495,15 +497,9 @@ def test_preset_ego3d_patch_reso_override_reaches_the_model_and_round_trips(data
     """``ego3d_patch_reso`` (the ``--ego3d_patch_reso`` of a ``--preset`` run) sizes the Ego3D head, survives
     save / load, and a value that does not divide the patch size is refused naming the valid ones."""
     from spatialvla.modeling_spatialvla import SpatialVLAForConditionalGeneration
-    from spatialvla.train.common import (
-        TINY_NUM_BINS,
-        fit_grids,
-        pooled_actions_norm,
-        tiny_model_and_processor,
-    )
+    from spatialvla.train.common import tiny_model_and_processor
 
-    frames = {"syn": _frames(data["syn"], "syn")}
-    grids = fit_grids(pooled_actions_norm(frames), TINY_NUM_BINS, 0.5)
+    frames, grids = _syn_frames_and_grids(data)
     default, _ = tiny_model_and_processor(frames, grids)
     assert default.config.ego3d_patch_reso == 2  # the tiny preset's (the released value)
     model, _ = tiny_model_and_processor(frames, grids, ego3d_patch_reso=7)  # patch 14: 2-px depth blocks
