@@ -7,6 +7,9 @@ tokens per step. Only widths, depths and the image / patch size change.
 - ``tiny``: the test size (224 px, patch 14, 256 image tokens, widths 32 / 64, 2 + 2 layers, ~0.3M).
 - ``metaworld``: the shipped MetaWorld policy (128 px workspace crop, patch 16 -> 64 image tokens, widths
   96 / 128, 4 + 4 layers, 512 translation cells).
+
+Both keep the released Ego3D sub-patch resolution (``ego3d_patch_reso`` 2: 2 x 2 block-mean depths per
+patch); ``pretrain --ego3d_patch_reso`` overrides it for a new model (README: why reach may need finer blocks).
 """
 
 from __future__ import annotations
