@@ -69,6 +69,12 @@ SELECT_RULE = (
 DATASET_KEY = "metaworld"
 # training seeds of the shipped recipe; several (--seeds 0 1) train side by side, the 2 cores shared
 SEEDS = (0,)
+CORES = 2  # the development machine's; seeds training side by side share them
+
+
+def default_threads(num_seeds: int) -> int:
+    """OMP threads per training process when ``num_seeds`` train at once on the ``CORES`` cores."""
+    return max(1, CORES // num_seeds)
 
 
 def train_argv(data: Path, out: Path, max_steps: int, seed: int, ego3d_reso: int | None = None) -> list[str]:
@@ -765,7 +771,7 @@ def main(argv: list[str] | None = None) -> int:
     work.mkdir(parents=True, exist_ok=True)
     timing_path = work / "timing.json"
     timing = json.loads(timing_path.read_text()) if timing_path.exists() else {}
-    threads = args.threads or max(1, 2 // len(args.seeds))
+    threads = args.threads or default_threads(len(args.seeds))
     data, dirs = work / "data", train_dirs(work, args.seeds)
     first_dir = dirs[args.seeds[0]]
     for stage in args.stages:

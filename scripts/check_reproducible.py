@@ -101,9 +101,9 @@ def main(argv=None) -> int:
     )
     args = p.parse_args(argv)
     if args.threads is None:
-        from spatialvla.examples.train_metaworld import SEEDS
+        from spatialvla.examples.train_metaworld import SEEDS, default_threads
 
-        args.threads = max(1, 2 // len(SEEDS))
+        args.threads = default_threads(len(SEEDS))
     work = Path(args.workdir).resolve()
     out = {}
     if args.skip != "collection":

@@ -31,14 +31,6 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 HERE = Path(__file__).resolve().parent
 RESOS = (1, 2, 4, 8)
-REACH_GOAL_BOX = (np.array([-0.1, 0.8, 0.05]), np.array([0.1, 0.9, 0.3]))  # metaworld reach-v3 goal_low/high
-
-
-def _camera(policy: Path):
-    from spatialvla.sim.metaworld_env import CameraSpec
-
-    cam = json.loads((policy / "metaworld.json").read_text())["camera"]
-    return CameraSpec(name=cam["name"], image_size=int(cam["image_size"]), crop=tuple(cam["crop"]))
 
 
 def _targets(task: str, mw) -> dict[str, np.ndarray]:
@@ -86,8 +78,9 @@ def measure(task: str, spec, episodes: int, seed: int, patch_size: int) -> dict:
             for r in RESOS:
                 sub = points[r][patch].reshape(-1, 3)
                 row[f"r{r}"].append(float(np.min(np.linalg.norm(sub - p_cam, axis=1))))
-            if task == "reach" and name == "goal":
-                rays.append(_ray_in_box_m(T[:3, 3], target, REACH_GOAL_BOX))
+            if task == "reach" and name == "goal":  # the box MetaWorld samples reach's goals from
+                box = (np.asarray(mw.goal_space.low, np.float64), np.asarray(mw.goal_space.high, np.float64))
+                rays.append(_ray_in_box_m(T[:3, 3], target, box))
     env.close()
     out = {}
     for name, row in rows.items():
@@ -108,8 +101,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--seed", type=int, default=1, help="held-out configuration seed")
     args = p.parse_args(argv)
+    from spatialvla.sim.evaluate import camera_for_policy
+
     policy = Path(args.policy)
-    spec = _camera(policy)
+    if not (policy / "metaworld.json").is_file():
+        raise SystemExit(
+            f"{policy} has no metaworld.json: not a MetaWorld policy folder (its camera is needed)"
+        )
+    # the folder's camera (metaworld.json); the fallback arguments are unused
+    spec = camera_for_policy(str(policy), "corner4", 224, None)
     patch = int(json.loads((policy / "config.json").read_text())["vision_config"]["patch_size"])
     result = {
         "camera": {"name": spec.name, "image_size": spec.image_size, "crop": spec.crop},
