@@ -17,6 +17,18 @@ import torch
 # otherwise get GLFW, which needs a display): headless EGL for the whole session, as the package sets it
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+
+def pytest_configure(config):
+    """Under pytest-xdist (``-n N``), give each worker its share of the cores for torch's intra-op threads.
+
+    N workers each running torch on every core would put N x cores spinning OpenMP threads on the cores;
+    a single process keeps torch's default.
+    """
+    workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+    if workers > 1:
+        torch.set_num_threads(max(1, (os.cpu_count() or 1) // workers))
+
+
 SHARED_DIR = Path(os.environ.get("SPATIALVLA_SHARED", Path(__file__).resolve().parents[1].parent / "shared"))
 FIXTURE_DIR = SHARED_DIR / "fixtures" / "official_a"
 FIXTURE_CHECKPOINT = FIXTURE_DIR / "checkpoint"

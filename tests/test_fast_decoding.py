@@ -14,7 +14,6 @@ from spatialvla import ActionSlotLogitsProcessor
 from spatialvla.action_tokenizer import LinearActionTokenizer
 from spatialvla.modeling_spatialvla import build_attention_masks, static_cache_masks
 
-torch.set_num_threads(1)
 LAYOUTS = {"gaussian": {}, "linear": {"action_tokenizer": LinearActionTokenizer(256)}}
 MODES = ["causal", "prefix"]
 SMALL_IMAGE_PX = 56  # 4 x 4 = 16 image tokens: decoding is what is tested here, so keep the vision cheap

@@ -17,7 +17,6 @@ from spatialvla.modeling_spatialvla import (
     positions_from_mask,
 )
 
-torch.set_num_threads(2)
 CALLS = [0, 1, 2]
 MODES = ["prefix", "causal"]
 LOGIT_ATOL = 1e-2
