@@ -34,6 +34,8 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+from ..atomic import write_json
+
 HERE = Path(__file__).resolve().parent
 DEFAULT_EXPORT = HERE / "metaworld_policy"
 
@@ -323,7 +325,7 @@ def average_checkpoints(ckpts: list[Path], out: Path) -> Path:
     skip = {"model.safetensors", "optimizer.pt", "scheduler.pt", "rng_state.pth", "trainer_state.json"}
     shutil.copytree(ckpts[-1], out, ignore=lambda _dir, files: [f for f in files if f in skip])
     save_file(averaged, str(out / "model.safetensors"), metadata={"format": "pt"})
-    record.write_text(json.dumps(names))
+    write_json(record, names, indent=None)
     return out
 
 
@@ -401,11 +403,9 @@ def stage_curve(
         }
         for (seed, _, kind, step, folder), rep in zip(candidates, reports)
     ]
-    (work / "curve" / "curve.json").write_text(json.dumps(points, indent=2))
+    write_json(work / "curve" / "curve.json", points)
     chosen = select_candidate(points)
-    (work / "curve" / "selection.json").write_text(
-        json.dumps({**chosen, "rule": SELECT_RULE, "target": SELECT_TARGET}, indent=2)
-    )
+    write_json(work / "curve" / "selection.json", {**chosen, "rule": SELECT_RULE, "target": SELECT_TARGET})
     print(f"curve: chose {chosen['kind']} {Path(chosen['folder']).name} (validation {chosen['success']})")
     return points
 
@@ -804,7 +804,7 @@ def main(argv: list[str] | None = None) -> int:
             if (work / "learning_curve.png").exists():
                 shutil.copy(work / "learning_curve.png", export / "learning_curve.png")
         timing[f"{stage}_s"] = round(timing.get(f"{stage}_s", 0) + time.perf_counter() - t0, 1)
-        timing_path.write_text(json.dumps(timing, indent=2))
+        write_json(timing_path, timing)
     return 0
 
 

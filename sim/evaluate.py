@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..atomic import write_json
 from .metaworld_env import ACTION_SCALE_M, CameraSpec, make_envs
 from .policies import EXECUTIONS, ExpertPolicy, ModelBatchPolicy, PerEnvPolicy, RandomPolicy
 
@@ -283,7 +284,7 @@ def evaluate(args) -> dict:
         model_calls=getattr(policy, "num_model_calls", None),
         mean_batch_size=float(np.mean(policy.batch_sizes)) if getattr(policy, "batch_sizes", None) else None,
     )
-    (out / "report.json").write_text(json.dumps(report, indent=2))
+    write_json(out / "report.json", report)
     return report
 
 
