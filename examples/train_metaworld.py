@@ -466,6 +466,25 @@ def stage_final(
     return dict(zip(names, parallel(jobs, calls)))
 
 
+def final_reports(work: Path, policy: Path, last: Path) -> dict:
+    """The ``final`` stage's reports that belong in the card of ``policy``: each run of ``policy``, and
+    ``last`` when it evaluated the last checkpoint. A report left from an earlier choice of candidate
+    (another ``policy`` in ``report.json``) is skipped with a message, never shown as this policy's."""
+    final = {}
+    for name, folder in FINAL_FOLDERS.items():
+        path = work / "final" / folder / "report.json"
+        if not path.exists() or (name == "last" and last.resolve() == policy.resolve()):
+            continue
+        report = json.loads(path.read_text())
+        expected = last if name == "last" else policy
+        if Path(report.get("policy", "")).resolve() != expected.resolve():
+            print(f"export: skipping {path}: it evaluated {report.get('policy')}, not {expected} "
+                  f"(re-run the final stage with --final-runs {name})")  # fmt: skip
+            continue
+        final[name] = report
+    return final
+
+
 def plot_learning_curve(work: Path, dirs: dict[int, Path], points: list[dict], path: Path) -> Path | None:
     """Closed-loop success per task vs step (the chosen seed's run; the mean success of every other seed
     dashed), and training loss / action-token accuracy of every seed (``dirs``: {seed: training folder})."""
@@ -797,10 +816,10 @@ def main(argv: list[str] | None = None) -> int:
                 args.eval_jobs,
             )
         elif stage == "export":
-            reports = {k: work / "final" / f / "report.json" for k, f in FINAL_FOLDERS.items()}
-            final = {k: json.loads(p.read_text()) for k, p in reports.items() if p.exists()}
+            policy = selected_policy(work, first_dir)
+            final = final_reports(work, policy, checkpoints(first_dir)[-1])
             budget = measured_budget(work, dirs)
-            export = stage_export(work, selected_policy(work, first_dir), final, Path(args.export), budget)
+            export = stage_export(work, policy, final, Path(args.export), budget)
             if (work / "learning_curve.png").exists():
                 shutil.copy(work / "learning_curve.png", export / "learning_curve.png")
         timing[f"{stage}_s"] = round(timing.get(f"{stage}_s", 0) + time.perf_counter() - t0, 1)

@@ -16,6 +16,7 @@ from spatialvla.examples.train_metaworld import (
     candidate_label,
     collected_noise_m,
     curve_candidates,
+    final_reports,
     measured_budget,
     plot_learning_curve,
     results_table,
@@ -238,3 +239,16 @@ def test_card_text_reports_the_depth_checks_against_the_same_first_episodes():
     assert "blank depth (2 ep.)" in header and "blank image + depth (2 ep.)" in header
     assert header.count("|") == rule.count("|") == rows[0].count("|")
     assert "Depth check" not in summary_text({"main": main})
+
+
+def test_the_card_takes_only_the_final_reports_of_the_exported_policy(tmp_path, capsys):
+    policy, last = tmp_path / "averaged" / "average-9000-12000", tmp_path / "train" / "checkpoint-12000"
+    written = {"chunk": policy, "blank": policy, "blank_depth": last, "last_checkpoint": last}
+    for folder, evaluated in written.items():
+        (tmp_path / "final" / folder).mkdir(parents=True)
+        (tmp_path / "final" / folder / "report.json").write_text(json.dumps({"policy": str(evaluated)}))
+    # blank_depth evaluated the last checkpoint under an earlier choice: not this policy's depth check
+    assert sorted(final_reports(tmp_path, policy, last)) == ["blank", "last", "main"]
+    assert "skipping" in capsys.readouterr().out
+    # when the last checkpoint is the exported policy, its runs are "main" and no "last" column repeats it
+    assert sorted(final_reports(tmp_path, last, last)) == ["blank_depth"]
