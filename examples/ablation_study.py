@@ -34,6 +34,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
+from ..atomic import write_json
 from ..sim.evaluate import policy_metaworld_json, wilson_interval
 from .train_metaworld import (
     COLLECT,
@@ -105,7 +106,7 @@ def _train(module: str, argv: list[str], out: Path, threads: int) -> None:
     _run([sys.executable, "-m", module, *argv], env={"OMP_NUM_THREADS": str(threads)})
     timing = out / "study_time.json"
     spent = json.loads(timing.read_text())["train_wall_s"] if timing.exists() else 0.0
-    timing.write_text(json.dumps({"train_wall_s": round(spent + time.perf_counter() - t0, 1)}))
+    write_json(timing, {"train_wall_s": round(spent + time.perf_counter() - t0, 1)}, indent=None)
 
 
 def _save_steps(steps: int) -> str:

@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..atomic import write_json
 from ..train.lerobot_dataset import depth_to_mm
 from .metaworld_env import ACTION_SCALE_M, CameraSpec, MetaWorldEnv
 
@@ -280,7 +281,7 @@ def collect(
     seconds = time.perf_counter() - t0
     total = sum(t["frames"] for t in summary["tasks"].values())
     summary.update(frames=total, seconds=round(seconds, 2), frames_per_s=round(total / max(seconds, 1e-9), 1))
-    (out / "meta" / "collect.json").write_text(json.dumps(summary, indent=2))
+    write_json(out / "meta" / "collect.json", summary)
     return summary
 
 
