@@ -267,6 +267,11 @@ def eval_argv(policy: Path, tasks: list[str], episodes: int, seed: int, out: Pat
     ]
 
 
+def evaluated(report: dict, policy: Path) -> bool:
+    """Whether ``report`` (a ``spatialvla-eval`` report.json) evaluated the checkpoint folder ``policy``."""
+    return Path(report.get("policy", "")).resolve() == policy.resolve()
+
+
 def cached_eval(policy: Path, tasks: list[str], episodes: int, seed: int, out: Path, *extra: str) -> dict:
     """``spatialvla-eval`` into ``out`` (1 thread), skipped when ``out/report.json`` already holds the same
     policy, tasks, episode count and seed."""
@@ -275,7 +280,7 @@ def cached_eval(policy: Path, tasks: list[str], episodes: int, seed: int, out: P
         cached = json.loads(report.read_text())
         same = (
             cached.get("seed") == seed
-            and Path(cached.get("policy", "")).resolve() == policy.resolve()
+            and evaluated(cached, policy)
             and sorted(cached["tasks"]) == sorted(tasks)
             and all(r["episodes"] == episodes for r in cached["tasks"].values())
         )
@@ -477,7 +482,7 @@ def final_reports(work: Path, policy: Path, last: Path) -> dict:
             continue
         report = json.loads(path.read_text())
         expected = last if name == "last" else policy
-        if Path(report.get("policy", "")).resolve() != expected.resolve():
+        if not evaluated(report, expected):
             print(f"export: skipping {path}: it evaluated {report.get('policy')}, not {expected} "
                   f"(re-run the final stage with --final-runs {name})")  # fmt: skip
             continue
