@@ -1,5 +1,6 @@
-"""The README's main job: a tiny random SpatialVLA, saved Hub-style, loaded back through the Auto
-classes with ``trust_remote_code=True``, predicting an action chunk for the shipped example image.
+"""The README's secondary example (the main job is ``spatialvla-demo``): a tiny random SpatialVLA,
+saved Hub-style, loaded back through the Auto classes with ``trust_remote_code=True``, predicting an
+action chunk for the shipped example image.
 
     python -m spatialvla.examples.random_model_demo [--out DIR] [--instruction TEXT] [--image PNG]
 

@@ -9,7 +9,8 @@ tokens per step. Only widths, depths and the image / patch size change.
   96 / 128, 4 + 4 layers, 512 translation cells).
 
 Both keep the released Ego3D sub-patch resolution (``ego3d_patch_reso`` 2: 2 x 2 block-mean depths per
-patch); ``pretrain --ego3d_patch_reso`` overrides it for a new model (README: why reach may need finer blocks).
+patch); ``pretrain --ego3d_patch_reso`` overrides it for a new model (docs/METAWORLD_RUNS.md: the
+r = 8 run, where finer blocks did not lift reach).
 """
 
 from __future__ import annotations
