@@ -74,6 +74,78 @@ SEEDS = (0,)
 CORES = 2  # the development machine's; seeds training side by side share them
 
 
+# the options that shape the trained and the chosen policy; a card's reproduction command lists those
+# that differ from their defaults (the rest only change where files go and how much is evaluated)
+RECIPE_OPTIONS = (
+    "seeds", "max_steps", "threads", "action_noise_m", "ego3d_reso", "curve_episodes", "curve_every", "average_last",
+)  # fmt: skip
+COMMAND = "python -m spatialvla.examples.train_metaworld --workdir runs/metaworld"
+
+
+def recipe_options(args: argparse.Namespace, parser: argparse.ArgumentParser) -> dict:
+    """{dest: value} of the ``RECIPE_OPTIONS`` given with a value other than the parser's default."""
+    return {k: getattr(args, k) for k in RECIPE_OPTIONS if getattr(args, k) != parser.get_default(k)}
+
+
+def reproduction_command(options: dict) -> str:
+    """The command line that trains and chooses the same policy as a run with these non-default options."""
+    parts = [COMMAND]
+    for dest, value in options.items():
+        values = value if isinstance(value, (list, tuple)) else [value]
+        parts.append(" ".join(["--" + dest.replace("_", "-"), *(str(v) for v in values)]))
+    return " ".join(parts)
+
+
+def machine_info() -> dict:
+    """What a training run's float rounding depends on: CPU model, logical cores, torch and its BLAS."""
+    import platform
+
+    import torch
+
+    cpu = platform.processor() or platform.machine()
+    cpuinfo = Path("/proc/cpuinfo")
+    if cpuinfo.exists():
+        names = re.findall(r"^model name\s*:\s*(.+)$", cpuinfo.read_text(), flags=re.M)
+        cpu = names[0].strip() if names else cpu
+    return {
+        "cpu": cpu,
+        "logical_cores": os.cpu_count(),
+        "torch": torch.__version__,
+        "mkl": bool(torch.backends.mkl.is_available()),
+        "python": platform.python_version(),
+    }
+
+
+def record_recipe(work: Path, options: dict, threads: int) -> dict:
+    """``recipe.json``: the run's reproduction command, its non-default recipe options and, per training
+    invocation (a resume adds one), the machine and threads it ran on. A resume with other recipe options
+    (``threads`` aside) is refused: its checkpoints would mix two recipes under one card."""
+    path = work / "recipe.json"
+    record = json.loads(path.read_text()) if path.exists() else None
+    fixed = {k: v for k, v in options.items() if k != "threads"}
+    if record is not None:
+        before = {k: v for k, v in record["options"].items() if k != "threads"}
+        if before != fixed:
+            raise ValueError(
+                f"{work} was trained with the recipe options {before or 'all defaults'}, this command gives "
+                f"{fixed or 'all defaults'}; re-run with the same options ({record['command']}) or use "
+                "another --workdir"
+            )
+    else:
+        record = {"command": reproduction_command(options), "options": options, "train_invocations": []}
+    record["train_invocations"].append(
+        {"started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "threads": threads, "machine": machine_info()}
+    )
+    write_json(path, record)
+    return record
+
+
+def recorded_command(work: Path, options: dict) -> str:
+    """The reproduction command of ``recipe.json``, else the one these options give (runs before it)."""
+    path = work / "recipe.json"
+    return json.loads(path.read_text())["command"] if path.exists() else reproduction_command(options)
+
+
 def default_threads(num_seeds: int) -> int:
     """OMP threads per training process when ``num_seeds`` train at once on the ``CORES`` cores."""
     return max(1, CORES // num_seeds)
@@ -632,7 +704,8 @@ def _first_n_successes(report: dict, task: str, n: int) -> int:
 
 def measured_budget(work: Path, dirs: dict[int, Path]) -> dict:
     """Seconds spent collecting (``meta/collect.json``) and training (the Trainer's ``train_runtime``; the
-    longest seed's, since the seeds train at the same time), and the number of training seeds."""
+    longest seed's, since the seeds train at the same time), the number of training seeds and, from
+    ``recipe.json``, the machines the training ran on."""
     out = {}
     collect = work / "data" / "meta" / "collect.json"
     if collect.exists():
@@ -643,6 +716,12 @@ def measured_budget(work: Path, dirs: dict[int, Path]) -> dict:
                 if (log := d / "train_results.json").exists()]  # fmt: skip
     if runtimes:
         out.update(train_s=max(runtimes), training_seeds=len(dirs))
+    recipe = work / "recipe.json"
+    if recipe.exists():  # every machine the training ran on (a resume may run on another)
+        machines = [i["machine"] for i in json.loads(recipe.read_text())["train_invocations"]]
+        out["trained_on"] = sorted(
+            {f"{m['cpu']}, {m['logical_cores']} cores, torch {m['torch']}" for m in machines}
+        )
     return out
 
 
@@ -671,7 +750,11 @@ def collected_noise_m(work: Path) -> float:
     return float(json.loads(summary.read_text())["action_noise_m"])
 
 
-def stage_export(work: Path, policy: Path, final: dict, export: Path, budget: dict) -> Path:
+def stage_export(
+    work: Path, policy: Path, final: dict, export: Path, budget: dict, command: str = COMMAND
+) -> Path:
+    """The Hub folder of ``policy`` with its card: ``command`` (the run's reproduction command), data,
+    ``budget``, the validation choice and the ``final`` stage's table."""
     from transformers import AutoModel, AutoProcessor
 
     from ..hub import save_hub_folder
@@ -683,7 +766,7 @@ def stage_export(work: Path, policy: Path, final: dict, export: Path, budget: di
     table = results_table(final)
     provenance = (
         "Trained from scratch on CPU by this repository's own scripts on MetaWorld scripted-expert demos:\n\n"
-        "```bash\npython -m spatialvla.examples.train_metaworld --workdir runs/metaworld\n```\n\n"
+        f"```bash\n{command}\n```\n\n"
         f"Data: successful demos per task {demo_counts()} with {collected_noise_m(work) * 1000:g} mm/step "
         "executed-action noise (clean expert labels), MT1 train configurations "
         f"of seed {COLLECT['seed']}, {COLLECT['camera']} camera, workspace crop {COLLECT['crop']} resized to "
@@ -732,7 +815,7 @@ def stage_export(work: Path, policy: Path, final: dict, export: Path, budget: di
     return export
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--workdir", default="runs/metaworld", help="data, checkpoints and evaluations go here")
     p.add_argument("--max-steps", type=int, default=12000, help="training steps (batch 32)")
@@ -790,6 +873,11 @@ def main(argv: list[str] | None = None) -> int:
         default=["collect", "train", "curve", "final", "export"],
         choices=["collect", "train", "curve", "final", "export"],
     )
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = build_parser()
     args = p.parse_args(argv)
     work = Path(args.workdir).resolve()
     work.mkdir(parents=True, exist_ok=True)
@@ -803,6 +891,7 @@ def main(argv: list[str] | None = None) -> int:
         if stage == "collect":
             data = stage_collect(work, args.action_noise_m)
         elif stage == "train":
+            record_recipe(work, recipe_options(args, p), threads)
             dirs = stage_train(work, data, args.max_steps, args.seeds, threads, args.ego3d_reso)
         elif stage == "curve":
             points = stage_curve(
@@ -824,7 +913,8 @@ def main(argv: list[str] | None = None) -> int:
             policy = selected_policy(work, first_dir)
             final = final_reports(work, policy, checkpoints(first_dir)[-1])
             budget = measured_budget(work, dirs)
-            export = stage_export(work, policy, final, Path(args.export), budget)
+            command = recorded_command(work, recipe_options(args, p))
+            export = stage_export(work, policy, final, Path(args.export), budget, command)
             if (work / "learning_curve.png").exists():
                 shutil.copy(work / "learning_curve.png", export / "learning_curve.png")
         timing[f"{stage}_s"] = round(timing.get(f"{stage}_s", 0) + time.perf_counter() - t0, 1)

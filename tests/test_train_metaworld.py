@@ -13,12 +13,17 @@ from safetensors.torch import load_file, save_file
 from spatialvla.examples.train_metaworld import (
     SELECT_TARGET,
     average_checkpoints,
+    build_parser,
     candidate_label,
     collected_noise_m,
     curve_candidates,
     final_reports,
     measured_budget,
     plot_learning_curve,
+    recipe_options,
+    record_recipe,
+    recorded_command,
+    reproduction_command,
     results_table,
     seed_prefix,
     select_candidate,
@@ -252,3 +257,38 @@ def test_the_card_takes_only_the_final_reports_of_the_exported_policy(tmp_path, 
     assert "skipping" in capsys.readouterr().out
     # when the last checkpoint is the exported policy, its runs are "main" and no "last" column repeats it
     assert sorted(final_reports(tmp_path, last, last)) == ["blank_depth"]
+
+
+def _options(*argv: str) -> dict:
+    parser = build_parser()
+    return recipe_options(parser.parse_args(list(argv)), parser)
+
+
+def test_the_reproduction_command_names_the_recipe_options_and_parses_back_to_them():
+    assert reproduction_command(_options("--workdir", "elsewhere", "--eval-jobs", "1")) == (
+        "python -m spatialvla.examples.train_metaworld --workdir runs/metaworld"
+    )
+    options = _options(
+        "--seeds", "1", "2", "--ego3d-reso", "8", "--action-noise-m", "0.005", "--stages", "train"
+    )
+    assert options == {"seeds": [1, 2], "action_noise_m": 0.005, "ego3d_reso": 8}
+    command = reproduction_command(options)
+    assert "--seeds 1 2" in command and "--ego3d-reso 8" in command and "--stages" not in command
+    argv = command.split()[3:]  # after "python -m MODULE"
+    assert _options(*argv) == options
+
+
+def test_the_recipe_record_refuses_a_resume_with_another_recipe_and_names_each_machine(tmp_path):
+    options = _options("--seeds", "1", "--ego3d-reso", "8")
+    record_recipe(tmp_path, options, threads=2)
+    record = record_recipe(tmp_path, {**options, "threads": 1}, threads=1)  # threads may change on resume
+    assert [i["threads"] for i in record["train_invocations"]] == [2, 1]
+    assert record["train_invocations"][0]["machine"]["cpu"]
+    with pytest.raises(ValueError, match="ego3d_reso"):
+        record_recipe(tmp_path, _options("--seeds", "1"), threads=2)
+    # the card's command is the recorded one, whatever options the export stage is given
+    assert recorded_command(tmp_path, {}) == reproduction_command(options)
+    assert recorded_command(tmp_path / "older-run", {"seeds": [3]}).endswith("--seeds 3")
+    dirs = _write_run(tmp_path, [1], [100.0])
+    machines = measured_budget(tmp_path, dirs)["trained_on"]
+    assert len(machines) == 1 and "cores, torch" in machines[0]
