@@ -4,7 +4,8 @@ tiny-config train step time (forward + backward + AdamW step).
 Creates a synthetic 224x224 LeRobot v3 dataset in a temp dir and prints one JSON object:
 ``loader_samples_per_s`` for 0 and 2 DataLoader workers (shuffled, augmentation on), without and with
 ``SpatialVLACollator`` (processor: resize, tokenise, labels, intrinsics, depth), and
-``train_step_ms`` (median / mean over ``--steps`` after ``--warmup``, per intra-op thread count).
+``train_step_ms`` (median / mean over ``--steps`` after ``--warmup``, per intra-op thread count), and
+``bf16_autocast``: fp32 vs bf16-autocast step medians measured back to back (their ratio).
 
     python -m spatialvla.bench.bench_train [--episodes 4 --length 32 --batch-size 8 --steps 20]
 """
@@ -58,19 +59,30 @@ def _loader_rate(ds, workers: int, batch_size: int, collate_fn=None) -> float:
     return n / (time.perf_counter() - t0)
 
 
-def _step_times(model, batch, steps: int, warmup: int) -> list[float]:
+def _step_times(model, batch, steps: int, warmup: int, bf16: bool = False) -> list[float]:
+    """Milliseconds per AdamW step; ``bf16``: the forward under CPU bf16 autocast (``--bf16 --use_cpu``)."""
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-4)
     model.train()
     times = []
     for i in range(warmup + steps):
         t0 = time.perf_counter()
-        loss = model(**batch).loss
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            loss = model(**batch).loss
         loss.backward()
         opt.step()
         opt.zero_grad(set_to_none=True)
         if i >= warmup:
             times.append((time.perf_counter() - t0) * 1e3)
     return times
+
+
+def _cpu_flag(name: str) -> bool | None:
+    """Whether /proc/cpuinfo lists the CPU flag ``name`` (None where there is no /proc/cpuinfo)."""
+    cpuinfo = "/proc/cpuinfo"
+    if not os.path.exists(cpuinfo):
+        return None
+    with open(cpuinfo) as fh:
+        return any(line.startswith("flags") and name in line.split() for line in fh)
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -125,6 +137,18 @@ def main(argv: list[str] | None = None) -> dict:
                 "min": round(min(times), 1),
             }
         result["train_step_ms"] = step
+        # the same steps with the forward under bf16 autocast, at the default thread count (same run, so
+        # the ratio compares like with like; what it does to a policy's closed-loop success is not measured)
+        torch.set_num_threads(threads_default)
+        times_fp32 = _step_times(model, batch, args.steps, args.warmup)
+        times_bf16 = _step_times(model, batch, args.steps, args.warmup, bf16=True)
+        result["bf16_autocast"] = {
+            "threads": threads_default,
+            "fp32_median_ms": round(statistics.median(times_fp32), 1),
+            "bf16_median_ms": round(statistics.median(times_bf16), 1),
+            "fp32_over_bf16": round(statistics.median(times_fp32) / statistics.median(times_bf16), 2),
+            "cpu_has_avx512_bf16": _cpu_flag("avx512_bf16"),
+        }
     result.update(
         cpu_count=os.cpu_count(),
         load_avg_1m=round(os.getloadavg()[0], 2),
