@@ -116,34 +116,41 @@ def machine_info() -> dict:
     }
 
 
+def read_recipe(work: Path) -> dict | None:
+    """The run's ``recipe.json`` (written by the train stage), or None for a run from before it."""
+    path = work / "recipe.json"
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def _fixed_options(options: dict) -> dict:
+    """The recipe options a resume must repeat: all but ``threads``."""
+    return {k: v for k, v in options.items() if k != "threads"}
+
+
 def record_recipe(work: Path, options: dict, threads: int) -> dict:
     """``recipe.json``: the run's reproduction command, its non-default recipe options and, per training
     invocation (a resume adds one), the machine and threads it ran on. A resume with other recipe options
     (``threads`` aside) is refused: its checkpoints would mix two recipes under one card."""
-    path = work / "recipe.json"
-    record = json.loads(path.read_text()) if path.exists() else None
-    fixed = {k: v for k, v in options.items() if k != "threads"}
-    if record is not None:
-        before = {k: v for k, v in record["options"].items() if k != "threads"}
-        if before != fixed:
-            raise ValueError(
-                f"{work} was trained with the recipe options {before or 'all defaults'}, this command gives "
-                f"{fixed or 'all defaults'}; re-run with the same options ({record['command']}) or use "
-                "another --workdir"
-            )
-    else:
+    record = read_recipe(work)
+    if record is None:
         record = {"command": reproduction_command(options), "options": options, "train_invocations": []}
+    elif (before := _fixed_options(record["options"])) != (now := _fixed_options(options)):
+        raise ValueError(
+            f"{work} was trained with the recipe options {before or 'all defaults'}, this command gives "
+            f"{now or 'all defaults'}; re-run with the same options ({record['command']}) or use "
+            "another --workdir"
+        )
     record["train_invocations"].append(
         {"started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "threads": threads, "machine": machine_info()}
     )
-    write_json(path, record)
+    write_json(work / "recipe.json", record)
     return record
 
 
 def recorded_command(work: Path, options: dict) -> str:
     """The reproduction command of ``recipe.json``, else the one these options give (runs before it)."""
-    path = work / "recipe.json"
-    return json.loads(path.read_text())["command"] if path.exists() else reproduction_command(options)
+    record = read_recipe(work)
+    return record["command"] if record is not None else reproduction_command(options)
 
 
 def default_threads(num_seeds: int) -> int:
@@ -716,9 +723,9 @@ def measured_budget(work: Path, dirs: dict[int, Path]) -> dict:
                 if (log := d / "train_results.json").exists()]  # fmt: skip
     if runtimes:
         out.update(train_s=max(runtimes), training_seeds=len(dirs))
-    recipe = work / "recipe.json"
-    if recipe.exists():  # every machine the training ran on (a resume may run on another)
-        machines = [i["machine"] for i in json.loads(recipe.read_text())["train_invocations"]]
+    recipe = read_recipe(work)
+    if recipe is not None:  # every machine the training ran on (a resume may run on another)
+        machines = [i["machine"] for i in recipe["train_invocations"]]
         out["trained_on"] = sorted(
             {f"{m['cpu']}, {m['logical_cores']} cores, torch {m['torch']}" for m in machines}
         )
