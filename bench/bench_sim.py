@@ -87,9 +87,7 @@ def eval_rate(policy: str, tasks: list[str], episodes: int, num_envs: int, out: 
             "--quiet",
             "--max-steps",
             str(max_steps),
-            "--image-size",
-            "224",
-        ]
+        ]  # camera: the checkpoint's metaworld.json, else spatialvla-eval's default (corner4, 224 px)
     )
     rep = evaluate(args)
     return {

@@ -77,7 +77,8 @@ CORES = 2  # the development machine's; seeds training side by side share them
 # the options that shape the trained and the chosen policy; a card's reproduction command lists those
 # that differ from their defaults (the rest only change where files go and how much is evaluated)
 RECIPE_OPTIONS = (
-    "seeds", "max_steps", "threads", "action_noise_m", "ego3d_reso", "curve_episodes", "curve_every", "average_last",
+    "seeds", "max_steps", "threads", "action_noise_m", "ego3d_reso", "no_crop_augment", "curve_episodes", "curve_every",
+    "average_last",
 )  # fmt: skip
 COMMAND = "python -m spatialvla.examples.train_metaworld --workdir runs/metaworld"
 
@@ -91,8 +92,12 @@ def reproduction_command(options: dict) -> str:
     """The command line that trains and chooses the same policy as a run with these non-default options."""
     parts = [COMMAND]
     for dest, value in options.items():
+        flag = "--" + dest.replace("_", "-")
+        if isinstance(value, bool):  # a store_true switch (recipe_options lists it only when set)
+            parts.append(flag)
+            continue
         values = value if isinstance(value, (list, tuple)) else [value]
-        parts.append(" ".join(["--" + dest.replace("_", "-"), *(str(v) for v in values)]))
+        parts.append(" ".join([flag, *(str(v) for v in values)]))
     return " ".join(parts)
 
 
@@ -158,9 +163,13 @@ def default_threads(num_seeds: int) -> int:
     return max(1, CORES // num_seeds)
 
 
-def train_argv(data: Path, out: Path, max_steps: int, seed: int, ego3d_reso: int | None = None) -> list[str]:
-    """The pre-training command line of the shipped policy (``ego3d_reso``: None keeps the preset's)."""
+def train_argv(
+    data: Path, out: Path, max_steps: int, seed: int, ego3d_reso: int | None = None, crop_augment: bool = True
+) -> list[str]:
+    """The pre-training command line of the shipped policy (``ego3d_reso``: None keeps the preset's;
+    ``crop_augment`` False: colour jitter only, no random-resized crop)."""
     extra = [] if ego3d_reso is None else ["--ego3d_patch_reso", str(ego3d_reso)]
+    extra += [] if crop_augment else ["--augment_crop", "False"]
     return [
         "--preset",
         "metaworld",
@@ -262,12 +271,15 @@ def stage_train(
     seeds: list[int],
     threads: int,
     ego3d_reso: int | None = None,
+    crop_augment: bool = True,
 ) -> dict[int, Path]:
     """One ``spatialvla.train.pretrain`` run per seed, all at once with ``threads`` OMP threads each (a
     single seed streams its log; several write ``<folder>.log`` each). Raises naming the failed seeds."""
     dirs = train_dirs(work, seeds)
-    argvs = {s: [sys.executable, "-m", "spatialvla.train.pretrain", *train_argv(data, d, max_steps, s, ego3d_reso)]
-             for s, d in dirs.items()}  # fmt: skip
+    pretrain = [sys.executable, "-m", "spatialvla.train.pretrain"]
+    argvs = {
+        s: [*pretrain, *train_argv(data, d, max_steps, s, ego3d_reso, crop_augment)] for s, d in dirs.items()
+    }
     env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
     if len(seeds) == 1:
         _run(argvs[seeds[0]], env=env)
@@ -850,6 +862,11 @@ def build_parser() -> argparse.ArgumentParser:
         "default: the metaworld preset's)",
     )
     p.add_argument(
+        "--no-crop-augment",
+        action="store_true",
+        help="train with colour jitter only, no random-resized crop (evaluation renders the whole crop-free frame)",
+    )
+    p.add_argument(
         "--curve-episodes", type=int, default=10, help="validation (seed 1) episodes per task and candidate"
     )
     p.add_argument("--curve-every", type=int, default=2000, help="evaluate checkpoints at multiples of this")
@@ -899,7 +916,9 @@ def main(argv: list[str] | None = None) -> int:
             data = stage_collect(work, args.action_noise_m)
         elif stage == "train":
             record_recipe(work, recipe_options(args, p), threads)
-            dirs = stage_train(work, data, args.max_steps, args.seeds, threads, args.ego3d_reso)
+            dirs = stage_train(
+                work, data, args.max_steps, args.seeds, threads, args.ego3d_reso, not args.no_crop_augment
+            )
         elif stage == "curve":
             points = stage_curve(
                 work, dirs, args.curve_episodes, args.curve_every, args.average_last, args.eval_jobs

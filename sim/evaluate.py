@@ -12,8 +12,9 @@ calls the model once per step for all of them that need a chunk; the model is ba
 per-episode results equal one-at-a-time evaluation (``--num-envs 1``).
 
 The camera (name, image size, crop) and the robot's largest step (``action_scale_m``) default to the
-checkpoint's ``metaworld.json`` (written by the shipped policy's training script) and else to ``--camera`` /
-``--image-size`` / ``--crop`` / ``--action-scale-m``.
+checkpoint's ``metaworld.json`` (written by the shipped policy's training script); ``--camera`` /
+``--image-size`` / ``--crop`` / ``--action-scale-m`` given on the command line replace them (a camera other
+than the checkpoint's warns: e.g. the eval-time centre crop of a policy trained with crop augmentation).
 
 ``DIR/report.json``: ``{"tasks": {TASK: {"success_rate", "ci95", "episodes", "successes",
 "mean_steps_to_success", "mean_return", "episode_success", "episode_steps", "episode_returns"}}, "policy",
@@ -28,6 +29,7 @@ import json
 import math
 import sys
 import time
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -169,25 +171,48 @@ def policy_metaworld_json(policy: str) -> dict | None:
     return json.loads(meta.read_text()) if meta.is_file() else None
 
 
-def camera_for_policy(policy: str, camera: str, image_size: int, crop) -> CameraSpec:
-    """The checkpoint's ``metaworld.json`` camera when it has one, else the command line's."""
+def camera_for_policy(
+    policy: str, camera: str | None, image_size: int | None, crop: tuple[float, float, float, float] | None
+) -> CameraSpec:
+    """The camera to render: the checkpoint's ``metaworld.json`` camera (the one it was trained on), with
+    each of ``camera`` / ``image_size`` / ``crop`` that is given (not None) replacing that field; a given
+    value that differs from the checkpoint's warns, naming both. Without ``metaworld.json``: the given
+    values, defaulting to ``corner4``, 224 px, no crop."""
+    given = {"name": camera, "image_size": image_size, "crop": None if crop is None else tuple(crop)}
     meta = policy_metaworld_json(policy)
-    if meta is not None:
-        cam = meta["camera"]
-        return CameraSpec(
-            name=cam["name"],
-            image_size=int(cam["image_size"]),
-            crop=tuple(cam["crop"]) if cam.get("crop") else None,
+    if meta is None:
+        defaults = {"name": "corner4", "image_size": 224, "crop": None}
+        return CameraSpec(**{k: defaults[k] if v is None else v for k, v in given.items()})
+    cam = meta["camera"]
+    trained = {
+        "name": cam["name"],
+        "image_size": int(cam["image_size"]),
+        "crop": tuple(cam["crop"]) if cam.get("crop") else None,
+    }
+    changed = {k: v for k, v in given.items() if v is not None and v != trained[k]}
+    if changed:
+        warnings.warn(
+            f"camera {changed} overrides the one {policy} was trained on {trained} (its metaworld.json): "
+            "the policy sees images it was not trained on",
+            stacklevel=2,
         )
-    return CameraSpec(name=camera, image_size=image_size, crop=crop)
+    return CameraSpec(**{**trained, **changed})
 
 
 def action_scale_for_policy(policy: str, action_scale_m: float | None) -> float:
-    """``--action-scale-m`` when given, else the checkpoint's ``metaworld.json`` value, else MetaWorld's."""
-    if action_scale_m is not None:
-        return float(action_scale_m)
+    """``--action-scale-m`` when given, else the checkpoint's ``metaworld.json`` value, else MetaWorld's; a
+    given value other than the checkpoint's warns (the policy's actions were learned at its own scale)."""
     meta = policy_metaworld_json(policy) or {}
-    return float(meta.get("action_scale_m", ACTION_SCALE_M))
+    trained = meta.get("action_scale_m")
+    if action_scale_m is None:
+        return float(ACTION_SCALE_M if trained is None else trained)
+    if meta and float(action_scale_m) != float(trained if trained is not None else ACTION_SCALE_M):
+        warnings.warn(
+            f"--action-scale-m {action_scale_m} overrides the {trained or ACTION_SCALE_M} m per unit action "
+            f"{policy} was trained with (its metaworld.json)",
+            stacklevel=2,
+        )
+    return float(action_scale_m)
 
 
 def make_policy(args) -> object:
@@ -318,15 +343,30 @@ def build_parser() -> argparse.ArgumentParser:
         help="ws://HOST:PORT of spatialvla-serve: chunks come from it (API key: $SPATIALVLA_API_KEY)",
     )
     p.add_argument("--max-steps", type=int, default=200, help="episode length limit")
-    p.add_argument("--camera", default="corner4")
+    p.add_argument(
+        "--camera",
+        default=None,
+        help="MuJoCo camera (default: the checkpoint's metaworld.json, else corner4)",
+    )
     p.add_argument(
         "--action-scale-m",
         type=float,
         default=None,
         help="metres per unit MetaWorld action (default: the checkpoint's metaworld.json, else 0.01)",
     )
-    p.add_argument("--image-size", type=int, default=224)
-    p.add_argument("--crop", type=parse_crop, default=None, help="top,left,height,width fractions")
+    p.add_argument(
+        "--image-size",
+        type=int,
+        default=None,
+        help="pixels (default: the checkpoint's metaworld.json, else 224)",
+    )
+    p.add_argument(
+        "--crop",
+        type=parse_crop,
+        default=None,
+        help="top,left,height,width fractions of the rendered frame (default: the checkpoint's metaworld.json, "
+        "else none); a value other than the checkpoint's warns",
+    )
     p.add_argument("--videos", type=int, default=2, help="episodes per task recorded as MP4 + GIF")
     p.add_argument("--out", required=True, help="output folder (report.json, videos/)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -191,6 +191,36 @@ def test_augmentation_deterministic_per_seed(lerobot):
     assert not np.array_equal(a[5]["image"], e0)
 
 
+def test_augment_crop_false_from_the_command_line_jitters_colour_and_keeps_the_frame(root):
+    """``pretrain --augment_crop False``: depth and K are the stored ones (no crop) while the colours are
+    still jittered; the default still crops (K moves)."""
+    from transformers import TrainingArguments
+
+    from spatialvla.train.common import (
+        DataArguments,
+        ModelArguments,
+        build_frame_datasets,
+        parse_training_cli,
+    )
+
+    def frames(*extra):
+        argv = ["--tiny", "--dataset", f"syn={root}", "--depth_key", "observation.depth",
+                "--intrinsic_feature", "observation.intrinsic", "--output_dir", str(root.parent / "o"), *extra]  # fmt: skip
+        _, data_args, _ = parse_training_cli(
+            (ModelArguments, DataArguments, TrainingArguments), argv, "pretrain"
+        )
+        return build_frame_datasets(data_args, horizon=T, seed=0)["syn"]
+
+    uncropped, cropped, plain = frames("--augment_crop", "False"), frames(), frames("--augment", "False")
+    for i in (0, 9, 30):
+        u, c, p = uncropped[i], cropped[i], plain[i]
+        assert "crop_box" not in u and "crop_box" in c
+        np.testing.assert_array_equal(u["intrinsic"], p["intrinsic"])
+        np.testing.assert_array_equal(u["depth_m"], p["depth_m"])
+        assert not np.allclose(c["intrinsic"], p["intrinsic"])
+        assert not np.array_equal(u["image"], p["image"])  # colour jitter still on
+
+
 def _collect(dataset, workers: int, sampler=None, batch_size: int = 4) -> list[dict]:
     loader = torch.utils.data.DataLoader(
         dataset,

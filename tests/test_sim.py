@@ -174,6 +174,48 @@ def _eval_args(tmp_path, **kw):
     return build_parser().parse_args(argv)
 
 
+def test_eval_camera_comes_from_the_checkpoint_and_an_explicit_one_overrides_it_with_a_warning(tmp_path):
+    import warnings
+
+    from spatialvla.sim.evaluate import camera_for_policy
+
+    trained = {"name": "corner4", "image_size": 128, "crop": [0.14, 0.28, 0.68, 0.68]}
+    (tmp_path / "metaworld.json").write_text(json.dumps({"camera": trained}))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the checkpoint's own camera, or the same values given again: silent
+        for given in [(None, None, None), ("corner4", 128, (0.14, 0.28, 0.68, 0.68))]:
+            cam = camera_for_policy(str(tmp_path), *given)
+            assert (cam.name, cam.image_size, cam.crop) == ("corner4", 128, (0.14, 0.28, 0.68, 0.68))
+    centre = (0.157, 0.297, 0.645, 0.645)
+    with pytest.warns(UserWarning, match=r"overrides the one .* was trained on.*crop"):
+        cam = camera_for_policy(str(tmp_path), None, None, centre)
+    assert (cam.name, cam.image_size, cam.crop) == ("corner4", 128, centre)
+    with pytest.warns(UserWarning, match="image_size"):
+        assert camera_for_policy(str(tmp_path), None, 96, None).image_size == 96
+    bare = tmp_path / "bare"  # no metaworld.json: the command line's values, else corner4 / 224 / no crop
+    bare.mkdir()
+    cam = camera_for_policy(str(bare), None, None, None)
+    assert (cam.name, cam.image_size, cam.crop) == ("corner4", 224, None)
+    assert camera_for_policy(str(bare), "corner3", 64, centre).crop == centre
+
+
+def test_eval_action_scale_comes_from_the_checkpoint_and_an_other_one_warns(tmp_path):
+    import warnings
+
+    from spatialvla.sim.evaluate import action_scale_for_policy
+    from spatialvla.sim.metaworld_env import ACTION_SCALE_M
+
+    (tmp_path / "metaworld.json").write_text(json.dumps({"camera": {}, "action_scale_m": 0.02}))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert action_scale_for_policy(str(tmp_path), None) == 0.02
+        assert action_scale_for_policy(str(tmp_path), 0.02) == 0.02
+        assert action_scale_for_policy(str(tmp_path / "nothing"), 0.03) == 0.03  # no checkpoint record
+        assert action_scale_for_policy(str(tmp_path / "nothing"), None) == ACTION_SCALE_M
+    with pytest.warns(UserWarning, match=r"--action-scale-m 0.01 overrides the 0.02 m"):
+        assert action_scale_for_policy(str(tmp_path), 0.01) == 0.01
+
+
 def test_expert_solves_every_shipped_task_through_the_harness(tmp_path):
     from spatialvla.sim.evaluate import evaluate
 

@@ -269,11 +269,12 @@ def test_the_reproduction_command_names_the_recipe_options_and_parses_back_to_th
         "python -m spatialvla.examples.train_metaworld --workdir runs/metaworld"
     )
     options = _options(
-        "--seeds", "1", "2", "--ego3d-reso", "8", "--action-noise-m", "0.005", "--stages", "train"
-    )
-    assert options == {"seeds": [1, 2], "action_noise_m": 0.005, "ego3d_reso": 8}
+        "--seeds", "1", "2", "--ego3d-reso", "8", "--action-noise-m", "0.005", "--no-crop-augment", "--stages", "train"
+    )  # fmt: skip
+    assert options == {"seeds": [1, 2], "action_noise_m": 0.005, "ego3d_reso": 8, "no_crop_augment": True}
     command = reproduction_command(options)
     assert "--seeds 1 2" in command and "--ego3d-reso 8" in command and "--stages" not in command
+    assert "--no-crop-augment" in command and "True" not in command  # a switch, not an option with a value
     argv = command.split()[3:]  # after "python -m MODULE"
     assert _options(*argv) == options
 

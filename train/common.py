@@ -22,7 +22,7 @@ from ..modeling_spatialvla import SpatialVLAForConditionalGeneration
 from ..processing_spatialvla import SpatialVLAProcessor
 from ..tiny_tokenizer import build_tiny_processor
 from .collator import SpatialVLACollator
-from .data import MixtureDataset, SpatialVLAFrameDataset, load_mixture_weights
+from .data import AugmentConfig, MixtureDataset, SpatialVLAFrameDataset, load_mixture_weights
 from .lerobot_dataset import LeRobotDataset
 from .presets import TINY_NUM_BINS, get_preset  # noqa: F401  (TINY_NUM_BINS re-exported)
 from .trainer import SpatialVLATrainer
@@ -87,6 +87,13 @@ class DataArguments:
     )
     action_key: str = field(default="action", metadata={"help": "the 7-D action feature"})
     augment: bool = field(default=True, metadata={"help": "random-resized crop + colour jitter"})
+    augment_crop: bool = field(
+        default=True,
+        metadata={
+            "help": "with --augment: the random-resized crop (90%% area). False keeps colour jitter only: for a "
+            "fixed camera whose evaluation sees the whole frame (a crop-trained policy never sees one)"
+        },
+    )
     preload_frames: bool = field(
         default=False, metadata={"help": "decode all video frames into memory once (small datasets: faster)"}
     )
@@ -202,6 +209,7 @@ def build_frame_datasets(args: DataArguments, horizon: int, seed: int, train: bo
             statistics=None if statistics is None else statistics[key],
             horizon=horizon,
             train=train and args.augment,
+            augment=AugmentConfig(crop=args.augment_crop),
             seed=seed,
             preload_frames=args.preload_frames,
         )
