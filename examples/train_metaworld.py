@@ -81,6 +81,7 @@ RECIPE_OPTIONS = (
     "average_last",
 )  # fmt: skip
 COMMAND = "python -m spatialvla.examples.train_metaworld --workdir runs/metaworld"
+MAX_STEPS = 12000
 
 
 def recipe_options(args: argparse.Namespace, parser: argparse.ArgumentParser) -> dict:
@@ -156,6 +157,21 @@ def recorded_command(work: Path, options: dict) -> str:
     """The reproduction command of ``recipe.json``, else the one these options give (runs before it)."""
     record = read_recipe(work)
     return record["command"] if record is not None else reproduction_command(options)
+
+
+def training_text(work: Path, options: dict) -> str:
+    """The card's sentence on how the policy was trained: optimiser, steps and augmentation (the recorded
+    recipe's options, else ``options``)."""
+    record = read_recipe(work)
+    options = record["options"] if record is not None else options
+    steps = options.get("max_steps", MAX_STEPS)
+    crop = "colour jitter only (no crop)" if options.get("no_crop_augment") else (
+        "a random crop of 90% of the image's area resized back (K follows the crop) + colour jitter"
+    )  # fmt: skip
+    return (
+        f"Training: `spatialvla.train.pretrain --preset metaworld`, {steps} steps of batch 32, AdamW at "
+        f"learning rate 3e-3 with 90 warm-up steps and linear decay, no weight decay; augmentation: {crop}."
+    )
 
 
 def default_threads(num_seeds: int) -> int:
@@ -770,10 +786,18 @@ def collected_noise_m(work: Path) -> float:
 
 
 def stage_export(
-    work: Path, policy: Path, final: dict, export: Path, budget: dict, command: str = COMMAND
+    work: Path,
+    policy: Path,
+    final: dict,
+    export: Path,
+    budget: dict,
+    command: str = COMMAND,
+    training: str | None = None,
 ) -> Path:
     """The Hub folder of ``policy`` with its card: ``command`` (the run's reproduction command), data,
-    ``budget``, the validation choice and the ``final`` stage's table."""
+    ``budget``, ``training`` (default ``training_text(work, {})``), the validation choice and the ``final``
+    stage's table."""
+    training = training_text(work, {}) if training is None else training
     from transformers import AutoModel, AutoProcessor
 
     from ..hub import save_hub_folder
@@ -790,6 +814,7 @@ def stage_export(
         "executed-action noise (clean expert labels), MT1 train configurations "
         f"of seed {COLLECT['seed']}, {COLLECT['camera']} camera, workspace crop {COLLECT['crop']} resized to "
         f"{COLLECT['image_size']} px, metric depth + per-frame K. Budget: {json.dumps(budget)}.\n\n"
+        f"{training}\n\n"
         f"{selection_text(work)}\n\n"
         f"Held-out success (MT1 held-out configurations of seed {FINAL_SEED}, {COLLECT['max_steps']} steps, "
         "Wilson 95% intervals; `spatialvla-eval --policy examples/metaworld_policy --tasks ... --episodes 50`):\n\n"
@@ -837,7 +862,7 @@ def stage_export(
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--workdir", default="runs/metaworld", help="data, checkpoints and evaluations go here")
-    p.add_argument("--max-steps", type=int, default=12000, help="training steps (batch 32)")
+    p.add_argument("--max-steps", type=int, default=MAX_STEPS, help="training steps (batch 32)")
     p.add_argument(
         "--seeds",
         type=int,
@@ -939,8 +964,9 @@ def main(argv: list[str] | None = None) -> int:
             policy = selected_policy(work, first_dir)
             final = final_reports(work, policy, checkpoints(first_dir)[-1])
             budget = measured_budget(work, dirs)
-            command = recorded_command(work, recipe_options(args, p))
-            export = stage_export(work, policy, final, Path(args.export), budget, command)
+            options = recipe_options(args, p)
+            command, training = recorded_command(work, options), training_text(work, options)
+            export = stage_export(work, policy, final, Path(args.export), budget, command, training)
             if (work / "learning_curve.png").exists():
                 shutil.copy(work / "learning_curve.png", export / "learning_curve.png")
         timing[f"{stage}_s"] = round(timing.get(f"{stage}_s", 0) + time.perf_counter() - t0, 1)

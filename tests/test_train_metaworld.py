@@ -29,7 +29,9 @@ from spatialvla.examples.train_metaworld import (
     select_candidate,
     selection_text,
     summary_text,
+    train_argv,
     train_dirs,
+    training_text,
 )
 
 
@@ -293,3 +295,15 @@ def test_the_recipe_record_refuses_a_resume_with_another_recipe_and_names_each_m
     dirs = _write_run(tmp_path, [1], [100.0])
     machines = measured_budget(tmp_path, dirs)["trained_on"]
     assert len(machines) == 1 and "cores, torch" in machines[0]
+
+
+def test_the_card_states_the_recorded_augmentation_and_steps_and_pretrain_gets_the_switch(tmp_path):
+    assert "random crop of 90%" in training_text(tmp_path, {}) and "12000 steps" in training_text(
+        tmp_path, {}
+    )
+    record_recipe(tmp_path, _options("--no-crop-augment", "--max-steps", "500"), threads=2)
+    text = training_text(tmp_path, {})  # the recorded recipe wins over the export command's options
+    assert "colour jitter only (no crop)" in text and "500 steps" in text and "random crop" not in text
+    argv = train_argv(tmp_path / "data", tmp_path / "out", 500, 0, crop_augment=False)
+    assert argv[argv.index("--augment_crop") + 1] == "False"
+    assert "--augment_crop" not in train_argv(tmp_path / "data", tmp_path / "out", 500, 0)
