@@ -62,9 +62,9 @@ processor = AutoProcessor.from_pretrained(path, trust_remote_code=True)
 model = AutoModel.from_pretrained(path, trust_remote_code=True).eval()
 
 image = Image.open("scene.png").convert("RGB")
-inputs = processor(images=[image], text=["put the red cube on the plate"], unnorm_key={unnorm_key!r})
+inputs = processor(images=[image], text=["put the red cube on the plate"], unnorm_key={unnorm_key})
 with torch.no_grad():
-    out = model.predict_action(**inputs, processor=processor, unnorm_key={unnorm_key!r})
+    out = model.predict_action(**inputs, processor=processor, unnorm_key={unnorm_key})
 actions = out.actions  # (1, {chunk}, 7) un-normalised; out.action_token_ids: (1, {num_tokens})
 ```
 
@@ -153,7 +153,7 @@ def render_model_card(
         if use_ego3d
         else "without the Ego3D position encoding",
         unnorm_keys=", ".join(f"`{k}`" for k in unnorm_keys) or "(none)",
-        unnorm_key=unnorm_keys[0] if unnorm_keys else None,
+        unnorm_key=json.dumps(unnorm_keys[0]) if unnorm_keys else None,  # a double-quoted Python string
         provenance=provenance,
     )
 
