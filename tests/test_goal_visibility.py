@@ -40,7 +40,7 @@ def test_fine_ego3d_blocks_find_the_reach_goal_sphere():
     from spatialvla.sim.metaworld_env import MetaWorldEnv
 
     gv = _script()
-    spec = camera_for_policy(str(ROOT / "examples" / "metaworld_policy"), "corner4", 224, None)
+    spec = camera_for_policy(str(ROOT / "examples" / "metaworld_policy"), None, None, None)
     out = gv.measure("reach", spec, episodes=5, seed=1, patch_size=16)["goal"]
     env = MetaWorldEnv("reach", seed=1, split="heldout", camera=spec, num_configurations=1)
     model = env.unwrapped_metaworld.model
