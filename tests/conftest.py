@@ -112,3 +112,20 @@ def tiny_config_factory():
 @pytest.fixture
 def tiny_model_factory():
     return make_tiny_model
+
+
+def load_script(name: str):
+    """The module ``scripts/<name>.py`` (the scripts folder is not a package)."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def script_module():
+    """``script_module(name)`` -> the module ``scripts/<name>.py``."""
+    return load_script

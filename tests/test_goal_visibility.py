@@ -3,7 +3,6 @@ goal sphere's radius read from the simulator's model."""
 
 from __future__ import annotations
 
-import importlib.util
 import os
 from pathlib import Path
 
@@ -14,15 +13,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _script():
-    spec = importlib.util.spec_from_file_location("goal_visibility", ROOT / "scripts" / "goal_visibility.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-def test_ray_in_box_is_the_chord_length():
-    gv = _script()
+def test_ray_in_box_is_the_chord_length(script_module):
+    gv = script_module("goal_visibility")
     box = (np.zeros(3), np.ones(3))
     # along x through the middle: the whole box width; along the diagonal: sqrt(3); missing it: 0
     assert gv._ray_in_box_m(np.array([-2.0, 0.5, 0.5]), np.array([0.5, 0.5, 0.5]), box) == pytest.approx(1.0)
@@ -32,14 +24,14 @@ def test_ray_in_box_is_the_chord_length():
     assert gv._ray_in_box_m(np.array([-2.0, 3.0, 0.5]), np.array([-1.0, 3.0, 0.5]), box) == 0.0
 
 
-def test_fine_ego3d_blocks_find_the_reach_goal_sphere():
+def test_fine_ego3d_blocks_find_the_reach_goal_sphere(script_module):
     pytest.importorskip("metaworld", reason="the [sim] extra is not installed")
     import mujoco
 
     from spatialvla.sim.evaluate import camera_for_policy
     from spatialvla.sim.metaworld_env import MetaWorldEnv
 
-    gv = _script()
+    gv = script_module("goal_visibility")
     spec = camera_for_policy(str(ROOT / "examples" / "metaworld_policy"), None, None, None)
     out = gv.measure("reach", spec, episodes=5, seed=1, patch_size=16)["goal"]
     env = MetaWorldEnv("reach", seed=1, split="heldout", camera=spec, num_configurations=1)

@@ -3,26 +3,16 @@ point / segment is known."""
 
 from __future__ import annotations
 
-import importlib.util
 import os
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
-ROOT = Path(__file__).resolve().parents[1]
 
 
-def _script():
-    spec = importlib.util.spec_from_file_location("reach_blind", ROOT / "scripts" / "reach_blind_baseline.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-def test_segment_distance_is_perpendicular_inside_and_to_the_end_outside():
-    rb = _script()
+def test_segment_distance_is_perpendicular_inside_and_to_the_end_outside(script_module):
+    rb = script_module("reach_blind_baseline")
     goals = np.array([[0.5, 0.3, 0.0], [2.0, 0.0, 0.4], [-3.0, 4.0, 0.0]])
     d = rb.segment_distances_m(goals, np.array([[0.0, 0.0, 0.0]]), np.array([[1.0, 0.0, 0.0]]))
     np.testing.assert_allclose(d[0], [0.3, np.hypot(1.0, 0.4), 5.0])
@@ -30,8 +20,8 @@ def test_segment_distance_is_perpendicular_inside_and_to_the_end_outside():
     np.testing.assert_allclose(point[0], np.linalg.norm(goals, axis=1))
 
 
-def test_goals_on_a_line_are_all_swept_and_a_cluster_is_one_point():
-    rb = _script()
+def test_goals_on_a_line_are_all_swept_and_a_cluster_is_one_point(script_module):
+    rb = script_module("reach_blind_baseline")
     rng = np.random.default_rng(0)
     on_line = np.stack([np.linspace(0, 0.3, 40), np.full(40, 0.8), np.linspace(0.05, 0.3, 40)], 1)
     on_line += rng.normal(0, 0.003, on_line.shape)
@@ -41,9 +31,9 @@ def test_goals_on_a_line_are_all_swept_and_a_cluster_is_one_point():
     assert found["goals_hit"] >= 30 and np.linalg.norm(np.subtract(found["point_m"], [0.0, 0.8, 0.2])) < 0.06
 
 
-def test_heldout_goals_lie_in_metaworlds_goal_box_and_differ_per_episode():
+def test_heldout_goals_lie_in_metaworlds_goal_box_and_differ_per_episode(script_module):
     pytest.importorskip("metaworld", reason="the [sim] extra is not installed")
-    rb = _script()
+    rb = script_module("reach_blind_baseline")
     goals = rb.heldout_goals_m(0, 6)
     assert len({tuple(g.round(4)) for g in goals}) == 6
     lo, hi = np.array([-0.1, 0.8, 0.05]), np.array([0.1, 0.9, 0.3])  # reach-v3's goal_low / goal_high
