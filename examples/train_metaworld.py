@@ -164,13 +164,25 @@ def training_text(work: Path, options: dict) -> str:
     recipe's options, else ``options``)."""
     record = read_recipe(work)
     options = record["options"] if record is not None else options
-    steps = options.get("max_steps", MAX_STEPS)
-    crop = "colour jitter only (no crop)" if options.get("no_crop_augment") else (
+    no_crop = bool(options.get("no_crop_augment"))
+    argv = train_argv(
+        work / "data", work / "train", options.get("max_steps", MAX_STEPS), 0, crop_augment=not no_crop
+    )
+    value = {  # the options pretrain gets; switches such as --use_cpu have no value
+        flag: nxt
+        for flag, nxt in zip(argv[:-1], argv[1:])
+        if flag.startswith("--") and not nxt.startswith("--")
+    }
+    wd = value["--weight_decay"]
+    decay = "no weight decay" if float(wd) == 0 else f"weight decay {wd}"
+    crop = "colour jitter only (no crop)" if no_crop else (
         "a random crop of 90% of the image's area resized back (K follows the crop) + colour jitter"
     )  # fmt: skip
     return (
-        f"Training: `spatialvla.train.pretrain --preset metaworld`, {steps} steps of batch 32, AdamW at "
-        f"learning rate 3e-3 with 90 warm-up steps and linear decay, no weight decay; augmentation: {crop}."
+        f"Training: `spatialvla.train.pretrain --preset {value['--preset']}`, {value['--max_steps']} steps of "
+        f"batch {value['--per_device_train_batch_size']}, AdamW at learning rate {value['--learning_rate']} with "
+        f"{value['--warmup_steps']} warm-up steps and {value['--lr_scheduler_type']} decay, {decay}; "
+        f"augmentation: {crop}."
     )
 
 

@@ -108,8 +108,7 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(
             f"{policy} has no metaworld.json: not a MetaWorld policy folder (its camera is needed)"
         )
-    # the folder's camera (metaworld.json); the fallback arguments are unused
-    spec = camera_for_policy(str(policy), None, None, None)  # the policy's own camera
+    spec = camera_for_policy(str(policy), None, None, None)  # the folder's own camera (metaworld.json)
     patch = int(json.loads((policy / "config.json").read_text())["vision_config"]["patch_size"])
     result = {
         "camera": {"name": spec.name, "image_size": spec.image_size, "crop": spec.crop},

@@ -180,9 +180,8 @@ def camera_for_policy(
     values, defaulting to ``corner4``, 224 px, no crop."""
     given = {"name": camera, "image_size": image_size, "crop": None if crop is None else tuple(crop)}
     meta = policy_metaworld_json(policy)
-    if meta is None:
-        defaults = {"name": "corner4", "image_size": 224, "crop": None}
-        return CameraSpec(**{k: defaults[k] if v is None else v for k, v in given.items()})
+    if meta is None:  # CameraSpec's own defaults fill what is not given
+        return CameraSpec(**{k: v for k, v in given.items() if v is not None})
     cam = meta["camera"]
     trained = {
         "name": cam["name"],
@@ -202,13 +201,13 @@ def camera_for_policy(
 def action_scale_for_policy(policy: str, action_scale_m: float | None) -> float:
     """``--action-scale-m`` when given, else the checkpoint's ``metaworld.json`` value, else MetaWorld's; a
     given value other than the checkpoint's warns (the policy's actions were learned at its own scale)."""
-    meta = policy_metaworld_json(policy) or {}
-    trained = meta.get("action_scale_m")
+    meta = policy_metaworld_json(policy)
+    trained = float((meta or {}).get("action_scale_m", ACTION_SCALE_M))
     if action_scale_m is None:
-        return float(ACTION_SCALE_M if trained is None else trained)
-    if meta and float(action_scale_m) != float(trained if trained is not None else ACTION_SCALE_M):
+        return trained
+    if meta is not None and float(action_scale_m) != trained:
         warnings.warn(
-            f"--action-scale-m {action_scale_m} overrides the {trained or ACTION_SCALE_M} m per unit action "
+            f"--action-scale-m {action_scale_m} overrides the {trained} m per unit action "
             f"{policy} was trained with (its metaworld.json)",
             stacklevel=2,
         )
