@@ -623,7 +623,7 @@ def plot_learning_curve(work: Path, dirs: dict[int, Path], points: list[dict], p
     seeds = list(dirs)
     chosen = read_selection(work)
     shown = chosen.get("seed", seeds[0]) if chosen else seeds[0]
-    fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(11, 4))
+    fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(11, 4.8))
     of_seed = [p for p in points if p.get("seed", seeds[0]) == shown]
     plain = [p for p in of_seed if p.get("kind", "checkpoint") == "checkpoint"]
     averages = [p for p in of_seed if p.get("kind") == "average"]
@@ -649,12 +649,12 @@ def plot_learning_curve(work: Path, dirs: dict[int, Path], points: list[dict], p
                      lw=1.5, label=f"mean, training seed {seed}")  # fmt: skip
     if chosen is not None:
         name = Path(chosen["folder"]).name + ("" if len(seeds) == 1 else f" of seed {shown}")
-        ax0.axvline(chosen["step"], color="grey", lw=0.8, ls=":")
-        ax0.annotate(f"chosen on validation: {name}", (chosen["step"], 0.02), fontsize=7, ha="right")
+        ax0.axvline(chosen["step"], color="grey", lw=1.2, ls=":", label=f"chosen on validation: {name}")
     ax0.set(
         xlabel="training step", ylabel="validation success (seed 1)", ylim=(-0.02, 1.02), title="closed loop"
     )
-    ax0.legend(fontsize=8)
+    # below the axes: inside, it covers curves and the chosen-candidate label
+    ax0.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=3, frameon=False)
     twin = ax1.twinx()
     for seed, d in dirs.items():
         state = json.loads((checkpoints(d)[-1] / "trainer_state.json").read_text())

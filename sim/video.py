@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageDraw
 
-__all__ = ["annotate", "write_mp4", "write_gif"]
+__all__ = ["annotate", "write_mp4", "write_gif", "read_mp4", "contact_sheet"]
 
 
 def annotate(
@@ -61,3 +61,34 @@ def write_gif(
         path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0, optimize=True
     )
     return path
+
+
+def read_mp4(path: str | Path) -> np.ndarray:
+    """All frames of a video as (T, H, W, 3) uint8 RGB."""
+    import av
+
+    with av.open(str(path)) as container:
+        frames = [f.to_ndarray(format="rgb24") for f in container.decode(video=0)]
+    if not frames:
+        raise ValueError(f"{path}: the video has no frames")
+    return np.stack(frames)
+
+
+def contact_sheet(videos: Sequence[np.ndarray], frame_ids: Sequence[int]) -> np.ndarray:
+    """One row per video (each (T, H, W, 3) uint8, all the same H, W), one column per entry of
+    ``frame_ids``: frame ``frame_ids[j]`` of video ``i`` at row ``i``, column ``j``. Returns
+    (rows * H, len(frame_ids) * W, 3) uint8. A frame id past a video's end is an error, not the last
+    frame, so a sheet never shows a step that did not happen."""
+    if not videos or not frame_ids:
+        raise ValueError("contact_sheet needs at least one video and one frame id")
+    h, w = videos[0].shape[1:3]
+    ids = np.asarray(frame_ids)
+    for i, video in enumerate(videos):
+        if video.shape[1:3] != (h, w):
+            raise ValueError(f"video {i} is {video.shape[1:3]}, video 0 is {(h, w)}: sizes must match")
+        if ids.min() < 0 or ids.max() >= len(video):
+            raise ValueError(
+                f"video {i} has {len(video)} frames (ids 0..{len(video) - 1}); asked for {list(frame_ids)}"
+            )
+    tiles = np.stack([video[ids] for video in videos])  # (rows, cols, H, W, 3)
+    return tiles.transpose(0, 2, 1, 3, 4).reshape(len(videos) * h, len(ids) * w, 3)
