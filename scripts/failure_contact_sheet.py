@@ -21,12 +21,14 @@ DEFAULT_FRAMES = (0, 40, 80, 120, 160, 200)
 
 
 def build_sheet(videos: list[Path], frame_ids: list[int], out: Path) -> Path:
-    """Read ``videos``, tile frames ``frame_ids`` of each (one row per video) and write the PNG ``out``."""
+    """Read ``videos``, tile frames ``frame_ids`` of each (one row per video) and write the PNG ``out``
+    (256-colour palette)."""
     from spatialvla.sim.video import contact_sheet, read_mp4
 
     sheet = contact_sheet([read_mp4(v) for v in videos], frame_ids)
     out.parent.mkdir(parents=True, exist_ok=True)
-    Image.fromarray(sheet).save(out, optimize=True)
+    # a 256-colour palette halves the file against RGB; the renders have few colours
+    Image.fromarray(sheet).quantize(256, method=Image.Quantize.MEDIANCUT).save(out, optimize=True)
     return out
 
 
