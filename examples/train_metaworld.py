@@ -103,7 +103,8 @@ def reproduction_command(options: dict) -> str:
 
 
 def machine_info() -> dict:
-    """What a training run's float rounding depends on: CPU model, logical cores, torch and its BLAS."""
+    """What a training run's float rounding depends on: CPU model, logical cores, torch, its BLAS and the
+    vector kernels ATen dispatches to on this CPU (``cpu_capability``: e.g. AVX2, AVX512)."""
     import platform
 
     import torch
@@ -118,8 +119,15 @@ def machine_info() -> dict:
         "logical_cores": os.cpu_count(),
         "torch": torch.__version__,
         "mkl": bool(torch.backends.mkl.is_available()),
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
         "python": platform.python_version(),
     }
+
+
+def _kernels(machine: dict) -> str:
+    """``", AVX512 kernels"``; empty for a record from before ``cpu_capability`` was kept."""
+    capability = machine.get("cpu_capability")
+    return f", {capability} kernels" if capability else ""
 
 
 def read_recipe(work: Path) -> dict | None:
@@ -767,7 +775,7 @@ def measured_budget(work: Path, dirs: dict[int, Path]) -> dict:
     if recipe is not None:  # every machine the training ran on (a resume may run on another)
         machines = [i["machine"] for i in recipe["train_invocations"]]
         out["trained_on"] = sorted(
-            {f"{m['cpu']}, {m['logical_cores']} cores, torch {m['torch']}" for m in machines}
+            {f"{m['cpu']}, {m['logical_cores']} cores, torch {m['torch']}" + _kernels(m) for m in machines}
         )
     return out
 
