@@ -295,8 +295,6 @@ def test_the_recipe_record_refuses_a_resume_with_another_recipe_and_names_each_m
     dirs = _write_run(tmp_path, [1], [100.0])
     machines = measured_budget(tmp_path, dirs)["trained_on"]
     assert len(machines) == 1 and "cores, torch" in machines[0]
-    import torch
-
     assert machines[0].endswith(f", {torch.backends.cpu.get_cpu_capability()} kernels")
 
 
