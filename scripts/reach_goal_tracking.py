@@ -16,7 +16,8 @@ episodes (least squares with an intercept) and reports, per condition:
 - ``r2``: the fraction of the hand positions' variance (summed over x, y, z) that the goal explains. A
   policy that ignores the goal scores about 0 (a little above, by chance, with few episodes); one whose
   hand ends exactly on the goal scores 1;
-- ``median_dist_m``: the median hand-goal distance;
+- ``median_dist_m``: the median hand-goal distance, and ``median_along_ray_m`` / ``median_across_ray_m``
+  its parts along the camera ray through the goal (a miss in depth) and across it (a miss the image shows);
 - ``r2_chance``: the same ``r2`` with the goals shuffled across episodes (the mean of 200 shuffles): the
   level that 50 episodes give a policy with no goal dependence.
 
@@ -66,8 +67,24 @@ def chance_r2(hand_m: np.ndarray, goal_m: np.ndarray, shuffles: int = 200, seed:
     return float(np.mean([goal_r2(hand_m, goal_m[rng.permutation(len(goal_m))]) for _ in range(shuffles)]))
 
 
-def summarise(hand_m: np.ndarray, goal_m: np.ndarray, at_steps: list[int]) -> dict:
-    """``hand_m`` (N, T + 1, 3) hand positions from the reset (index 0) to step T; ``goal_m`` (N, 3)."""
+def ray_split_m(
+    hand_m: np.ndarray, goal_m: np.ndarray, cam_pos_m: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The hand-goal error of each of N episodes split along / across the camera ray through the goal:
+    (N,) ``|e . u|`` and (N,) ``|e - (e . u) u|`` for ``e = hand - goal``, ``u`` the unit ray camera -> goal
+    (all world frame, metres). A miss in depth alone is all "along"; one the image shows is "across"."""
+    ray = goal_m - cam_pos_m
+    u = ray / np.linalg.norm(ray, axis=1, keepdims=True)
+    e = hand_m - goal_m
+    along = (e * u).sum(1)
+    return np.abs(along), np.linalg.norm(e - along[:, None] * u, axis=1)
+
+
+def summarise(
+    hand_m: np.ndarray, goal_m: np.ndarray, at_steps: list[int], cam_pos_m: np.ndarray | None = None
+) -> dict:
+    """``hand_m`` (N, T + 1, 3) hand positions from the reset (index 0) to step T; ``goal_m`` (N, 3);
+    with ``cam_pos_m`` (3,) (world, metres) also the median error along / across the camera ray."""
     out = {}
     for t in at_steps:
         if not 0 <= t < hand_m.shape[1]:
@@ -78,6 +95,10 @@ def summarise(hand_m: np.ndarray, goal_m: np.ndarray, at_steps: list[int]) -> di
             "r2_chance": round(chance_r2(h, goal_m), 3),
             "median_dist_m": round(float(np.median(np.linalg.norm(h - goal_m, axis=1))), 4),
         }
+        if cam_pos_m is not None:
+            along, across = ray_split_m(h, goal_m, cam_pos_m)
+            out[str(t)]["median_along_ray_m"] = round(float(np.median(along)), 4)
+            out[str(t)]["median_across_ray_m"] = round(float(np.median(across)), 4)
     return out
 
 
@@ -90,7 +111,8 @@ def run_episodes(
     blank_image: bool,
     blank_depth: bool = False,
 ):
-    """(hand_m (N, steps + 1, 3), goal_m (N, 3)) for held-out reach configurations 0..N-1 of ``seed``."""
+    """(hand_m (N, steps + 1, 3), goal_m (N, 3), cam_pos_m (3,)) for held-out reach configurations 0..N-1
+    of ``seed``; ``cam_pos_m`` is the (fixed) camera's position, world frame."""
     from spatialvla.sim.evaluate import action_scale_for_policy, camera_for_policy, load_model_policy
     from spatialvla.sim.metaworld_env import ACTION_SCALE_M, CameraSpec, MetaWorldEnv
     from spatialvla.sim.policies import ExpertPolicy, PerEnvPolicy
@@ -114,6 +136,7 @@ def run_episodes(
         MetaWorldEnv("reach", seed, "heldout", camera, renderer=first.renderer, **options)
         for _ in range(n_envs - 1)
     ]
+    cam_pos_m = None
     hand = np.zeros((episodes, steps + 1, 3))
     goal = np.zeros((episodes, 3))
     try:
@@ -121,6 +144,8 @@ def run_episodes(
             ids = list(range(start, min(start + n_envs, episodes)))
             group = envs[: len(ids)]
             obs = [env.reset(options={"config_index": e})[0] for env, e in zip(group, ids)]
+            if cam_pos_m is None:  # read after a reset, when MuJoCo has computed the camera's pose
+                cam_pos_m = first.renderer.camera_pose(first.unwrapped_metaworld.data)[:3, 3].copy()
             for env, e, o in zip(group, ids, obs):
                 goal[e] = env.unwrapped_metaworld._target_pos
                 hand[e, 0] = o["state"][:3]
@@ -133,7 +158,7 @@ def run_episodes(
     finally:
         for env in envs:
             env.close()
-    return hand, goal
+    return hand, goal, cam_pos_m
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -167,10 +192,10 @@ def main(argv: list[str] | None = None) -> int:
     conditions = ["real"] if args.policy == "expert" else args.conditions
     for name in conditions:
         blank_image, blank_depth = CONDITIONS[name]
-        hand, goal = run_episodes(
+        hand, goal, cam_pos_m = run_episodes(
             args.policy, args.episodes, args.seed, args.steps, args.num_envs, blank_image, blank_depth
         )
-        result[name] = summarise(hand, goal, args.at)
+        result[name] = summarise(hand, goal, args.at, cam_pos_m)
     text = json.dumps(result, indent=1)
     print(text)
     if args.out:

@@ -41,7 +41,9 @@ def test_episode_loop_records_every_step_of_every_configuration(script_module):
     pytest.importorskip("metaworld", reason="the [sim] extra is not installed")
     rt = script_module("reach_goal_tracking")
     policy = ROOT / "examples" / "metaworld_policy"
-    hand_m, goal_m = rt.run_episodes(str(policy), episodes=3, seed=0, steps=4, num_envs=2, blank_image=False)
+    hand_m, goal_m, cam_pos_m = rt.run_episodes(
+        str(policy), episodes=3, seed=0, steps=4, num_envs=2, blank_image=False
+    )
     assert hand_m.shape == (3, 5, 3) and goal_m.shape == (3, 3)
     assert np.allclose(hand_m[:, 0], hand_m[0, 0])  # every reach episode starts from the same hand pose
     assert len({tuple(g) for g in goal_m.round(6)}) == 3  # three different held-out goals
@@ -53,7 +55,27 @@ def test_episode_loop_records_every_step_of_every_configuration(script_module):
 def test_the_scripted_expert_tracks_the_goal(script_module):
     pytest.importorskip("metaworld", reason="the [sim] extra is not installed")
     rt = script_module("reach_goal_tracking")
-    hand_m, goal_m = rt.run_episodes("expert", episodes=6, seed=0, steps=80, num_envs=6, blank_image=False)
-    out = rt.summarise(hand_m, goal_m, [0, 80])
+    hand_m, goal_m, cam_pos_m = rt.run_episodes(
+        "expert", episodes=6, seed=0, steps=80, num_envs=6, blank_image=False
+    )
+    out = rt.summarise(hand_m, goal_m, [0, 80], cam_pos_m)
     assert out["0"]["r2"] == 0.0  # all episodes start from one pose
     assert out["80"]["r2"] > 0.95 and out["80"]["median_dist_m"] < 0.02, out
+    assert (
+        max(out["80"]["median_along_ray_m"], out["80"]["median_across_ray_m"])
+        <= out["80"]["median_dist_m"] + 1e-4
+    )
+
+
+def test_ray_split_is_depth_error_along_the_ray_and_image_error_across_it(script_module):
+    rt = script_module("reach_goal_tracking")
+    cam = np.array([0.0, 0.0, 0.0])
+    goal = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+    # episode 0: 3 cm too far along its ray (z); episode 1: 4 cm off across its ray (z, ray along x)
+    hand = goal + np.array([[0.0, 0.0, 0.03], [0.0, 0.0, 0.04]])
+    along, across = rt.ray_split_m(hand, goal, cam)
+    assert along == pytest.approx([0.03, 0.0], abs=1e-12) and across == pytest.approx([0.0, 0.04], abs=1e-12)
+    rng = np.random.default_rng(0)
+    hand, goal, cam = rng.normal(size=(20, 3)), rng.normal(size=(20, 3)) + 5, rng.normal(size=3)
+    along, across = rt.ray_split_m(hand, goal, cam)
+    assert np.allclose(along**2 + across**2, ((hand - goal) ** 2).sum(1))  # Pythagoras
