@@ -114,7 +114,7 @@ def run_episodes(
     """(hand_m (N, steps + 1, 3), goal_m (N, 3), cam_pos_m (3,)) for held-out reach configurations 0..N-1
     of ``seed``; ``cam_pos_m`` is the (fixed) camera's position, world frame."""
     from spatialvla.sim.evaluate import action_scale_for_policy, camera_for_policy, load_model_policy
-    from spatialvla.sim.metaworld_env import ACTION_SCALE_M, CameraSpec, MetaWorldEnv
+    from spatialvla.sim.metaworld_env import ACTION_SCALE_M, CameraSpec, make_envs
     from spatialvla.sim.policies import ExpertPolicy, PerEnvPolicy
 
     if policy_dir == "expert":  # the reference: MetaWorld's scripted expert reads the goal from the state
@@ -125,17 +125,10 @@ def run_episodes(
         scale_m = action_scale_for_policy(policy_dir, None)
         policy = load_model_policy(policy_dir, blank_images=blank_image, blank_depths=blank_depth)
     n_envs = max(1, min(num_envs, episodes))
-    options = dict(
-        max_episode_steps=steps + 1,
-        terminate_on_success=False,
-        num_configurations=episodes,
-        action_scale_m=scale_m,
+    envs = make_envs(
+        "reach", n_envs, seed, "heldout", camera, steps + 1, episodes, scale_m, terminate_on_success=False
     )
-    first = MetaWorldEnv("reach", seed, "heldout", camera, **options)
-    envs = [first] + [
-        MetaWorldEnv("reach", seed, "heldout", camera, renderer=first.renderer, **options)
-        for _ in range(n_envs - 1)
-    ]
+    first = envs[0]
     cam_pos_m = None
     hand = np.zeros((episodes, steps + 1, 3))
     goal = np.zeros((episodes, 3))

@@ -492,12 +492,14 @@ def make_envs(
     max_episode_steps: int,
     num_configurations: int,
     action_scale_m: float = ACTION_SCALE_M,
+    terminate_on_success: bool = True,
 ) -> Sequence[MetaWorldEnv]:
     """``n`` independent environments of one task sharing one renderer (lockstep batched evaluation)."""
     options = {
         "max_episode_steps": max_episode_steps,
         "num_configurations": num_configurations,
         "action_scale_m": action_scale_m,
+        "terminate_on_success": terminate_on_success,
     }
     first = MetaWorldEnv(task, seed, split, camera, **options)
     rest = [MetaWorldEnv(task, seed, split, camera, renderer=first.renderer, **options) for _ in range(n - 1)]
