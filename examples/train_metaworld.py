@@ -77,8 +77,8 @@ CORES = 2  # the development machine's; seeds training side by side share them
 # the options that shape the trained and the chosen policy; a card's reproduction command lists those
 # that differ from their defaults (the rest only change where files go and how much is evaluated)
 RECIPE_OPTIONS = (
-    "seeds", "max_steps", "threads", "action_noise_m", "ego3d_reso", "no_crop_augment", "curve_episodes", "curve_every",
-    "average_last",
+    "seeds", "max_steps", "threads", "action_noise_m", "ego3d_reso", "no_crop_augment", "depth_dropout",
+    "curve_episodes", "curve_every", "average_last",
 )  # fmt: skip
 COMMAND = "python -m spatialvla.examples.train_metaworld --workdir runs/metaworld"
 MAX_STEPS = 12000
@@ -173,8 +173,14 @@ def training_text(work: Path, options: dict) -> str:
     record = read_recipe(work)
     options = record["options"] if record is not None else options
     no_crop = bool(options.get("no_crop_augment"))
+    depth_dropout = float(options.get("depth_dropout", 0.0))
     argv = train_argv(
-        work / "data", work / "train", options.get("max_steps", MAX_STEPS), 0, crop_augment=not no_crop
+        work / "data",
+        work / "train",
+        options.get("max_steps", MAX_STEPS),
+        0,
+        crop_augment=not no_crop,
+        depth_dropout=depth_dropout,
     )
     value = {  # the options pretrain gets; switches such as --use_cpu have no value
         flag: nxt
@@ -186,6 +192,8 @@ def training_text(work: Path, options: dict) -> str:
     crop = "colour jitter only (no crop)" if no_crop else (
         "a random crop of 90% of the image's area resized back (K follows the crop) + colour jitter"
     )  # fmt: skip
+    if depth_dropout:
+        crop += f"; depth dropout: each sample's depth map is one plane at its median depth with probability {depth_dropout:g}"
     return (
         f"Training: `spatialvla.train.pretrain --preset {value['--preset']}`, {value['--max_steps']} steps of "
         f"batch {value['--per_device_train_batch_size']}, AdamW at learning rate {value['--learning_rate']} with "
@@ -200,12 +208,20 @@ def default_threads(num_seeds: int) -> int:
 
 
 def train_argv(
-    data: Path, out: Path, max_steps: int, seed: int, ego3d_reso: int | None = None, crop_augment: bool = True
+    data: Path,
+    out: Path,
+    max_steps: int,
+    seed: int,
+    ego3d_reso: int | None = None,
+    crop_augment: bool = True,
+    depth_dropout: float = 0.0,
 ) -> list[str]:
     """The pre-training command line of the shipped policy (``ego3d_reso``: None keeps the preset's;
-    ``crop_augment`` False: colour jitter only, no random-resized crop)."""
+    ``crop_augment`` False: colour jitter only, no random-resized crop; ``depth_dropout`` > 0: that share
+    of samples trains on a constant depth plane)."""
     extra = [] if ego3d_reso is None else ["--ego3d_patch_reso", str(ego3d_reso)]
     extra += [] if crop_augment else ["--augment_crop", "False"]
+    extra += ["--depth_dropout", f"{depth_dropout:g}"] if depth_dropout else []
     return [
         "--preset",
         "metaworld",
@@ -308,13 +324,15 @@ def stage_train(
     threads: int,
     ego3d_reso: int | None = None,
     crop_augment: bool = True,
+    depth_dropout: float = 0.0,
 ) -> dict[int, Path]:
     """One ``spatialvla.train.pretrain`` run per seed, all at once with ``threads`` OMP threads each (a
     single seed streams its log; several write ``<folder>.log`` each). Raises naming the failed seeds."""
     dirs = train_dirs(work, seeds)
     pretrain = [sys.executable, "-m", "spatialvla.train.pretrain"]
     argvs = {
-        s: [*pretrain, *train_argv(data, d, max_steps, s, ego3d_reso, crop_augment)] for s, d in dirs.items()
+        s: [*pretrain, *train_argv(data, d, max_steps, s, ego3d_reso, crop_augment, depth_dropout)]
+        for s, d in dirs.items()
     }
     env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
     if len(seeds) == 1:
@@ -912,6 +930,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="train with colour jitter only, no random-resized crop (evaluation renders the whole crop-free frame)",
     )
     p.add_argument(
+        "--depth-dropout",
+        type=float,
+        default=0.0,
+        help="probability in [0, 1) that a training sample's depth map is replaced by one plane at its median "
+        "depth (what --blank-depth evaluates), so the policy must also find targets from colour",
+    )
+    p.add_argument(
         "--curve-episodes", type=int, default=10, help="validation (seed 1) episodes per task and candidate"
     )
     p.add_argument("--curve-every", type=int, default=2000, help="evaluate checkpoints at multiples of this")
@@ -948,6 +973,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     p = build_parser()
     args = p.parse_args(argv)
+    if not 0.0 <= args.depth_dropout < 1.0:
+        p.error(f"--depth-dropout is a probability in [0, 1), got {args.depth_dropout}")
     work = Path(args.workdir).resolve()
     work.mkdir(parents=True, exist_ok=True)
     timing_path = work / "timing.json"
@@ -962,7 +989,14 @@ def main(argv: list[str] | None = None) -> int:
         elif stage == "train":
             record_recipe(work, recipe_options(args, p), threads)
             dirs = stage_train(
-                work, data, args.max_steps, args.seeds, threads, args.ego3d_reso, not args.no_crop_augment
+                work,
+                data,
+                args.max_steps,
+                args.seeds,
+                threads,
+                args.ego3d_reso,
+                not args.no_crop_augment,
+                args.depth_dropout,
             )
         elif stage == "curve":
             points = stage_curve(

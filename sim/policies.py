@@ -24,6 +24,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from ..ego3d import median_depth_plane
+
 __all__ = [
     "Policy",
     "ExpertPolicy",
@@ -111,12 +113,9 @@ def blank_image(image: np.ndarray) -> np.ndarray:
 
 def blank_depth(depth_m: np.ndarray) -> np.ndarray:
     """A constant depth map of the same shape: the median of the frame's valid (> 0, finite) pixels
-    everywhere, so Ego3D sees one plane facing the camera and no shapes (the depth check)."""
-    depth_m = np.asarray(depth_m, np.float32)
-    valid = depth_m[np.isfinite(depth_m) & (depth_m > 0)]
-    if valid.size == 0:
-        raise ValueError("blank_depth: the depth map has no valid pixel (all <= 0 or non-finite)")
-    return np.full_like(depth_m, np.median(valid))
+    everywhere, so Ego3D sees one plane facing the camera and no shapes (the depth check; the plane that
+    ``--depth_dropout`` trains on)."""
+    return median_depth_plane(depth_m)
 
 
 class ModelBatchPolicy:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -194,6 +195,19 @@ def test_augmentation_deterministic_per_seed(lerobot):
 def test_augment_crop_false_from_the_command_line_jitters_colour_and_keeps_the_frame(root):
     """``pretrain --augment_crop False``: depth and K are the stored ones (no crop) while the colours are
     still jittered; the default still crops (K moves)."""
+    frames = partial(_frames_from_cli, root)
+    uncropped, cropped, plain = frames("--augment_crop", "False"), frames(), frames("--augment", "False")
+    for i in (0, 9, 30):
+        u, c, p = uncropped[i], cropped[i], plain[i]
+        assert "crop_box" not in u and "crop_box" in c
+        np.testing.assert_array_equal(u["intrinsic"], p["intrinsic"])
+        np.testing.assert_array_equal(u["depth_m"], p["depth_m"])
+        assert not np.allclose(c["intrinsic"], p["intrinsic"])
+        assert not np.array_equal(u["image"], p["image"])  # colour jitter still on
+
+
+def _frames_from_cli(root, *extra):
+    """The training frame dataset ``pretrain`` builds from these command-line options."""
     from transformers import TrainingArguments
 
     from spatialvla.train.common import (
@@ -203,22 +217,44 @@ def test_augment_crop_false_from_the_command_line_jitters_colour_and_keeps_the_f
         parse_training_cli,
     )
 
-    def frames(*extra):
-        argv = ["--tiny", "--dataset", f"syn={root}", "--depth_key", "observation.depth",
-                "--intrinsic_feature", "observation.intrinsic", "--output_dir", str(root.parent / "o"), *extra]  # fmt: skip
-        _, data_args, _ = parse_training_cli(
-            (ModelArguments, DataArguments, TrainingArguments), argv, "pretrain"
-        )
-        return build_frame_datasets(data_args, horizon=T, seed=0)["syn"]
+    argv = ["--tiny", "--dataset", f"syn={root}", "--depth_key", "observation.depth",
+            "--intrinsic_feature", "observation.intrinsic", "--output_dir", str(root.parent / "o"), *extra]  # fmt: skip
+    _, data_args, _ = parse_training_cli((ModelArguments, DataArguments, TrainingArguments), argv, "pretrain")
+    return build_frame_datasets(data_args, horizon=T, seed=0)["syn"]
 
-    uncropped, cropped, plain = frames("--augment_crop", "False"), frames(), frames("--augment", "False")
-    for i in (0, 9, 30):
-        u, c, p = uncropped[i], cropped[i], plain[i]
-        assert "crop_box" not in u and "crop_box" in c
-        np.testing.assert_array_equal(u["intrinsic"], p["intrinsic"])
-        np.testing.assert_array_equal(u["depth_m"], p["depth_m"])
-        assert not np.allclose(c["intrinsic"], p["intrinsic"])
-        assert not np.array_equal(u["image"], p["image"])  # colour jitter still on
+
+def test_depth_dropout_replaces_that_share_of_depth_maps_by_their_median_plane_and_nothing_else(root):
+    """``--depth_dropout 0.5``: about half the samples get a constant depth map at the median of the stored
+    frame's valid pixels (computed here from the un-augmented sample); the others keep the stored depth;
+    images, K and actions are those of the same run without dropout."""
+    dropped_ds = _frames_from_cli(root, "--augment_crop", "False", "--depth_dropout", "0.5")
+    kept_ds = _frames_from_cli(root, "--augment_crop", "False")
+    plain_ds = _frames_from_cli(root, "--augment", "False")
+    n_dropped = 0
+    for i in range(len(plain_ds)):
+        d, k, p = dropped_ds[i], kept_ds[i], plain_ds[i]
+        np.testing.assert_array_equal(d["image"], k["image"])
+        np.testing.assert_array_equal(d["intrinsic"], p["intrinsic"])
+        np.testing.assert_array_equal(d["actions"], p["actions"])
+        depth_m = p["depth_m"]
+        if np.array_equal(d["depth_m"], depth_m):
+            continue
+        n_dropped += 1
+        assert d["depth_m"].dtype == np.float32 and d["depth_m"].shape == depth_m.shape
+        np.testing.assert_array_equal(d["depth_m"], np.float32(np.median(depth_m[depth_m > 0])))
+    assert 0.25 * len(plain_ds) <= n_dropped <= 0.75 * len(plain_ds), n_dropped
+
+
+def test_depth_dropout_rejects_what_it_cannot_do(root):
+    for bad in (1.0, -0.1, 1.5):
+        with pytest.raises(ValueError, match=r"depth_dropout is a probability in \[0, 1\)"):
+            AugmentConfig(depth_dropout=bad)
+    with pytest.raises(ValueError, match="needs --augment True"):
+        _frames_from_cli(root, "--augment", "False", "--depth_dropout", "0.3")
+    from spatialvla.ego3d import median_depth_plane
+
+    with pytest.raises(ValueError, match="no valid pixel"):
+        median_depth_plane(np.zeros((4, 4), np.float32))
 
 
 def _collect(dataset, workers: int, sampler=None, batch_size: int = 4) -> list[dict]:

@@ -18,6 +18,7 @@ from spatialvla.examples.train_metaworld import (
     collected_noise_m,
     curve_candidates,
     final_reports,
+    main,
     measured_budget,
     plot_learning_curve,
     recipe_options,
@@ -308,3 +309,16 @@ def test_the_card_states_the_recorded_augmentation_and_steps_and_pretrain_gets_t
     argv = train_argv(tmp_path / "data", tmp_path / "out", 500, 0, crop_augment=False)
     assert argv[argv.index("--augment_crop") + 1] == "False"
     assert "--augment_crop" not in train_argv(tmp_path / "data", tmp_path / "out", 500, 0)
+    assert "--depth_dropout" not in train_argv(tmp_path / "data", tmp_path / "out", 500, 0)
+
+
+def test_depth_dropout_reaches_pretrain_the_card_and_the_reproduction_command(tmp_path):
+    argv = train_argv(tmp_path / "data", tmp_path / "out", 500, 0, crop_augment=False, depth_dropout=0.3)
+    assert argv[argv.index("--depth_dropout") + 1] == "0.3"
+    options = _options("--no-crop-augment", "--depth-dropout", "0.3")
+    assert options == {"no_crop_augment": True, "depth_dropout": 0.3}
+    assert reproduction_command(options).endswith("--no-crop-augment --depth-dropout 0.3")
+    record_recipe(tmp_path, options, threads=2)
+    assert "median depth with probability 0.3" in training_text(tmp_path, {})
+    with pytest.raises(SystemExit):
+        main(["--workdir", str(tmp_path / "w"), "--depth-dropout", "1.0", "--stages", "export"])

@@ -94,6 +94,13 @@ class DataArguments:
             "fixed camera whose evaluation sees the whole frame (a crop-trained policy never sees one)"
         },
     )
+    depth_dropout: float = field(
+        default=0.0,
+        metadata={
+            "help": "with --augment: probability in [0, 1) that a sample's depth map becomes one plane at its median "
+            "depth (the evaluation's --blank-depth), so targets must also be found from colour"
+        },
+    )
     preload_frames: bool = field(
         default=False, metadata={"help": "decode all video frames into memory once (small datasets: faster)"}
     )
@@ -186,6 +193,12 @@ def build_frame_datasets(args: DataArguments, horizon: int, seed: int, train: bo
             f"--dataset keys {repeated} are given more than once (a key defaults to the folder name): name "
             "each dataset KEY=ROOT with a distinct KEY"
         )
+    if args.depth_dropout and not args.augment:
+        raise ValueError(
+            f"--depth_dropout {args.depth_dropout} is an augmentation: it needs --augment True (given False)"
+        )
+    if args.depth_dropout and args.depth_key is None:
+        raise ValueError(f"--depth_dropout {args.depth_dropout} needs a depth map: give --depth_key")
     statistics = load_statistics_file(args.statistics) if args.statistics else None
     out = {}
     for spec in args.dataset:
@@ -209,7 +222,7 @@ def build_frame_datasets(args: DataArguments, horizon: int, seed: int, train: bo
             statistics=None if statistics is None else statistics[key],
             horizon=horizon,
             train=train and args.augment,
-            augment=AugmentConfig(crop=args.augment_crop),
+            augment=AugmentConfig(crop=args.augment_crop, depth_dropout=args.depth_dropout),
             seed=seed,
             preload_frames=args.preload_frames,
         )

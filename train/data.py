@@ -43,7 +43,7 @@ import numpy as np
 import torch
 from PIL import Image
 
-from ..ego3d import random_resized_crop_intrinsics, scale_intrinsics, validate_intrinsics
+from ..ego3d import median_depth_plane, random_resized_crop_intrinsics, scale_intrinsics, validate_intrinsics
 from ..validation import check_statistics, describe, positive_int
 from .lerobot_dataset import LeRobotDataset
 from .stats import compute_statistics, normalize_actions
@@ -110,7 +110,9 @@ class AugmentConfig:
     image's aspect, so cropping at native resolution and then squashing to 224x224 in the processor equals
     the released order: squash to 224x224, then a square crop); brightness:
     additive delta bound on [0,1] pixels; contrast/saturation: multiplicative ranges; hue: shift bound
-    in fractions of the hue circle.
+    in fractions of the hue circle; depth_dropout: probability that a sample's depth map becomes the
+    plane at its median depth (``ego3d.median_depth_plane``, the evaluation's ``--blank-depth``), so the
+    policy must also find targets from colour.
     """
 
     crop_scale: float = 0.9
@@ -121,6 +123,13 @@ class AugmentConfig:
     hue: float = 0.05
     crop: bool = True
     color: bool = True
+    depth_dropout: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.depth_dropout < 1.0:
+            raise ValueError(
+                f"depth_dropout is a probability in [0, 1) (1 would never train on depth), got {self.depth_dropout}"
+            )
 
 
 def sample_crop_box(
@@ -197,7 +206,8 @@ def color_jitter(image: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig
 
 
 def augment_sample(sample: dict[str, Any], rng: np.random.Generator, cfg: AugmentConfig) -> dict[str, Any]:
-    """Apply crop (image, depth_m, intrinsic consistently) and colour jitter (image) in place."""
+    """Apply crop (image, depth_m, intrinsic consistently), colour jitter (image) and depth dropout
+    (depth_m) in place."""
     image = sample["image"]
     if cfg.crop:
         box = sample_crop_box(rng, image.shape[:2], cfg.crop_scale, cfg.crop_ratio)
@@ -209,6 +219,10 @@ def augment_sample(sample: dict[str, Any], rng: np.random.Generator, cfg: Augmen
         sample["crop_box"] = np.asarray(box, dtype=np.int64)
     if cfg.color:
         sample["image"] = color_jitter(sample["image"], rng, cfg)
+    # drawn last and only when enabled: the crop and jitter draws, and runs without dropout, stay as they were
+    drop_depth = cfg.depth_dropout > 0 and rng.random() < cfg.depth_dropout
+    if drop_depth and "depth_m" in sample:
+        sample["depth_m"] = median_depth_plane(sample["depth_m"])
     return sample
 
 
