@@ -21,6 +21,10 @@ episodes (least squares with an intercept) and reports, per condition:
 - ``r2_chance``: the same ``r2`` with the goals shuffled across episodes (the mean of 200 shuffles): the
   level that 50 episodes give a policy with no goal dependence.
 
+With a constant depth map among the conditions it also reports ``blank_depth_leak``: the constant is the
+frame's median depth, and the goal sphere moves that median by a few millimetres, so the goal explains
+part of the constant's variance across episodes (``r2`` against ``r2_chance``).
+
 It prints one JSON object (and writes it to ``--out`` when given).
 """
 
@@ -46,25 +50,56 @@ CONDITIONS = {
 }
 
 
-def goal_r2(hand_m: np.ndarray, goal_m: np.ndarray) -> float:
-    """Fraction of the variance of ``hand_m`` (N, 3) explained by an affine function of ``goal_m`` (N, 3),
-    summed over the three axes; 0 when the hand positions do not vary."""
-    hand_m, goal_m = np.asarray(hand_m, np.float64), np.asarray(goal_m, np.float64)
-    if hand_m.shape != goal_m.shape or hand_m.ndim != 2 or hand_m.shape[1] != 3:
-        raise ValueError(f"hand_m and goal_m must both be (N, 3); got {hand_m.shape} and {goal_m.shape}")
-    if np.all(hand_m == hand_m[0]):  # no variance to explain (its float sum would be rounding noise)
+def goal_r2(values: np.ndarray, goal_m: np.ndarray) -> float:
+    """Fraction of the variance of ``values`` (N, k) or (N,) (e.g. hand positions, (N, 3) metres) explained
+    by an affine function of ``goal_m`` (N, 3), summed over the k columns; 0 when the values do not vary."""
+    values, goal_m = np.asarray(values, np.float64), np.asarray(goal_m, np.float64)
+    values = values[:, None] if values.ndim == 1 else values
+    if values.ndim != 2 or goal_m.shape != (len(values), 3):
+        raise ValueError(
+            f"values must be (N,) or (N, k) and goal_m (N, 3); got {values.shape} and {goal_m.shape}"
+        )
+    if np.all(values == values[0]):  # no variance to explain (its float sum would be rounding noise)
         return 0.0
     design = np.concatenate([goal_m, np.ones((len(goal_m), 1))], axis=1)  # (N, 4)
-    coef, *_ = np.linalg.lstsq(design, hand_m, rcond=None)
-    residual = hand_m - design @ coef
-    total = ((hand_m - hand_m.mean(0)) ** 2).sum()
+    coef, *_ = np.linalg.lstsq(design, values, rcond=None)
+    residual = values - design @ coef
+    total = ((values - values.mean(0)) ** 2).sum()
     return float(1.0 - (residual**2).sum() / total)
 
 
-def chance_r2(hand_m: np.ndarray, goal_m: np.ndarray, shuffles: int = 200, seed: int = 0) -> float:
+def chance_r2(values: np.ndarray, goal_m: np.ndarray, shuffles: int = 200, seed: int = 0) -> float:
     """Mean :func:`goal_r2` with the goals permuted across episodes: what no goal dependence scores."""
     rng = np.random.default_rng(seed)
-    return float(np.mean([goal_r2(hand_m, goal_m[rng.permutation(len(goal_m))]) for _ in range(shuffles)]))
+    return float(np.mean([goal_r2(values, goal_m[rng.permutation(len(goal_m))]) for _ in range(shuffles)]))
+
+
+def blank_depth_leak(policy_dir: str, episodes: int, seed: int) -> dict:
+    """How much of the goal reaches a policy through ``--blank-depth``'s plane: the plane's depth is the
+    frame's median valid depth, and the goal sphere is part of the frame. Resets configurations 0..N-1 of
+    ``seed`` (no policy runs) and regresses the first frame's median depth (metres) on the goal position."""
+    from spatialvla.sim.evaluate import action_scale_for_policy, camera_for_policy
+    from spatialvla.sim.metaworld_env import make_envs
+    from spatialvla.sim.policies import blank_depth
+
+    camera = camera_for_policy(policy_dir, None, None, None)
+    env = make_envs(
+        "reach", 1, seed, "heldout", camera, 2, episodes, action_scale_for_policy(policy_dir, None)
+    )[0]
+    median_m, goal_m = np.zeros(episodes), np.zeros((episodes, 3))
+    try:
+        for e in range(episodes):
+            obs = env.reset(options={"config_index": e})[0]
+            median_m[e] = blank_depth(obs["depth_m"]).flat[0]
+            goal_m[e] = env.unwrapped_metaworld._target_pos
+    finally:
+        env.close()
+    return {
+        "what": "first frame's median depth (the --blank-depth plane) regressed on the goal position",
+        "r2": round(goal_r2(median_m, goal_m), 3),
+        "r2_chance": round(chance_r2(median_m, goal_m), 3),
+        "median_depth_m_range": [round(float(median_m.min()), 5), round(float(median_m.max()), 5)],
+    }
 
 
 def ray_split_m(
@@ -189,6 +224,8 @@ def main(argv: list[str] | None = None) -> int:
             args.policy, args.episodes, args.seed, args.steps, args.num_envs, blank_image, blank_depth
         )
         result[name] = summarise(hand, goal, args.at, cam_pos_m)
+    if any(CONDITIONS[name][1] for name in conditions):  # a constant depth map ran: how much goal it carries
+        result["blank_depth_leak"] = blank_depth_leak(args.policy, args.episodes, args.seed)
     text = json.dumps(result, indent=1)
     print(text)
     if args.out:

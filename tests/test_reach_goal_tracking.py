@@ -25,14 +25,19 @@ def test_r2_is_one_for_an_affine_function_of_the_goal_and_near_zero_without_one(
     half = goal_m + rng.normal(scale=goal_m.std(0), size=goal_m.shape)
     assert rt.goal_r2(half, goal_m) == pytest.approx(0.5, abs=0.08)
     assert rt.goal_r2(np.full((10, 3), 0.3), goal_m[:10]) == 0.0  # a hand that never moves
+    # one value per episode (e.g. a depth): the plain single-output R2
+    scalar = goal_m[:, 0] + rng.normal(scale=goal_m[:, 0].std(), size=400)
+    assert rt.goal_r2(scalar, goal_m) == pytest.approx(0.5, abs=0.08)
     # shuffling the goals destroys an exact dependence: chance sits near (3 regressors) / (N - 1)
     assert rt.chance_r2(goal_m[:50] @ mix, goal_m[:50]) == pytest.approx(3 / 49, abs=0.05)
 
 
 def test_bad_shapes_and_steps_are_errors(script_module):
     rt = script_module("reach_goal_tracking")
-    with pytest.raises(ValueError, match=r"\(N, 3\)"):
-        rt.goal_r2(np.zeros((5, 2)), np.zeros((5, 3)))
+    with pytest.raises(ValueError, match=r"goal_m \(N, 3\)"):
+        rt.goal_r2(np.zeros((5, 3)), np.zeros((4, 3)))
+    with pytest.raises(ValueError, match=r"goal_m \(N, 3\)"):
+        rt.goal_r2(np.zeros(5), np.zeros((5, 2)))
     with pytest.raises(ValueError, match="outside the recorded steps 0..4"):
         rt.summarise(np.zeros((6, 5, 3)), np.zeros((6, 3)), [5])
 
@@ -79,3 +84,14 @@ def test_ray_split_is_depth_error_along_the_ray_and_image_error_across_it(script
     hand, goal, cam = rng.normal(size=(20, 3)), rng.normal(size=(20, 3)) + 5, rng.normal(size=3)
     along, across = rt.ray_split_m(hand, goal, cam)
     assert np.allclose(along**2 + across**2, ((hand - goal) ** 2).sum(1))  # Pythagoras
+
+
+def test_the_blank_depth_plane_carries_part_of_the_goal(script_module):
+    """The constant depth map is the frame's median depth, which the goal sphere moves: measured on 30 real
+    held-out reach configurations (seed 0), the goal explains more than twice what shuffled goals do."""
+    pytest.importorskip("metaworld", reason="the [sim] extra is not installed")
+    rt = script_module("reach_goal_tracking")
+    leak = rt.blank_depth_leak(str(ROOT / "examples" / "metaworld_policy"), episodes=30, seed=0)
+    low, high = leak["median_depth_m_range"]
+    assert 0.5 < low < high < 2.0  # metres, and not one value for every configuration
+    assert leak["r2"] > 2 * leak["r2_chance"], leak
