@@ -39,6 +39,16 @@ def test_shipped_policy_folder_is_hub_layout_and_small():
         assert task in card
 
 
+def test_shipped_policy_remote_code_is_the_repositorys():
+    """trust_remote_code runs the folder's copies: they must be the package's modules byte for byte, so
+    a fix here reaches users of the shipped checkpoint (when this fails, copy the named files from the repository root into the folder)."""
+    from spatialvla.hub import HUB_FILES
+
+    root = POLICY.parents[1]
+    stale = [name for name in HUB_FILES if (POLICY / name).read_bytes() != (root / name).read_bytes()]
+    assert not stale, f"examples/metaworld_policy has stale copies of {stale}"
+
+
 def test_shipped_policy_solves_most_held_out_episodes_of_its_best_task(tmp_path):
     from spatialvla.sim.evaluate import build_parser, evaluate
 

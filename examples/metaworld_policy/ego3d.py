@@ -192,6 +192,19 @@ def random_resized_crop_intrinsics(K, crop_box: Sequence[float], out_hw: Sequenc
 # ----------------------------------------------------------------------------------------------------
 
 
+def median_depth_plane(depth_m: np.ndarray) -> np.ndarray:
+    """A depth map of ``depth_m``'s shape holding the median of its valid (> 0, finite) pixels everywhere:
+    one plane facing the camera and no shapes. (H, W) metres -> (H, W) float32 metres.
+
+    The depth check (``--blank-depth``) feeds it at evaluation; ``--depth_dropout`` trains on it.
+    """
+    depth_m = np.asarray(depth_m, np.float32)
+    valid = depth_m[np.isfinite(depth_m) & (depth_m > 0)]
+    if valid.size == 0:
+        raise ValueError("median_depth_plane: the depth map has no valid pixel (all <= 0 or non-finite)")
+    return np.full_like(depth_m, np.median(valid))
+
+
 def _check_depth_shape(depth_m: torch.Tensor, patch_size: int, reso: int) -> tuple[int, int, int]:
     if not isinstance(depth_m, torch.Tensor):
         raise TypeError(
