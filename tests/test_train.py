@@ -370,8 +370,15 @@ def test_lora_merge_matches_adapter_model(lora_run, data):
     with torch.no_grad():
         a = peft_model(**batch).logits
         b = merged(**batch).logits
+        with peft_model.disable_adapter():
+            base = peft_model(**batch).logits
     assert a.shape == b.shape
-    assert torch.allclose(a, b, atol=1e-5, rtol=0), (a - b).abs().max()
+    # (W + BA) x and W x + B (A x) round differently in float32: up to 2.1e-5 on AVX2 kernels (1e-5 held
+    # on AVX512). The adapter itself moves the logits by far more than the tolerance, so a merge that
+    # dropped or mis-scaled it still fails.
+    tol = 1e-4
+    assert (a - base).abs().max() > 100 * tol, (a - base).abs().max()
+    assert torch.allclose(a, b, atol=tol, rtol=0), (a - b).abs().max()
 
 
 def test_adapt_grids_changes_both_tables_in_the_run(lora_run):
