@@ -189,16 +189,19 @@ def training_text(work: Path, options: dict) -> str:
     }
     wd = value["--weight_decay"]
     decay = "no weight decay" if float(wd) == 0 else f"weight decay {wd}"
-    crop = "colour jitter only (no crop)" if no_crop else (
+    augmentation = "colour jitter only (no crop)" if no_crop else (
         "a random crop of 90% of the image's area resized back (K follows the crop) + colour jitter"
     )  # fmt: skip
     if depth_dropout:
-        crop += f"; depth dropout: each sample's depth map is one plane at its median depth with probability {depth_dropout:g}"
+        augmentation += (
+            f"; depth dropout: each sample's depth map is one plane at its median depth with probability "
+            f"{depth_dropout:g}"
+        )
     return (
         f"Training: `spatialvla.train.pretrain --preset {value['--preset']}`, {value['--max_steps']} steps of "
         f"batch {value['--per_device_train_batch_size']}, AdamW at learning rate {value['--learning_rate']} with "
         f"{value['--warmup_steps']} warm-up steps and {value['--lr_scheduler_type']} decay, {decay}; "
-        f"augmentation: {crop}."
+        f"augmentation: {augmentation}."
     )
 
 
@@ -973,8 +976,12 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     p = build_parser()
     args = p.parse_args(argv)
-    if not 0.0 <= args.depth_dropout < 1.0:
-        p.error(f"--depth-dropout is a probability in [0, 1), got {args.depth_dropout}")
+    try:  # the augmentation's own check, now rather than after the collection stage
+        from ..train.data import AugmentConfig
+
+        AugmentConfig(depth_dropout=args.depth_dropout)
+    except ValueError as err:
+        p.error(f"--depth-dropout: {err}")
     work = Path(args.workdir).resolve()
     work.mkdir(parents=True, exist_ok=True)
     timing_path = work / "timing.json"
