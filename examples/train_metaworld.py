@@ -31,6 +31,7 @@ import shutil
 import subprocess
 import sys
 import time
+from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -78,6 +79,7 @@ CORES = 2  # the development machine's; seeds training side by side share them
 # that differ from their defaults (the rest only change where files go and how much is evaluated)
 RECIPE_OPTIONS = (
     "seeds", "max_steps", "threads", "action_noise_m", "ego3d_reso", "no_crop_augment", "depth_dropout",
+    "depth_dropout_tasks",
     "curve_episodes", "curve_every", "average_last",
 )  # fmt: skip
 COMMAND = "python -m spatialvla.examples.train_metaworld --workdir runs/metaworld"
@@ -174,6 +176,7 @@ def training_text(work: Path, options: dict) -> str:
     options = record["options"] if record is not None else options
     no_crop = bool(options.get("no_crop_augment"))
     depth_dropout = float(options.get("depth_dropout", 0.0))
+    dropout_tasks = list(options.get("depth_dropout_tasks") or [])
     argv = train_argv(
         work / "data",
         work / "train",
@@ -181,6 +184,7 @@ def training_text(work: Path, options: dict) -> str:
         0,
         crop_augment=not no_crop,
         depth_dropout=depth_dropout,
+        depth_dropout_tasks=dropout_tasks,
     )
     value = {  # the options pretrain gets; switches such as --use_cpu have no value
         flag: nxt
@@ -197,6 +201,8 @@ def training_text(work: Path, options: dict) -> str:
             f"; depth dropout: each sample's depth map is one plane at its median depth with probability "
             f"{depth_dropout:g}"
         )
+        if dropout_tasks:
+            augmentation += f", on the samples of {', '.join(dropout_tasks)} only"
     return (
         f"Training: `spatialvla.train.pretrain --preset {value['--preset']}`, {value['--max_steps']} steps of "
         f"batch {value['--per_device_train_batch_size']}, AdamW at learning rate {value['--learning_rate']} with "
@@ -218,13 +224,19 @@ def train_argv(
     ego3d_reso: int | None = None,
     crop_augment: bool = True,
     depth_dropout: float = 0.0,
+    depth_dropout_tasks: Sequence[str] = (),
 ) -> list[str]:
     """The pre-training command line of the shipped policy (``ego3d_reso``: None keeps the preset's;
     ``crop_augment`` False: colour jitter only, no random-resized crop; ``depth_dropout`` > 0: that share
-    of samples trains on a constant depth plane)."""
+    of samples trains on a constant depth plane, of the ``depth_dropout_tasks`` (MetaWorld names; empty:
+    all tasks) only)."""
     extra = [] if ego3d_reso is None else ["--ego3d_patch_reso", str(ego3d_reso)]
     extra += [] if crop_augment else ["--augment_crop", "False"]
     extra += ["--depth_dropout", f"{depth_dropout:g}"] if depth_dropout else []
+    if depth_dropout_tasks:
+        from ..sim.metaworld_env import task_instruction
+
+        extra += ["--depth_dropout_tasks", *[task_instruction(t) for t in depth_dropout_tasks]]
     return [
         "--preset",
         "metaworld",
@@ -328,13 +340,17 @@ def stage_train(
     ego3d_reso: int | None = None,
     crop_augment: bool = True,
     depth_dropout: float = 0.0,
+    depth_dropout_tasks: Sequence[str] = (),
 ) -> dict[int, Path]:
     """One ``spatialvla.train.pretrain`` run per seed, all at once with ``threads`` OMP threads each (a
     single seed streams its log; several write ``<folder>.log`` each). Raises naming the failed seeds."""
     dirs = train_dirs(work, seeds)
     pretrain = [sys.executable, "-m", "spatialvla.train.pretrain"]
     argvs = {
-        s: [*pretrain, *train_argv(data, d, max_steps, s, ego3d_reso, crop_augment, depth_dropout)]
+        s: [
+            *pretrain,
+            *train_argv(data, d, max_steps, s, ego3d_reso, crop_augment, depth_dropout, depth_dropout_tasks),
+        ]
         for s, d in dirs.items()
     }
     env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
@@ -940,6 +956,13 @@ def build_parser() -> argparse.ArgumentParser:
         "depth (what --blank-depth evaluates), so the policy must also find targets from colour",
     )
     p.add_argument(
+        "--depth-dropout-tasks",
+        nargs="+",
+        default=[],
+        choices=TASKS,
+        help="with --depth-dropout: apply it to these tasks' samples only (default: all tasks)",
+    )
+    p.add_argument(
         "--curve-episodes", type=int, default=10, help="validation (seed 1) episodes per task and candidate"
     )
     p.add_argument("--curve-every", type=int, default=2000, help="evaluate checkpoints at multiples of this")
@@ -979,9 +1002,9 @@ def main(argv: list[str] | None = None) -> int:
     try:  # the augmentation's own check, now rather than after the collection stage
         from ..train.data import AugmentConfig
 
-        AugmentConfig(depth_dropout=args.depth_dropout)
+        AugmentConfig(depth_dropout=args.depth_dropout, depth_dropout_tasks=args.depth_dropout_tasks)
     except ValueError as err:
-        p.error(f"--depth-dropout: {err}")
+        p.error(f"--depth-dropout / --depth-dropout-tasks: {err}")
     work = Path(args.workdir).resolve()
     work.mkdir(parents=True, exist_ok=True)
     timing_path = work / "timing.json"
@@ -1004,6 +1027,7 @@ def main(argv: list[str] | None = None) -> int:
                 args.ego3d_reso,
                 not args.no_crop_augment,
                 args.depth_dropout,
+                args.depth_dropout_tasks,
             )
         elif stage == "curve":
             points = stage_curve(

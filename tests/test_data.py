@@ -245,6 +245,39 @@ def test_depth_dropout_replaces_that_share_of_depth_maps_by_their_median_plane_a
     assert 0.25 * len(plain_ds) <= n_dropped <= 0.75 * len(plain_ds), n_dropped
 
 
+def test_depth_dropout_tasks_limits_it_to_those_instructions_and_moves_no_other_draw(root):
+    """``--depth_dropout_tasks T``: samples of other tasks keep the stored depth; samples of T get exactly
+    the maps of the unfiltered run (the dropout draw is made for every sample, so the filter shifts none)."""
+    target = "open the drawer"
+    everywhere = _frames_from_cli(root, "--augment_crop", "False", "--depth_dropout", "0.5")
+    filtered = _frames_from_cli(
+        root, "--augment_crop", "False", "--depth_dropout", "0.5", "--depth_dropout_tasks", target
+    )
+    plain = _frames_from_cli(root, "--augment", "False")
+    n_target = n_dropped = 0
+    for i in range(len(plain)):
+        f, e, p = filtered[i], everywhere[i], plain[i]
+        np.testing.assert_array_equal(f["image"], e["image"])
+        if f["instruction"] == target:
+            n_target += 1
+            n_dropped += not np.array_equal(f["depth_m"], p["depth_m"])
+            np.testing.assert_array_equal(f["depth_m"], e["depth_m"])
+        else:
+            np.testing.assert_array_equal(f["depth_m"], p["depth_m"])
+    assert n_target > 0 and 0 < n_dropped < n_target, (n_target, n_dropped)
+
+
+def test_depth_dropout_tasks_rejects_unknown_instructions_and_a_zero_rate(root):
+    with pytest.raises(
+        ValueError, match=r"not tasks of the given datasets; their tasks: \[.*'open the drawer'"
+    ):
+        _frames_from_cli(root, "--depth_dropout", "0.3", "--depth_dropout_tasks", "open the drawr")
+    with pytest.raises(ValueError, match="depth_dropout is 0"):
+        _frames_from_cli(root, "--depth_dropout_tasks", "open the drawer")
+    with pytest.raises(TypeError, match="sequence of instructions"):
+        AugmentConfig(depth_dropout=0.3, depth_dropout_tasks="open the drawer")
+
+
 def test_depth_dropout_rejects_what_it_cannot_do(root):
     for bad in (1.0, -0.1, 1.5):
         with pytest.raises(ValueError, match=r"depth_dropout is a probability in \[0, 1\)"):

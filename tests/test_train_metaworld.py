@@ -322,3 +322,27 @@ def test_depth_dropout_reaches_pretrain_the_card_and_the_reproduction_command(tm
     assert "median depth with probability 0.3" in training_text(tmp_path, {})
     with pytest.raises(SystemExit):
         main(["--workdir", str(tmp_path / "w"), "--depth-dropout", "1.0", "--stages", "export"])
+
+
+def test_depth_dropout_tasks_reach_pretrain_as_instructions_and_the_card(tmp_path):
+    """``--depth-dropout-tasks reach``: pretrain gets the dataset's instruction for reach (what the
+    frames carry), the card and the reproduction command name the task; without a rate it is an error."""
+    from spatialvla.sim.metaworld_env import task_instruction
+
+    argv = train_argv(
+        tmp_path / "d", tmp_path / "o", 500, 0, depth_dropout=0.3, depth_dropout_tasks=["reach"]
+    )
+    i = argv.index("--depth_dropout_tasks")
+    assert argv[i + 1] == task_instruction("reach")
+    assert i + 2 == len(argv) or argv[i + 2].startswith("--")  # one instruction, a single argv element
+    options = _options("--depth-dropout", "0.3", "--depth-dropout-tasks", "reach")
+    assert options == {"depth_dropout": 0.3, "depth_dropout_tasks": ["reach"]}
+    assert reproduction_command(options).endswith("--depth-dropout 0.3 --depth-dropout-tasks reach")
+    record_recipe(tmp_path, options, threads=2)
+    assert "probability 0.3, on the samples of reach only" in training_text(tmp_path, {})
+    for bad in (
+        ["--depth-dropout-tasks", "reach"],
+        ["--depth-dropout", "0.3", "--depth-dropout-tasks", "rech"],
+    ):
+        with pytest.raises(SystemExit):
+            main(["--workdir", str(tmp_path / "w"), *bad, "--stages", "export"])

@@ -6,7 +6,7 @@ import json
 import os
 import re
 import warnings
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -99,6 +99,13 @@ class DataArguments:
         metadata={
             "help": "with --augment: probability in [0, 1) that a sample's depth map becomes one plane at its median "
             "depth (the evaluation's --blank-depth), so targets must also be found from colour"
+        },
+    )
+    depth_dropout_tasks: list[str] = field(
+        default_factory=list,
+        metadata={
+            "help": "with --depth_dropout: the instructions (dataset task strings) whose samples it applies to "
+            "(default: all samples)"
         },
     )
     preload_frames: bool = field(
@@ -199,6 +206,9 @@ def build_frame_datasets(args: DataArguments, horizon: int, seed: int, train: bo
         )
     if args.depth_dropout and args.depth_key is None:
         raise ValueError(f"--depth_dropout {args.depth_dropout} needs a depth map: give --depth_key")
+    augment = AugmentConfig(
+        crop=args.augment_crop, depth_dropout=args.depth_dropout, depth_dropout_tasks=args.depth_dropout_tasks
+    )
     statistics = load_statistics_file(args.statistics) if args.statistics else None
     out = {}
     for spec in args.dataset:
@@ -222,11 +232,23 @@ def build_frame_datasets(args: DataArguments, horizon: int, seed: int, train: bo
             statistics=None if statistics is None else statistics[key],
             horizon=horizon,
             train=train and args.augment,
-            augment=AugmentConfig(crop=args.augment_crop, depth_dropout=args.depth_dropout),
+            augment=augment,
             seed=seed,
             preload_frames=args.preload_frames,
         )
+    _check_dropout_tasks(augment.depth_dropout_tasks, out)
     return out
+
+
+def _check_dropout_tasks(tasks: Sequence[str], datasets: Mapping[str, Any]) -> None:
+    """Every ``--depth_dropout_tasks`` instruction must be a task of some dataset (a typo would silently
+    train without dropout)."""
+    known = sorted({t for d in datasets.values() for t in d.ds.tasks if t})
+    unknown = [t for t in tasks if t not in known]
+    if unknown:
+        raise ValueError(
+            f"--depth_dropout_tasks {unknown} are not tasks of the given datasets; their tasks: {known}"
+        )
 
 
 def _require_camera(key: str, dataset: LeRobotDataset, allow_default: bool) -> None:

@@ -112,7 +112,8 @@ class AugmentConfig:
     additive delta bound on [0,1] pixels; contrast/saturation: multiplicative ranges; hue: shift bound
     in fractions of the hue circle; depth_dropout: probability that a sample's depth map becomes the
     plane at its median depth (``ego3d.median_depth_plane``, the evaluation's ``--blank-depth``), so the
-    policy must also find targets from colour.
+    policy must also find targets from colour; depth_dropout_tasks: the instructions (LeRobot task
+    strings) whose samples it applies to (empty: every sample).
     """
 
     crop_scale: float = 0.9
@@ -124,11 +125,22 @@ class AugmentConfig:
     crop: bool = True
     color: bool = True
     depth_dropout: float = 0.0
+    depth_dropout_tasks: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.depth_dropout < 1.0:
             raise ValueError(
                 f"depth_dropout is a probability in [0, 1) (1 would never train on depth), got {self.depth_dropout}"
+            )
+        if isinstance(self.depth_dropout_tasks, str):
+            raise TypeError(
+                f"depth_dropout_tasks is a sequence of instructions, got the string {self.depth_dropout_tasks!r}"
+            )
+        object.__setattr__(self, "depth_dropout_tasks", tuple(self.depth_dropout_tasks))
+        if self.depth_dropout_tasks and not self.depth_dropout:
+            raise ValueError(
+                f"depth_dropout_tasks {list(self.depth_dropout_tasks)} names where depth dropout applies, but "
+                "depth_dropout is 0: give a probability in (0, 1)"
             )
 
 
@@ -219,8 +231,11 @@ def augment_sample(sample: dict[str, Any], rng: np.random.Generator, cfg: Augmen
         sample["crop_box"] = np.asarray(box, dtype=np.int64)
     if cfg.color:
         sample["image"] = color_jitter(sample["image"], rng, cfg)
-    # drawn last and only when enabled: the crop and jitter draws, and runs without dropout, stay as they were
+    # drawn last and only when enabled: the crop and jitter draws, and runs without dropout, stay as they were;
+    # drawn for every sample even where the task is excluded, so a task filter changes no other sample's draws
     drop_depth = cfg.depth_dropout > 0 and rng.random() < cfg.depth_dropout
+    if cfg.depth_dropout_tasks and sample.get("instruction") not in cfg.depth_dropout_tasks:
+        drop_depth = False
     if drop_depth and "depth_m" in sample:
         sample["depth_m"] = median_depth_plane(sample["depth_m"])
     return sample
