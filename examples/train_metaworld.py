@@ -27,6 +27,7 @@ import argparse
 import json
 import os
 import re
+import shlex
 import shutil
 import subprocess
 import sys
@@ -277,7 +278,7 @@ def train_argv(
 
 
 def _run(argv: list[str], env: dict | None = None) -> None:
-    print("+", " ".join(argv), flush=True)
+    print("+", shlex.join(argv), flush=True)  # quoted: an instruction with spaces stays one argument
     subprocess.run(argv, check=True, env={**os.environ, **(env or {})})
 
 
