@@ -30,6 +30,7 @@ SOURCES = [
         "examples/metaworld_reach_depth_dropout_results.json",
         ["heldout_seed0_50ep", "chosen_checkpoint-12000"],
     ),
+    ("examples/metaworld_reach_depth_dropout_results.json", ["heldout_seed0_50ep", "average-9000-12000"]),
     ("examples/metaworld_noise5_results.json", ["heldout_seed0", "chosen_chunk_50ep"]),
     ("examples/metaworld_depth_checks.json", ["ego3d_r8_run", "test_seed0", "chosen_average_chunk", "tasks"]),
     (
