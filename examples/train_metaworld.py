@@ -32,8 +32,8 @@ import shutil
 import subprocess
 import sys
 import time
-from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 
 from ..atomic import write_json
@@ -175,18 +175,8 @@ def training_text(work: Path, options: dict) -> str:
     recipe's options, else ``options``)."""
     record = read_recipe(work)
     options = record["options"] if record is not None else options
-    no_crop = bool(options.get("no_crop_augment"))
-    depth_dropout = float(options.get("depth_dropout", 0.0))
-    dropout_tasks = list(options.get("depth_dropout_tasks") or [])
-    argv = train_argv(
-        work / "data",
-        work / "train",
-        options.get("max_steps", MAX_STEPS),
-        0,
-        crop_augment=not no_crop,
-        depth_dropout=depth_dropout,
-        depth_dropout_tasks=dropout_tasks,
-    )
+    recipe = TrainRecipe.from_options(options)
+    argv = train_argv(work / "data", work / "train", options.get("max_steps", MAX_STEPS), 0, recipe)
     value = {  # the options pretrain gets; switches such as --use_cpu have no value
         flag: nxt
         for flag, nxt in zip(argv[:-1], argv[1:])
@@ -194,16 +184,17 @@ def training_text(work: Path, options: dict) -> str:
     }
     wd = value["--weight_decay"]
     decay = "no weight decay" if float(wd) == 0 else f"weight decay {wd}"
-    augmentation = "colour jitter only (no crop)" if no_crop else (
+    augmentation = "colour jitter only (no crop)" if not recipe.crop_augment else (
         "a random crop of 90% of the image's area resized back (K follows the crop) + colour jitter"
     )  # fmt: skip
-    if depth_dropout:
+    if recipe.depth_dropout:
         augmentation += (
             f"; depth dropout: each sample's depth map is one plane at its median depth with probability "
-            f"{depth_dropout:g}"
+            f"{recipe.depth_dropout:g}"
         )
-        if dropout_tasks:
-            augmentation += f", on the samples of {', '.join(dropout_tasks)} only"
+        if recipe.depth_dropout_tasks:
+            *head, last = recipe.depth_dropout_tasks
+            augmentation += f", on the samples of {', '.join(head) + ' and ' if head else ''}{last} only"
     return (
         f"Training: `spatialvla.train.pretrain --preset {value['--preset']}`, {value['--max_steps']} steps of "
         f"batch {value['--per_device_train_batch_size']}, AdamW at learning rate {value['--learning_rate']} with "
@@ -217,27 +208,47 @@ def default_threads(num_seeds: int) -> int:
     return max(1, CORES // num_seeds)
 
 
-def train_argv(
-    data: Path,
-    out: Path,
-    max_steps: int,
-    seed: int,
-    ego3d_reso: int | None = None,
-    crop_augment: bool = True,
-    depth_dropout: float = 0.0,
-    depth_dropout_tasks: Sequence[str] = (),
-) -> list[str]:
-    """The pre-training command line of the shipped policy (``ego3d_reso``: None keeps the preset's;
-    ``crop_augment`` False: colour jitter only, no random-resized crop; ``depth_dropout`` > 0: that share
-    of samples trains on a constant depth plane, of the ``depth_dropout_tasks`` (MetaWorld names; empty:
-    all tasks) only)."""
-    extra = [] if ego3d_reso is None else ["--ego3d_patch_reso", str(ego3d_reso)]
-    extra += [] if crop_augment else ["--augment_crop", "False"]
-    extra += ["--depth_dropout", f"{depth_dropout:g}"] if depth_dropout else []
-    if depth_dropout_tasks:
-        from ..sim.metaworld_env import task_instruction
+@dataclass(frozen=True)
+class TrainRecipe:
+    """What the training stage changes from the ``metaworld`` preset's pre-training defaults.
 
-        extra += ["--depth_dropout_tasks", *[task_instruction(t) for t in depth_dropout_tasks]]
+    ``ego3d_reso``: Ego3D sub-patch resolution (None keeps the preset's); ``crop_augment`` False: colour
+    jitter only, no random-resized crop; ``depth_dropout`` > 0: that share of samples trains on a constant
+    depth plane, of the ``depth_dropout_tasks`` (MetaWorld names; empty: all tasks) only.
+    """
+
+    ego3d_reso: int | None = None
+    crop_augment: bool = True
+    depth_dropout: float = 0.0
+    depth_dropout_tasks: tuple[str, ...] = ()
+
+    @classmethod
+    def from_options(cls, options: dict) -> TrainRecipe:
+        """The recipe of a run's non-default ``RECIPE_OPTIONS`` (``recipe_options`` or a recorded recipe)."""
+        return cls(
+            ego3d_reso=options.get("ego3d_reso"),
+            crop_augment=not options.get("no_crop_augment", False),
+            depth_dropout=float(options.get("depth_dropout", 0.0)),
+            depth_dropout_tasks=tuple(options.get("depth_dropout_tasks") or ()),
+        )
+
+    def pretrain_flags(self) -> list[str]:
+        """The ``spatialvla.train.pretrain`` options that express this recipe (none for the defaults)."""
+        flags = [] if self.ego3d_reso is None else ["--ego3d_patch_reso", str(self.ego3d_reso)]
+        flags += [] if self.crop_augment else ["--augment_crop", "False"]
+        flags += ["--depth_dropout", f"{self.depth_dropout:g}"] if self.depth_dropout else []
+        if self.depth_dropout_tasks:
+            from ..sim.metaworld_env import task_instruction
+
+            flags += ["--depth_dropout_tasks", *[task_instruction(t) for t in self.depth_dropout_tasks]]
+        return flags
+
+
+def train_argv(
+    data: Path, out: Path, max_steps: int, seed: int, recipe: TrainRecipe = TrainRecipe()
+) -> list[str]:
+    """The pre-training command line of the shipped policy, changed by ``recipe``."""
+    extra = recipe.pretrain_flags()
     return [
         "--preset",
         "metaworld",
@@ -338,22 +349,13 @@ def stage_train(
     max_steps: int,
     seeds: list[int],
     threads: int,
-    ego3d_reso: int | None = None,
-    crop_augment: bool = True,
-    depth_dropout: float = 0.0,
-    depth_dropout_tasks: Sequence[str] = (),
+    recipe: TrainRecipe = TrainRecipe(),
 ) -> dict[int, Path]:
     """One ``spatialvla.train.pretrain`` run per seed, all at once with ``threads`` OMP threads each (a
     single seed streams its log; several write ``<folder>.log`` each). Raises naming the failed seeds."""
     dirs = train_dirs(work, seeds)
     pretrain = [sys.executable, "-m", "spatialvla.train.pretrain"]
-    argvs = {
-        s: [
-            *pretrain,
-            *train_argv(data, d, max_steps, s, ego3d_reso, crop_augment, depth_dropout, depth_dropout_tasks),
-        ]
-        for s, d in dirs.items()
-    }
+    argvs = {s: [*pretrain, *train_argv(data, d, max_steps, s, recipe)] for s, d in dirs.items()}
     env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
     if len(seeds) == 1:
         _run(argvs[seeds[0]], env=env)
@@ -1018,18 +1020,10 @@ def main(argv: list[str] | None = None) -> int:
         if stage == "collect":
             data = stage_collect(work, args.action_noise_m)
         elif stage == "train":
-            record_recipe(work, recipe_options(args, p), threads)
-            dirs = stage_train(
-                work,
-                data,
-                args.max_steps,
-                args.seeds,
-                threads,
-                args.ego3d_reso,
-                not args.no_crop_augment,
-                args.depth_dropout,
-                args.depth_dropout_tasks,
-            )
+            options = recipe_options(args, p)
+            record_recipe(work, options, threads)
+            recipe = TrainRecipe.from_options(options)
+            dirs = stage_train(work, data, args.max_steps, args.seeds, threads, recipe)
         elif stage == "curve":
             points = stage_curve(
                 work, dirs, args.curve_episodes, args.curve_every, args.average_last, args.eval_jobs

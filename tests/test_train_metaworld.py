@@ -12,6 +12,7 @@ from safetensors.torch import load_file, save_file
 
 from spatialvla.examples.train_metaworld import (
     SELECT_TARGET,
+    TrainRecipe,
     average_checkpoints,
     build_parser,
     candidate_label,
@@ -306,17 +307,19 @@ def test_the_card_states_the_recorded_augmentation_and_steps_and_pretrain_gets_t
     record_recipe(tmp_path, _options("--no-crop-augment", "--max-steps", "500"), threads=2)
     text = training_text(tmp_path, {})  # the recorded recipe wins over the export command's options
     assert "colour jitter only (no crop)" in text and "500 steps" in text and "random crop" not in text
-    argv = train_argv(tmp_path / "data", tmp_path / "out", 500, 0, crop_augment=False)
+    argv = train_argv(tmp_path / "data", tmp_path / "out", 500, 0, TrainRecipe(crop_augment=False))
     assert argv[argv.index("--augment_crop") + 1] == "False"
     assert "--augment_crop" not in train_argv(tmp_path / "data", tmp_path / "out", 500, 0)
     assert "--depth_dropout" not in train_argv(tmp_path / "data", tmp_path / "out", 500, 0)
 
 
 def test_depth_dropout_reaches_pretrain_the_card_and_the_reproduction_command(tmp_path):
-    argv = train_argv(tmp_path / "data", tmp_path / "out", 500, 0, crop_augment=False, depth_dropout=0.3)
+    recipe = TrainRecipe(crop_augment=False, depth_dropout=0.3)
+    argv = train_argv(tmp_path / "data", tmp_path / "out", 500, 0, recipe)
     assert argv[argv.index("--depth_dropout") + 1] == "0.3"
     options = _options("--no-crop-augment", "--depth-dropout", "0.3")
     assert options == {"no_crop_augment": True, "depth_dropout": 0.3}
+    assert TrainRecipe.from_options(options) == recipe  # what the train stage builds from the command line
     assert reproduction_command(options).endswith("--no-crop-augment --depth-dropout 0.3")
     record_recipe(tmp_path, options, threads=2)
     assert "median depth with probability 0.3" in training_text(tmp_path, {})
@@ -330,7 +333,7 @@ def test_depth_dropout_tasks_reach_pretrain_as_instructions_and_the_card(tmp_pat
     from spatialvla.sim.metaworld_env import task_instruction
 
     argv = train_argv(
-        tmp_path / "d", tmp_path / "o", 500, 0, depth_dropout=0.3, depth_dropout_tasks=["reach"]
+        tmp_path / "d", tmp_path / "o", 500, 0, TrainRecipe(depth_dropout=0.3, depth_dropout_tasks=("reach",))
     )
     i = argv.index("--depth_dropout_tasks")
     assert argv[i + 1] == task_instruction("reach")
@@ -340,6 +343,13 @@ def test_depth_dropout_tasks_reach_pretrain_as_instructions_and_the_card(tmp_pat
     assert reproduction_command(options).endswith("--depth-dropout 0.3 --depth-dropout-tasks reach")
     record_recipe(tmp_path, options, threads=2)
     assert "probability 0.3, on the samples of reach only" in training_text(tmp_path, {})
+    two = _options("--depth-dropout", "0.3", "--depth-dropout-tasks", "reach", "push")
+    argv = train_argv(tmp_path / "d", tmp_path / "o", 500, 0, TrainRecipe.from_options(two))
+    i = argv.index("--depth_dropout_tasks")
+    assert argv[i + 1 : i + 3] == [task_instruction("reach"), task_instruction("push")]
+    (tmp_path / "two").mkdir()
+    record_recipe(tmp_path / "two", two, threads=2)
+    assert "probability 0.3, on the samples of reach and push only" in training_text(tmp_path / "two", {})
     for bad in (
         ["--depth-dropout-tasks", "reach"],
         ["--depth-dropout", "0.3", "--depth-dropout-tasks", "rech"],
