@@ -845,6 +845,15 @@ def collected_noise_m(work: Path) -> float:
     return float(json.loads(summary.read_text())["action_noise_m"])
 
 
+def card_path(export: Path) -> str:
+    """The folder as the card's usage snippet names it: relative to the repository when inside it (the
+    shipped ``examples/metaworld_policy``), so no machine's absolute path ends up in a shipped card."""
+    try:
+        return Path(export).resolve().relative_to(HERE.parent).as_posix()
+    except ValueError:
+        return str(export)
+
+
 def stage_export(
     work: Path,
     policy: Path,
@@ -853,10 +862,11 @@ def stage_export(
     budget: dict,
     command: str = COMMAND,
     training: str | None = None,
+    note: str = "",
 ) -> Path:
     """The Hub folder of ``policy`` with its card: ``command`` (the run's reproduction command), data,
-    ``budget``, ``training`` (default ``training_text(work, {})``), the validation choice and the ``final``
-    stage's table."""
+    ``budget``, ``training`` (default ``training_text(work, {})``), the validation choice, the ``final``
+    stage's table and ``note`` (markdown after the table's summary, e.g. why this policy is the shipped one)."""
     training = training_text(work, {}) if training is None else training
     from transformers import AutoModel, AutoProcessor
 
@@ -867,6 +877,7 @@ def stage_export(
     if export.exists():
         shutil.rmtree(export)
     table = results_table(final)
+    note_md = f"{note.strip()}\n\n" if note.strip() else ""
     provenance = (
         "Trained from scratch on CPU by this repository's own scripts on MetaWorld scripted-expert demos:\n\n"
         f"```bash\n{command}\n```\n\n"
@@ -878,7 +889,7 @@ def stage_export(
         f"{selection_text(work)}\n\n"
         f"Held-out success (MT1 held-out configurations of seed {FINAL_SEED}, {COLLECT['max_steps']} steps, "
         "Wilson 95% intervals; `spatialvla-eval --policy examples/metaworld_policy --tasks ... --episodes 50`):\n\n"
-        f"{table}\n\n{summary_text(final)}\n\n![learning curve](learning_curve.png)\n"
+        f"{table}\n\n{summary_text(final)}\n\n{note_md}![learning curve](learning_curve.png)\n"
     )
     save_hub_folder(
         model,
@@ -887,6 +898,7 @@ def stage_export(
         title="SpatialVLA MetaWorld policy (small, from scratch)",
         provenance=provenance,
         extra_tags=["metaworld"],
+        repo_id=card_path(export),
     )
     write_camera(export)
     (export / "results.json").write_text(
@@ -991,6 +1003,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--export", default=str(DEFAULT_EXPORT), help="Hub folder to write")
     p.add_argument(
+        "--card-note",
+        default=None,
+        help="export: a markdown file whose text the model card carries after its results (release notes)",
+    )
+    p.add_argument(
         "--stages",
         nargs="+",
         default=["collect", "train", "curve", "final", "export"],
@@ -1046,7 +1063,8 @@ def main(argv: list[str] | None = None) -> int:
             budget = measured_budget(work, dirs)
             options = recipe_options(args, p)
             command, training = recorded_command(work, options), training_text(work, options)
-            export = stage_export(work, policy, final, Path(args.export), budget, command, training)
+            note = Path(args.card_note).read_text() if args.card_note else ""
+            export = stage_export(work, policy, final, Path(args.export), budget, command, training, note)
             if (work / "learning_curve.png").exists():
                 shutil.copy(work / "learning_curve.png", export / "learning_curve.png")
         timing[f"{stage}_s"] = round(timing.get(f"{stage}_s", 0) + time.perf_counter() - t0, 1)

@@ -1,11 +1,14 @@
 """Is the shipped policy's reproduction deterministic? Two cheap checks against a finished run.
 
     python scripts/check_reproducible.py --workdir runs/metaworld [--episodes 2] [--steps 50] [--threads 2]
+        [--checkpoint-step 1000]
 
 1. Collection: the first ``--episodes`` demos of every task, collected again from nothing with the
    reproduction script's settings, equal the run's dataset (actions, states, depth, K) bit for bit.
-2. Training: the reproduction's training command, started again from nothing on the run's data, logs the
-   same losses as the run for its first ``--steps`` steps (the run is stopped there).
+2. Training: the run's training command (its recorded recipe: augmentation, depth dropout, ...), started
+   again from nothing on the run's data, logs the same losses as the run for its first ``--steps`` steps;
+   with ``--checkpoint-step K`` it goes on to its step-K save and compares every tensor of that checkpoint
+   with the run's bit for bit (the rerun is stopped there).
 
 Prints one JSON object. Together they say a full rerun with the same seed retraces the run (same data,
 same updates), short of running all of it.
@@ -58,13 +61,33 @@ def check_collection(work: Path, episodes: int) -> dict:
     return {"episodes_compared": len(equal), "all_equal": all(equal.values()), "per_episode": equal}
 
 
-def check_training(work: Path, steps: int, threads: int) -> dict:
-    from spatialvla.examples.train_metaworld import checkpoints, train_argv
+def same_tensors(a: Path, b: Path) -> dict:
+    """Compare two ``model.safetensors`` files tensor by tensor (names, dtypes, shapes and bits)."""
+    from safetensors.numpy import load_file
+
+    ta, tb = load_file(str(a)), load_file(str(b))
+    differ = sorted(
+        k for k in ta.keys() | tb.keys() if k not in ta or k not in tb or not np.array_equal(ta[k], tb[k])
+    )
+    return {"tensors": len(ta), "differing": differ, "all_equal": not differ}
+
+
+def check_training(work: Path, steps: int, threads: int, checkpoint_step: int | None = None) -> dict:
+    from spatialvla.examples.train_metaworld import TrainRecipe, checkpoints, read_recipe, train_argv
 
     state = json.loads((checkpoints(work / "train")[-1] / "trainer_state.json").read_text())
     reference = {r["step"]: r["loss"] for r in state["log_history"] if "loss" in r and r["step"] <= steps}
+    record = read_recipe(work)
+    options = record["options"] if record is not None else {}
+    seed = options.get("seeds", [0])[0]
+    saved = work / "train" / f"checkpoint-{checkpoint_step}" / "model.safetensors"
+    if checkpoint_step is not None and not saved.exists():
+        raise FileNotFoundError(f"--checkpoint-step {checkpoint_step}: the run has no {saved}")
+    # a save is complete once the next loss is logged: the Trainer saves inside its step loop
+    stop_at = steps if checkpoint_step is None else max(steps, checkpoint_step + state["logging_steps"])
     with tempfile.TemporaryDirectory() as tmp:
-        argv = train_argv(work / "data", Path(tmp) / "train", state["max_steps"], 0)
+        recipe = TrainRecipe.from_options(options)
+        argv = train_argv(work / "data", Path(tmp) / "train", state["max_steps"], seed, recipe)
         proc = subprocess.Popen(
             [sys.executable, "-m", "spatialvla.train.pretrain", *argv, "--disable_tqdm", "true"],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env={**os.environ, "OMP_NUM_THREADS": str(threads)},
@@ -77,14 +100,20 @@ def check_training(work: Path, steps: int, threads: int) -> dict:
                 again[logged * state["logging_steps"]] = float(
                     re.search(r"'loss': '?([0-9.eE+-]+)", line).group(1)
                 )
-                if logged * state["logging_steps"] >= steps:
+                if logged * state["logging_steps"] >= stop_at:
                     break
         proc.kill()
         proc.wait()
+        out = {"recipe": options, "seed": seed}
+        if checkpoint_step is not None:
+            rerun = Path(tmp) / "train" / f"checkpoint-{checkpoint_step}" / "model.safetensors"
+            if not rerun.exists():
+                raise RuntimeError(f"the rerun stopped before its step-{checkpoint_step} save")
+            out[f"checkpoint_{checkpoint_step}"] = same_tensors(saved, rerun)
     pairs = {s: (reference[s], again.get(s)) for s in sorted(reference)}
     # the Trainer prints losses rounded to 4 significant digits; the state holds them in full
     same = all(v is not None and abs(r - v) <= 5e-4 * max(abs(r), 1e-6) for r, v in pairs.values())
-    return {"steps_compared": sorted(pairs), "losses": pairs, "all_equal_to_printed_precision": same}
+    return {**out, "steps_compared": sorted(pairs), "losses": pairs, "all_equal_to_printed_precision": same}
 
 
 def main(argv=None) -> int:
@@ -93,6 +122,12 @@ def main(argv=None) -> int:
     p.add_argument("--episodes", type=int, default=2)
     p.add_argument("--steps", type=int, default=50)
     p.add_argument("--skip", choices=["collection", "training"], default=None)
+    p.add_argument(
+        "--checkpoint-step",
+        type=int,
+        default=None,
+        help="also train to this saved step (a multiple of the run's save interval) and compare its weights",
+    )
     p.add_argument(
         "--threads",
         type=int,
@@ -109,7 +144,7 @@ def main(argv=None) -> int:
     if args.skip != "collection":
         out["collection"] = check_collection(work, args.episodes)
     if args.skip != "training":
-        out["training"] = check_training(work, args.steps, args.threads)
+        out["training"] = check_training(work, args.steps, args.threads, args.checkpoint_step)
     print(json.dumps(out, indent=1))
     return 0
 

@@ -37,6 +37,7 @@ def test_shipped_policy_folder_is_hub_layout_and_small():
     meta = json.loads((POLICY / "metaworld.json").read_text())
     for task in meta["tasks"]:
         assert task in card
+    assert 'path = "examples/metaworld_policy"' in card  # the usage snippet runs from a clone's root
 
 
 def test_shipped_policy_remote_code_is_the_repositorys():

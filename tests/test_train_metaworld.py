@@ -16,6 +16,7 @@ from spatialvla.examples.train_metaworld import (
     average_checkpoints,
     build_parser,
     candidate_label,
+    card_path,
     collected_noise_m,
     curve_candidates,
     final_reports,
@@ -356,3 +357,11 @@ def test_depth_dropout_tasks_reach_pretrain_as_instructions_and_the_card(tmp_pat
     ):
         with pytest.raises(SystemExit):
             main(["--workdir", str(tmp_path / "w"), *bad, "--stages", "export"])
+
+
+def test_the_cards_usage_path_is_repository_relative_inside_the_repository(tmp_path):
+    """The shipped card's snippet must name ``examples/metaworld_policy``, not the exporting machine's path."""
+    from spatialvla.examples.train_metaworld import DEFAULT_EXPORT
+
+    assert card_path(DEFAULT_EXPORT) == "examples/metaworld_policy"
+    assert card_path(tmp_path / "export") == str(tmp_path / "export")  # outside: the path as given
