@@ -1025,6 +1025,8 @@ def main(argv: list[str] | None = None) -> int:
         AugmentConfig(depth_dropout=args.depth_dropout, depth_dropout_tasks=args.depth_dropout_tasks)
     except ValueError as err:
         p.error(f"--depth-dropout / --depth-dropout-tasks: {err}")
+    if args.card_note is not None and not Path(args.card_note).is_file():
+        p.error(f"--card-note: {args.card_note} is not a file (a markdown file for the card's closing text)")
     work = Path(args.workdir).resolve()
     work.mkdir(parents=True, exist_ok=True)
     timing_path = work / "timing.json"

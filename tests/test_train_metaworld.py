@@ -365,3 +365,11 @@ def test_the_cards_usage_path_is_repository_relative_inside_the_repository(tmp_p
 
     assert card_path(DEFAULT_EXPORT) == "examples/metaworld_policy"
     assert card_path(tmp_path / "export") == str(tmp_path / "export")  # outside: the path as given
+
+
+def test_a_missing_card_note_is_refused_before_any_stage_runs(tmp_path):
+    with pytest.raises(SystemExit):
+        main(
+            ["--workdir", str(tmp_path / "w"), "--card-note", str(tmp_path / "nope.md"), "--stages", "export"]
+        )
+    assert not (tmp_path / "w").exists()  # refused at parse time: no work folder made
