@@ -62,14 +62,12 @@ def check_collection(work: Path, episodes: int) -> dict:
 
 
 def same_tensors(a: Path, b: Path) -> dict:
-    """Compare two ``model.safetensors`` files tensor by tensor (names, dtypes, shapes and bits)."""
-    from safetensors.numpy import load_file
+    """``compare_runs.compare_weights`` of two ``model.safetensors`` files, plus whether they are equal
+    tensor for tensor (same names, every value identical)."""
+    from compare_runs import compare_weights  # the sibling script: scripts/ is on sys.path when run
 
-    ta, tb = load_file(str(a)), load_file(str(b))
-    differ = sorted(
-        k for k in ta.keys() | tb.keys() if k not in ta or k not in tb or not np.array_equal(ta[k], tb[k])
-    )
-    return {"tensors": len(ta), "differing": differ, "all_equal": not differ}
+    out = compare_weights(a, b)
+    return {**out, "all_equal": out["identical"] == out["tensors"] and not out["only_in_one"]}
 
 
 def check_training(work: Path, steps: int, threads: int, checkpoint_step: int | None = None) -> dict:
