@@ -358,6 +358,20 @@ def test_mixture_weights_file_and_determinism(mixture_parts):
         MixtureDataset(mixture_parts, {"a": 1, "zzz": 1})
 
 
+def test_samples_per_epoch_acts_on_a_single_dataset(mixture_parts):
+    """``--samples_per_epoch`` with one dataset used to be ignored silently (the frames were returned)."""
+    from types import SimpleNamespace
+
+    from spatialvla.train.common import build_train_dataset
+
+    one = {"a": mixture_parts["a"]}
+    args = SimpleNamespace(mixture=None, mixture_name=None, samples_per_epoch=None)
+    assert build_train_dataset(one, args, seed=0) is mixture_parts["a"]
+    mix = build_train_dataset(one, SimpleNamespace(**{**vars(args), "samples_per_epoch": 37}), seed=0)
+    assert isinstance(mix, MixtureDataset) and len(mix) == 37
+    assert {mix.locate(i)[0] for i in range(37)} == {0}  # dataset number 0, the only one
+
+
 def test_mixture_resume_continues_order(mixture_parts):
     mix = MixtureDataset(mixture_parts, {"a": 2.0, "b": 1.0}, seed=9, samples_per_epoch=64)
     full = MixtureSampler(mix)

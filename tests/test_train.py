@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -253,6 +254,34 @@ def test_checkpoint_resume_after_sigkill_continues_data_order(data, tmp_path):
         assert killed[s] == ref[s]
     state = json.loads((_last_checkpoint(out) / "trainer_state.json").read_text())
     assert state["global_step"] == 12
+
+
+def test_resume_inside_a_later_epoch_retraces_the_augmented_run_bit_for_bit(data, tmp_path):
+    """One dataset (the Trainer's seeded random sampler), augmentation on: resuming inside epoch 1 gives
+    the uninterrupted run's final weights exactly. The rest of the resumed epoch must be augmented with
+    that epoch's draws; before ``DatasetEpochCallback`` it got epoch 0's and the weights differed."""
+    from safetensors.numpy import load_file
+
+    base = [
+        "--tiny", "--dataset", f"syn={data['syn']}", *COMMON, "--augment", "true",
+        "--max_steps", "12", "--per_device_train_batch_size", "4", "--learning_rate", "1e-3",
+        "--logging_steps", "1", "--save_steps", "5", "--resume_from_checkpoint", "last",
+    ]  # fmt: skip
+    # 16 frames / batch 4 = 4 steps per epoch: checkpoint-5 is one step into epoch 1, the run ends in epoch 2
+    ref, resumed = tmp_path / "ref", tmp_path / "resumed"
+    _worker("pretrain", [*base, "--output_dir", str(ref)], "--record", str(tmp_path / "ref.jsonl"))
+    resumed.mkdir()
+    shutil.copytree(ref / "checkpoint-5", resumed / "checkpoint-5")
+    _worker("pretrain", [*base, "--output_dir", str(resumed)], "--record", str(tmp_path / "resumed.jsonl"))
+    ref_steps, resumed_steps = _records(tmp_path / "ref.jsonl"), _records(tmp_path / "resumed.jsonl")
+    assert sorted(resumed_steps) == list(range(6, 13))
+    assert all(resumed_steps[s] == ref_steps[s] for s in resumed_steps)  # same frames ...
+    a, b = load_file(str(ref / "model.safetensors")), load_file(str(resumed / "model.safetensors"))
+    assert sorted(a) == sorted(b)
+    differing = [k for k in a if not np.array_equal(a[k], b[k])]
+    assert not differing, f"{len(differing)}/{len(a)} tensors differ after the resume, e.g. {differing[:3]}"
+    start = load_file(str(ref / "checkpoint-5" / "model.safetensors"))
+    assert any(not np.array_equal(start[k], a[k]) for k in a)  # ... and steps 6-12 did train
 
 
 def _free_port() -> int:

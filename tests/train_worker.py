@@ -79,7 +79,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--digest_dir", default=None)
     opts = ap.parse_args(own)
 
-    from spatialvla.train.common import DataArguments, ModelArguments, resolve_resume
+    from spatialvla.train.common import DataArguments, ModelArguments, end_processes, resolve_resume
 
     if opts.mode == "pretrain":
         from spatialvla.train import pretrain as script_mod
@@ -110,6 +110,7 @@ def main(argv: list[str]) -> int:
         model = trainer.accelerator.unwrap_model(trainer.model)
         digest = {"sha256": parameter_digest(model), "global_step": trainer.state.global_step, "rank": rank}
         (Path(opts.digest_dir) / f"rank{rank}.json").write_text(json.dumps(digest))
+    end_processes(trainer)
     return 0
 
 

@@ -112,7 +112,11 @@ class DataArguments:
         default=False, metadata={"help": "decode all video frames into memory once (small datasets: faster)"}
     )
     samples_per_epoch: int | None = field(
-        default=None, metadata={"help": "mixture: samples per epoch (default: the datasets' total frames)"}
+        default=None,
+        metadata={
+            "help": "samples per epoch, drawn i.i.d. by the mixture weights (default: the datasets' total "
+            "frames); with one dataset it makes a one-dataset mixture instead of the shuffled frames"
+        },
     )
 
 
@@ -277,8 +281,11 @@ def _read_json(path: str | os.PathLike, option: str) -> Any:
 
 
 def build_train_dataset(frames: dict[str, SpatialVLAFrameDataset], args: DataArguments, seed: int):
-    """The one dataset, or the weighted mixture (weights from ``--mixture``, else uniform)."""
-    if len(frames) == 1 and args.mixture is None:
+    """The one dataset, or the weighted mixture (weights from ``--mixture``, else uniform).
+
+    One dataset with ``--samples_per_epoch`` is read as a one-dataset mixture (epochs of that many i.i.d.
+    draws), so the option acts instead of being ignored."""
+    if len(frames) == 1 and args.mixture is None and args.samples_per_epoch is None:
         return next(iter(frames.values()))
     if args.mixture:
         weights = load_mixture_weights(_read_json(args.mixture, "--mixture"), args.mixture_name)
@@ -626,3 +633,15 @@ def train_and_save(trainer, processor, training_args: TrainingArguments) -> None
     trainer.save_metrics("train", result.metrics)  # train_results.json: runtime, samples/s, final loss
     if trainer.is_world_process_zero():
         processor.save_pretrained(training_args.output_dir)
+    end_processes(trainer)
+
+
+def end_processes(trainer) -> None:
+    """Wait for every rank, then tear the process group down (accelerate's ``end_training``).
+
+    A gloo group left to interpreter exit can abort a rank that has finished its work ("terminate called
+    without an active exception", SIGABRT), which the launcher reports as a failed run. A single-process
+    run has no group and this only finishes the (absent) trackers.
+    """
+    trainer.accelerator.wait_for_everyone()
+    trainer.accelerator.end_training()

@@ -6,17 +6,23 @@ processes) only when the Trainer logs, so the training loop never waits on ``.it
 A NaN or inf training loss stops the run (``NonFiniteLossError`` naming the step and the last checkpoint)
 before the optimizer applies that step, so the weights and every saved checkpoint stay good. (The HF
 Trainer's own ``logging_nan_inf_filter`` would silently replace the loss in the logs and train on.)
+
+A resumed run retraces the uninterrupted one bit for bit, augmentation included: ``DatasetEpochCallback``
+sets the training dataset's augmentation epoch at every epoch start. (On resume the Trainer iterates a
+batch-skipping dataloader whose ``set_epoch`` reaches the sampler but not the dataset, so without it the
+rest of the interrupted epoch would be augmented with epoch 0's draws.)
 """
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import torch
-from transformers import Trainer
+from transformers import Trainer, TrainerCallback
 from transformers.trainer_utils import get_last_checkpoint
 
-__all__ = ["NonFiniteLossError", "SpatialVLATrainer", "action_token_metrics"]
+__all__ = ["DatasetEpochCallback", "NonFiniteLossError", "SpatialVLATrainer", "action_token_metrics"]
 
 
 class NonFiniteLossError(FloatingPointError):
@@ -63,6 +69,22 @@ def action_token_metrics(logits_sup: torch.Tensor, labels: torch.Tensor, process
     return sums
 
 
+class DatasetEpochCallback(TrainerCallback):
+    """Sets ``dataset.set_epoch(e)`` at the start of every epoch ``e``, a resumed partial epoch included.
+
+    ``e`` is the Trainer's epoch index, ``floor(state.epoch)``: exact at an epoch start (the previous
+    epoch ends at ``e - 1 + steps / steps``) and inside a resumed epoch (the checkpoint's fractional
+    epoch). Datasets without ``set_epoch`` (the mixture: its sampler carries the epoch) are left alone.
+    """
+
+    def __init__(self, dataset) -> None:
+        self.dataset = dataset
+
+    def on_epoch_begin(self, args, state, control, **kwargs):
+        if hasattr(self.dataset, "set_epoch"):
+            self.dataset.set_epoch(math.floor(state.epoch or 0))
+
+
 class SpatialVLATrainer(Trainer):
     """Trainer that reports ``action_accuracy`` and ``action_l1`` (train and eval).
 
@@ -79,6 +101,8 @@ class SpatialVLATrainer(Trainer):
         self.record_sample_index = record_sample_index
         self.seen_sample_index: list[int] = []
         self._metric_sums = {"train": None, "eval": None}
+        if self.train_dataset is not None:
+            self.add_callback(DatasetEpochCallback(self.train_dataset))
 
     def _get_train_sampler(self, train_dataset=None):
         """A ``MixtureDataset`` is read in stream order: epoch ``e`` yields positions ``e*len .. (e+1)*len``.
