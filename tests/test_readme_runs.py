@@ -19,6 +19,10 @@ TASKS = ["reach", "push", "button-press-topdown", "drawer-close", "window-open"]
 # one entry per table row, in the table's order: (file under the repo root, keys down to {task: counts})
 SOURCES = [
     ("examples/metaworld_policy/results.json", ["main", "tasks"]),
+    (
+        "examples/metaworld_shipped_rerun_results.json",
+        ["heldout_seed0_50ep", "rerun_chosen_checkpoint-12000"],
+    ),
     ("examples/metaworld_session11_results.json", ["main", "tasks"]),
     ("examples/metaworld_nocrop_rerun_results.json", ["heldout_seed0_50ep", "rerun_chosen_checkpoint-12000"]),
     ("examples/metaworld_session4_results.json", ["main", "tasks"]),
