@@ -357,20 +357,52 @@ def stage_train(
     pretrain = [sys.executable, "-m", "spatialvla.train.pretrain"]
     argvs = {s: [*pretrain, *train_argv(data, d, max_steps, s, recipe)] for s, d in dirs.items()}
     env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
-    if len(seeds) == 1:
-        _run(argvs[seeds[0]], env=env)
-        return dirs
-    logs = {s: d.with_name(d.name + ".log") for s, d in dirs.items()}
     procs = {}
-    for s, argv in argvs.items():
-        print("+", " ".join(argv), f"> {logs[s]}", flush=True)
-        with open(logs[s], "a") as fh:
-            procs[s] = subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, env=env)
-    failed = [s for s, proc in procs.items() if proc.wait() != 0]
+    if len(seeds) == 1:
+        print("+", shlex.join(argvs[seeds[0]]), flush=True)
+        procs[seeds[0]] = subprocess.Popen(argvs[seeds[0]], env=env)
+        logs = {seeds[0]: "the output above"}
+    else:
+        logs = {s: d.with_name(d.name + ".log") for s, d in dirs.items()}
+        for s, argv in argvs.items():
+            print("+", " ".join(argv), f"> {logs[s]}", flush=True)
+            with open(logs[s], "a") as fh:
+                procs[s] = subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, env=env)
+    failed = wait_timing_invocation(procs, work)
     if failed:
         names = ", ".join(str(logs[s]) for s in failed)
         raise RuntimeError(f"training failed for seeds {failed}; see {names}")
     return dirs
+
+
+def wait_timing_invocation(procs: dict[int, subprocess.Popen], work: Path, heartbeat_s: float = 30.0) -> list:
+    """Wait for the training processes, writing this invocation's wall seconds so far into ``recipe.json``
+    (``train_invocations[-1]["seconds"]``) every ``heartbeat_s``: a run killed mid-way keeps its time to
+    within ``heartbeat_s``, so a resumed run's budget counts every invocation. Kills the processes if the
+    wait is interrupted. Returns the keys of the processes that failed."""
+    start = time.perf_counter()
+    try:
+        while running := [p for p in procs.values() if p.poll() is None]:
+            try:
+                running[0].wait(timeout=heartbeat_s)
+            except subprocess.TimeoutExpired:
+                pass
+            record_training_seconds(work, time.perf_counter() - start)
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+    record_training_seconds(work, time.perf_counter() - start)
+    return [k for k, p in procs.items() if p.returncode != 0]
+
+
+def record_training_seconds(work: Path, seconds: float) -> None:
+    """Set the wall seconds of the newest ``train_invocations`` entry of ``recipe.json`` (if recorded)."""
+    record = read_recipe(work)
+    if record is None or not record["train_invocations"]:
+        return
+    record["train_invocations"][-1]["seconds"] = round(seconds, 1)
+    write_json(work / "recipe.json", record)
 
 
 def _step(ckpt: Path) -> int:
@@ -799,8 +831,9 @@ def _first_n_successes(report: dict, task: str, n: int) -> int:
 
 def measured_budget(work: Path, dirs: dict[int, Path]) -> dict:
     """Seconds spent collecting (``meta/collect.json``) and training (the Trainer's ``train_runtime``; the
-    longest seed's, since the seeds train at the same time), the number of training seeds and, from
-    ``recipe.json``, the machines the training ran on."""
+    longest seed's, since the seeds train at the same time; for a resumed run, the sum of the timed
+    invocations of ``recipe.json``), the number of training seeds and, from ``recipe.json``, the machines
+    the training ran on."""
     out = {}
     collect = work / "data" / "meta" / "collect.json"
     if collect.exists():
@@ -812,8 +845,21 @@ def measured_budget(work: Path, dirs: dict[int, Path]) -> dict:
     if runtimes:
         out.update(train_s=max(runtimes), training_seeds=len(dirs))
     recipe = read_recipe(work)
+    invocations = recipe["train_invocations"] if recipe is not None else []
+    if len(invocations) > 1:  # resumed: the Trainer's runtime is its last invocation's only
+        timed = [i.get("seconds") for i in invocations]
+        if None in timed:
+            out["train_s_note"] = (
+                f"the last of {len(invocations)} training invocations only: the earlier ones were not timed"
+            )
+        else:
+            out.update(
+                train_s=round(sum(timed), 1),
+                train_s_by_invocation=timed,
+                train_s_note=f"wall time of {len(timed)} training invocations (resumed), data loading included",
+            )
     if recipe is not None:  # every machine the training ran on (a resume may run on another)
-        machines = [i["machine"] for i in recipe["train_invocations"]]
+        machines = [i["machine"] for i in invocations]
         out["trained_on"] = sorted(
             {f"{m['cpu']}, {m['logical_cores']} cores, torch {m['torch']}" + _kernels(m) for m in machines}
         )

@@ -4,6 +4,8 @@ selection."""
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -35,6 +37,7 @@ from spatialvla.examples.train_metaworld import (
     train_argv,
     train_dirs,
     training_text,
+    wait_timing_invocation,
 )
 
 
@@ -199,6 +202,34 @@ def test_budget_counts_seeds_trained_side_by_side_once_and_reads_the_collected_n
     assert collected_noise_m(tmp_path) == 0.005
     with pytest.raises(FileNotFoundError, match="collect stage"):
         collected_noise_m(tmp_path / "elsewhere")
+
+
+def test_a_resumed_runs_budget_sums_every_timed_invocation_a_killed_one_included(tmp_path):
+    """The Trainer's ``train_runtime`` covers its last invocation only; a resumed run's card used to
+    report that alone (the session-16 rerun's card said 1,575 s for 12,000 steps)."""
+    record_recipe(tmp_path, {}, threads=2)
+    sleeper = [sys.executable, "-c", "import time; time.sleep(1.0)"]
+    killed = subprocess.Popen(sleeper)
+    killed.kill()  # a session end: the invocation's last heartbeat stays in recipe.json
+    assert wait_timing_invocation({0: killed}, tmp_path, heartbeat_s=0.1) == [0]
+    record_recipe(tmp_path, {}, threads=2)  # the resume
+    failing = subprocess.Popen([sys.executable, "-c", "import time, sys; time.sleep(0.3); sys.exit(3)"])
+    assert wait_timing_invocation({0: subprocess.Popen(sleeper), 1: failing}, tmp_path, heartbeat_s=0.1) == [
+        1
+    ]
+    timed = [i["seconds"] for i in json.loads((tmp_path / "recipe.json").read_text())["train_invocations"]]
+    assert timed[0] < 1.0 <= timed[1] < 10.0  # the second waited for its slowest process
+    dirs = _write_run(tmp_path, [0], [0.5])
+    budget = measured_budget(tmp_path, dirs)
+    assert (
+        budget["train_s"] == pytest.approx(sum(timed), abs=0.1) and budget["train_s_by_invocation"] == timed
+    )
+    assert "2 training invocations" in budget["train_s_note"]
+    record = json.loads((tmp_path / "recipe.json").read_text())
+    del record["train_invocations"][0]["seconds"]  # a run from before the heartbeat
+    (tmp_path / "recipe.json").write_text(json.dumps(record))
+    budget = measured_budget(tmp_path, dirs)
+    assert budget["train_s"] == 0.5 and "were not timed" in budget["train_s_note"]
 
 
 def test_two_seed_curve_names_the_chosen_seed_in_the_card_and_the_plot(tmp_path):
