@@ -43,7 +43,7 @@ from spatialvla.tiny_tokenizer import build_tiny_processor
 from spatialvla.train import common, stats
 from spatialvla.train.data import MixtureDataset, SpatialVLAFrameDataset, load_mixture_weights
 from spatialvla.train.lerobot_dataset import LeRobotDataset, LeRobotWriter, synthetic_episode
-from spatialvla.train.trainer import NonFiniteLossError, SpatialVLATrainer
+from spatialvla.train.trainer import NonFiniteLossError, SpatialVLATrainer, check_epoch_reaches_workers
 
 BINS = {
     "translation": {"theta_bins": 4, "phi_bins": 8, "r_bins": 2},
@@ -600,6 +600,9 @@ CASES: list[Case] = [
       {"a": _frames(c), "b": _frames(c)}, _data_args(c, mixture=str(_write(c.tmp / "mix2.json",
       json.dumps({"a": 1.0, "b": 1.0, "zzz": 2.0})))), 0), None, r"name no --dataset and are left out: \['zzz'\]",
       UserWarning),
+    C("training", "persistent_workers_with_augmentation", lambda c: check_epoch_reaches_workers(
+      _frames(c, train=True), SimpleNamespace(dataloader_persistent_workers=True, dataloader_num_workers=2)),
+      ValueError, r"persistent workers keep epoch 0's copy .* Drop --dataloader_persistent_workers"),
     C("training", "mixture_bad_json", lambda c: common.build_train_dataset({"a": _frames(c), "b": _frames(c)},
       _data_args(c, mixture=str(_write(c.tmp / "mix3.json", "{oops"))), 0), ValueError, "is not valid JSON"),
     C("training", "duplicate_dataset_keys", lambda c: common.build_frame_datasets(_data_args(c,

@@ -22,7 +22,13 @@ import torch
 from transformers import Trainer, TrainerCallback
 from transformers.trainer_utils import get_last_checkpoint
 
-__all__ = ["DatasetEpochCallback", "NonFiniteLossError", "SpatialVLATrainer", "action_token_metrics"]
+__all__ = [
+    "DatasetEpochCallback",
+    "NonFiniteLossError",
+    "SpatialVLATrainer",
+    "action_token_metrics",
+    "check_epoch_reaches_workers",
+]
 
 
 class NonFiniteLossError(FloatingPointError):
@@ -85,6 +91,22 @@ class DatasetEpochCallback(TrainerCallback):
             self.dataset.set_epoch(math.floor(state.epoch or 0))
 
 
+def check_epoch_reaches_workers(dataset, args) -> None:
+    """Refuse persistent DataLoader workers for an augmenting frame dataset.
+
+    Its augmentation is seeded by ``(seed, epoch, frame)``, and persistent workers keep the dataset copy
+    they forked at epoch 0, so every epoch would repeat epoch 0's draws without a word. (A mixture is
+    fine: its epoch lives in the sampler, in the main process.)
+    """
+    augmenting = hasattr(dataset, "set_epoch") and getattr(dataset, "train", False)
+    if augmenting and args.dataloader_persistent_workers and args.dataloader_num_workers > 0:
+        raise ValueError(
+            "--dataloader_persistent_workers True with an augmenting dataset: persistent workers keep "
+            "epoch 0's copy of the dataset, so every epoch would repeat epoch 0's augmentation draws. "
+            "Drop --dataloader_persistent_workers, or train with --augment False"
+        )
+
+
 class SpatialVLATrainer(Trainer):
     """Trainer that reports ``action_accuracy`` and ``action_l1`` (train and eval).
 
@@ -102,6 +124,7 @@ class SpatialVLATrainer(Trainer):
         self.seen_sample_index: list[int] = []
         self._metric_sums = {"train": None, "eval": None}
         if self.train_dataset is not None:
+            check_epoch_reaches_workers(self.train_dataset, self.args)
             self.add_callback(DatasetEpochCallback(self.train_dataset))
 
     def _get_train_sampler(self, train_dataset=None):
