@@ -256,32 +256,60 @@ def test_checkpoint_resume_after_sigkill_continues_data_order(data, tmp_path):
     assert state["global_step"] == 12
 
 
-def test_resume_inside_a_later_epoch_retraces_the_augmented_run_bit_for_bit(data, tmp_path):
-    """One dataset (the Trainer's seeded random sampler), augmentation on: resuming inside epoch 1 gives
-    the uninterrupted run's final weights exactly. The rest of the resumed epoch must be augmented with
-    that epoch's draws; before ``DatasetEpochCallback`` it got epoch 0's and the weights differed."""
+@pytest.mark.parametrize("processes", [1, 2])
+def test_resume_inside_a_later_epoch_retraces_the_augmented_run_bit_for_bit(data, tmp_path, processes):
+    """One dataset (the Trainer's seeded random sampler), augmentation on, one process or two (gloo DDP,
+    the batch sharded): resuming inside epoch 1 gives the uninterrupted run's final weights exactly. The
+    rest of the resumed epoch must be augmented with that epoch's draws. On one process, before
+    ``DatasetEpochCallback``, it got epoch 0's and 70 of 71 tensors differed; two processes resumed
+    exactly even then (accelerate's sharded skipping dataloader passed the epoch on to the dataset), so
+    that case guards the other dataloader structure."""
     from safetensors.numpy import load_file
 
     base = [
         "--tiny", "--dataset", f"syn={data['syn']}", *COMMON, "--augment", "true",
-        "--max_steps", "12", "--per_device_train_batch_size", "4", "--learning_rate", "1e-3",
+        "--max_steps", "12", "--per_device_train_batch_size", str(4 // processes), "--learning_rate", "1e-3",
         "--logging_steps", "1", "--save_steps", "5", "--resume_from_checkpoint", "last",
     ]  # fmt: skip
-    # 16 frames / batch 4 = 4 steps per epoch: checkpoint-5 is one step into epoch 1, the run ends in epoch 2
+    if processes > 1:
+        base += ["--ddp_backend", "gloo"]
+
+    def launcher():
+        return _accelerate_launcher() if processes > 1 else None
+
+    # 16 frames / global batch 4 = 4 steps per epoch: checkpoint-5 is one step into epoch 1, the end in epoch 2
     ref, resumed = tmp_path / "ref", tmp_path / "resumed"
-    _worker("pretrain", [*base, "--output_dir", str(ref)], "--record", str(tmp_path / "ref.jsonl"))
+    _worker(
+        "pretrain", [*base, "--output_dir", str(ref)], "--record", str(tmp_path / "ref.jsonl"),
+        launcher=launcher(),
+    )  # fmt: skip
     resumed.mkdir()
     shutil.copytree(ref / "checkpoint-5", resumed / "checkpoint-5")
-    _worker("pretrain", [*base, "--output_dir", str(resumed)], "--record", str(tmp_path / "resumed.jsonl"))
-    ref_steps, resumed_steps = _records(tmp_path / "ref.jsonl"), _records(tmp_path / "resumed.jsonl")
-    assert sorted(resumed_steps) == list(range(6, 13))
-    assert all(resumed_steps[s] == ref_steps[s] for s in resumed_steps)  # same frames ...
+    _worker(
+        "pretrain", [*base, "--output_dir", str(resumed)], "--record", str(tmp_path / "resumed.jsonl"),
+        launcher=launcher(),
+    )  # fmt: skip
+    suffixes = [f".rank{r}" for r in range(processes)] if processes > 1 else [""]
+    for suffix in suffixes:  # same frames on every rank ...
+        ref_steps = _records(tmp_path / f"ref.jsonl{suffix}")
+        resumed_steps = _records(tmp_path / f"resumed.jsonl{suffix}")
+        assert sorted(resumed_steps) == list(range(6, 13))
+        assert all(resumed_steps[s] == ref_steps[s] for s in resumed_steps), suffix
     a, b = load_file(str(ref / "model.safetensors")), load_file(str(resumed / "model.safetensors"))
     assert sorted(a) == sorted(b)
     differing = [k for k in a if not np.array_equal(a[k], b[k])]
     assert not differing, f"{len(differing)}/{len(a)} tensors differ after the resume, e.g. {differing[:3]}"
     start = load_file(str(ref / "checkpoint-5" / "model.safetensors"))
     assert any(not np.array_equal(start[k], a[k]) for k in a)  # ... and steps 6-12 did train
+
+
+def _accelerate_launcher() -> list[str]:
+    """``accelerate launch`` with the repository's 2-process CPU DDP config, on a free port."""
+    config = Path(__file__).resolve().parents[1] / "train" / "configs" / "accelerate_cpu_ddp.yaml"
+    return [
+        sys.executable, "-m", "accelerate.commands.launch", "--config_file", str(config),
+        "--main_process_port", str(_free_port()),
+    ]  # fmt: skip
 
 
 def _free_port() -> int:
@@ -298,18 +326,13 @@ def test_two_process_gloo_ddp_ranks_hold_identical_weights(data, tmp_path, launc
         "--max_steps", "6", "--per_device_train_batch_size", "4", "--learning_rate", "1e-3",
         "--logging_steps", "3", "--save_strategy", "no", "--ddp_backend", "gloo",
     ]  # fmt: skip
-    port = str(_free_port())
     if launch == "torchrun":
         launcher = [
             sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
-            "--master_addr", "127.0.0.1", "--master_port", port,
+            "--master_addr", "127.0.0.1", "--master_port", str(_free_port()),
         ]  # fmt: skip
     else:
-        config = Path(__file__).resolve().parents[1] / "train" / "configs" / "accelerate_cpu_ddp.yaml"
-        launcher = [
-            sys.executable, "-m", "accelerate.commands.launch", "--config_file", str(config),
-            "--main_process_port", port,
-        ]  # fmt: skip
+        launcher = _accelerate_launcher()
     digests = tmp_path / "digest"
     _worker(
         "pretrain",
