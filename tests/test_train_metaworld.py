@@ -214,16 +214,14 @@ def test_a_resumed_runs_budget_sums_every_timed_invocation_a_killed_one_included
     assert wait_timing_invocation({0: killed}, tmp_path, heartbeat_s=0.1) == [0]
     record_recipe(tmp_path, {}, threads=2)  # the resume
     failing = subprocess.Popen([sys.executable, "-c", "import time, sys; time.sleep(0.3); sys.exit(3)"])
-    assert wait_timing_invocation({0: subprocess.Popen(sleeper), 1: failing}, tmp_path, heartbeat_s=0.1) == [
-        1
-    ]
+    failed = wait_timing_invocation({0: subprocess.Popen(sleeper), 1: failing}, tmp_path, heartbeat_s=0.1)
+    assert failed == [1]
     timed = [i["seconds"] for i in json.loads((tmp_path / "recipe.json").read_text())["train_invocations"]]
     assert timed[0] < 1.0 <= timed[1] < 10.0  # the second waited for its slowest process
     dirs = _write_run(tmp_path, [0], [0.5])
     budget = measured_budget(tmp_path, dirs)
-    assert (
-        budget["train_s"] == pytest.approx(sum(timed), abs=0.1) and budget["train_s_by_invocation"] == timed
-    )
+    assert budget["train_s"] == pytest.approx(sum(timed), abs=0.1)
+    assert budget["train_s_by_invocation"] == timed
     assert "2 training invocations" in budget["train_s_note"]
     record = json.loads((tmp_path / "recipe.json").read_text())
     del record["train_invocations"][0]["seconds"]  # a run from before the heartbeat

@@ -8,9 +8,9 @@ before the optimizer applies that step, so the weights and every saved checkpoin
 Trainer's own ``logging_nan_inf_filter`` would silently replace the loss in the logs and train on.)
 
 A resumed run retraces the uninterrupted one bit for bit, augmentation included: ``DatasetEpochCallback``
-sets the training dataset's augmentation epoch at every epoch start. (On resume the Trainer iterates a
-batch-skipping dataloader whose ``set_epoch`` reaches the sampler but not the dataset, so without it the
-rest of the interrupted epoch would be augmented with epoch 0's draws.)
+sets the training dataset's augmentation epoch at every epoch start. (On resume in one process the
+Trainer iterates a batch-skipping dataloader whose ``set_epoch`` reaches the sampler but not the dataset,
+so without it the rest of the interrupted epoch would be augmented with epoch 0's draws.)
 """
 
 from __future__ import annotations
