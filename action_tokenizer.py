@@ -3,7 +3,7 @@
 This is a ``trust_remote_code`` Hub file: it imports only the standard library, numpy, scipy and
 torch, so it can be copied into a checkpoint folder next to the model files.
 
-Conventions (SPEC section 4)
+Conventions (DESIGN.md section 4)
 ----------------------------
 * ``actions_norm`` are normalised actions ``(..., 7)`` = ``(x, y, z, roll, pitch, yaw, gripper)``.
   Every component is **clipped to [-1, 1]** before tokenisation (so values beyond the range land in
@@ -75,7 +75,7 @@ CARTESIAN_NAMES = ("x", "y", "z")
 ROTATION_NAMES = ("roll", "pitch", "yaw")
 GS_KEYS = ("x", "y", "z", "theta", "phi", "r", "roll", "pitch", "yaw")
 
-#: the released resolution (SPEC section 4): 16*32*8 + 16*16*16 + 2 = 8194 tokens
+#: the released resolution (DESIGN.md section 4): 16*32*8 + 16*16*16 + 2 = 8194 tokens
 DEFAULT_NUM_BINS: dict[str, Any] = {
     "translation": {"theta_bins": 16, "phi_bins": 32, "r_bins": 8},
     "rotation": {"roll_bins": 16, "pitch_bins": 16, "yaw_bins": 16},
@@ -142,7 +142,7 @@ def _is_strictly_increasing(edges: np.ndarray) -> bool:
 def gaussian_edges(mu: float, sigma: float, lo: float, hi: float, num_bins: int) -> np.ndarray:
     """Equal-probability edges of N(mu, sigma) truncated to [lo, hi]; float64 ``(num_bins+1,)``.
 
-    ``edges = ppf(linspace(cdf(lo), cdf(hi), M+1))`` clipped to [lo, hi] (SPEC section 4, bit-equal to
+    ``edges = ppf(linspace(cdf(lo), cdf(hi), M+1))`` clipped to [lo, hi] (DESIGN.md section 4, bit-equal to
     the authors' scipy evaluation). Where that formula is ill-conditioned (mass in the far upper tail)
     the mathematically identical survival-function form ``isf(linspace(sf(lo), sf(hi), M+1))`` is
     used; if the Gaussian is degenerate (sigma below ``DEGENERATE_SIGMA_FRACTION * (hi - lo)``) or has
@@ -865,7 +865,7 @@ class SpatialActionTokenizer:
     def adapt_embeddings(self, new_tokenizer: SpatialActionTokenizer, embeddings: Any) -> Any:
         """Re-grid action-token rows ``(V_old, E)`` from this tokenizer's grids to ``new_tokenizer``'s.
 
-        Spatial embedding adaptation (SPEC section 5): for the translation and rotation 3-D grids the
+        Spatial embedding adaptation (DESIGN.md section 5): for the translation and rotation 3-D grids the
         new row of cell i is the trilinear interpolation, at the new cell's centroid, of the old rows
         placed at the old centroids (coordinates normalised to [0, 1] per axis by the variable range,
         replicate padding with the range ends as extra nodes), in token-layout index order; gripper rows

@@ -2,7 +2,7 @@
 
 A composite config: ``text_config`` (Gemma2), ``vision_config`` (SigLIP vision tower) and
 ``vision_zoe_config`` (ZoeDepth, optional), plus the Ego3D and action-token fields of the released
-checkpoints (SPEC section 8). A released ``config.json`` (written by transformers 4.47) loads unchanged:
+checkpoints (DESIGN.md section 8). A released ``config.json`` (written by transformers 4.47) loads unchanged:
 
 * the legacy top-level ``_vocab_size`` key maps to ``vocab_size``;
 * keys the 4.47 file omitted because they equalled the 4.47 class defaults are filled with those
@@ -125,7 +125,7 @@ ZOEDEPTH_PRESETS: dict[str, dict[str, Any]] = {
 def zoedepth_config_dict(preset: str = "released") -> dict[str, Any]:
     """The ``vision_zoe_config`` dict of a ZoeDepth preset (``"released"`` or ``"tiny"``, see
     :data:`ZOEDEPTH_PRESETS`): a BEiT backbone at 384 x 384 (patch 16) and the two-head (nyu + kitti) metric
-    head, which needs 4 patch-transformer layers of width 128 (SPEC 12). Bottleneck width = fusion width."""
+    head, which needs 4 patch-transformer layers of width 128 (DESIGN.md section 12). Bottleneck width = fusion width."""
     if preset not in ZOEDEPTH_PRESETS:
         raise ValueError(f"unknown ZoeDepth preset {preset!r}; presets: {sorted(ZOEDEPTH_PRESETS)}")
     p = ZOEDEPTH_PRESETS[preset]
@@ -207,13 +207,13 @@ def siglip_config_dict(
 
 
 def _released_text_config() -> dict[str, Any]:
-    """Gemma2-2B of PaliGemma2-3B-pt-224 with the 265,347-token SpatialVLA vocabulary (SPEC 2)."""
+    """Gemma2-2B of PaliGemma2-3B-pt-224 with the 265,347-token SpatialVLA vocabulary (DESIGN.md section 2)."""
     return gemma2_config_dict(265347, 2304, 26, 8, 4, 9216, head_dim=256, query_pre_attn_scalar=256,
                               sliding_window=4096)  # fmt: skip
 
 
 def _released_vision_config() -> dict[str, Any]:
-    """SigLIP So400m/14 at 224 px (SPEC 2)."""
+    """SigLIP So400m/14 at 224 px (DESIGN.md section 2)."""
     return siglip_config_dict(1152, 27, 16, 4304, projection_dim=2304)
 
 
@@ -226,7 +226,7 @@ def _explicit_tie(text_config: Any) -> bool:
 class SpatialVLAConfig(PretrainedConfig):
     r"""Configuration of [`SpatialVLAForConditionalGeneration`].
 
-    Every argument is optional: ``SpatialVLAConfig()`` is the released 4B architecture (SPEC 2; the sub-configs
+    Every argument is optional: ``SpatialVLAConfig()`` is the released 4B architecture (DESIGN.md section 2; the sub-configs
     of :func:`gemma2_config_dict` / :func:`siglip_config_dict` / :func:`zoedepth_config_dict` at the released
     sizes) without an action-token layout, like a released ``config.json``.
 
@@ -441,7 +441,7 @@ class SpatialVLAConfig(PretrainedConfig):
     # ------------------------------------------------------------------ presets
     @classmethod
     def released_4b(cls, **kwargs) -> SpatialVLAConfig:
-        """The released ``spatialvla-4b-224`` layout (SPEC section 2) with the released 3-slot split; config
+        """The released ``spatialvla-4b-224`` layout (DESIGN.md section 2) with the released 3-slot split; config
         only, no weights. ``SpatialVLAConfig()`` is the same architecture without an action-token layout (as a
         released ``config.json``)."""
         base = dict(action_slot_sizes=[4096, 4096, 2])

@@ -2,7 +2,7 @@
 
 Composed of transformers' own ``SiglipVisionModel``, ``Gemma2ForCausalLM`` and
 ``ZoeDepthForDepthEstimation`` plus :class:`~ego3d.Ego3DPositionEncoding`; released checkpoints
-(transformers 4.47 layout) load unchanged. Numerics follow the released model (SPEC sections 6, 12):
+(transformers 4.47 layout) load unchanged. Numerics follow the released model (DESIGN.md sections 6, 12):
 
 * input embeddings: text rows from Gemma2's scaled embedding (``E[id] * sqrt(hidden)``), action-token rows
   (``begin <= id < begin + spatial_token_num``) from ``spatial_embed_tokens`` scaled the same way, image
@@ -534,7 +534,7 @@ class SpatialVLAForConditionalGeneration(SpatialVLAPreTrainedModel, GenerationMi
     # ------------------------------------------------------------------ action grids (post-training)
     @torch.no_grad()
     def regrid_action_tokens(self, old_tokenizer, new_tokenizer) -> None:
-        """Spatial embedding adaptation (SPEC 5), in place: both action-token tables from grids ``old_tokenizer``
+        """Spatial embedding adaptation (DESIGN.md section 5), in place: both action-token tables from grids ``old_tokenizer``
         to ``new_tokenizer`` (``SpatialActionTokenizer`` s with this model's ``spatial_token_num`` tokens).
 
         The input rows (``spatial_embed_tokens`` ``(V, hidden)``) and the output-head rows of the action tokens

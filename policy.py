@@ -6,7 +6,7 @@ control step (LeRobot-style ``reset`` / ``select_action``):
 - ``ensemble_decay=None`` (default): predict a chunk of T actions, execute them one by one, predict again
   when the queue is empty (one model call per T steps).
 - ``ensemble_decay=a``: predict a chunk every step and execute the weighted mean of every chunk's action
-  for the current step, a prediction made k steps ago weighing ``exp(-a * k)`` (SPEC 10: the SimplerEnv
+  for the current step, a prediction made k steps ago weighing ``exp(-a * k)`` (DESIGN.md section 10: the SimplerEnv
   evaluation used such an ensemble with a = 0.8, i.e. the newest chunk weighs most). The gripper of the
   mean is binarised again (>= 0.5 -> 1).
 """

@@ -110,7 +110,7 @@ def _stat_vector(key: str, group: str, field: str, value: Any, dim: int | None) 
 
 
 def check_statistics(key: str, stats: Any, action_dim: int | None = 7) -> None:
-    """Validate one released-format statistics entry (SPEC 7); raise naming key, field and dimension.
+    """Validate one released-format statistics entry (DESIGN.md section 7); raise naming key, field and dimension.
 
     Needs ``stats["action"]["q01"]`` and ``["q99"]`` (``action_dim`` finite values each, ``q01 <= q99``);
     ``mean/std/min/max`` must be finite where present, ``mask`` ``action_dim`` booleans, ``proprio``

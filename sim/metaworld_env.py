@@ -13,7 +13,7 @@ Observation (a dict, one environment step = one control step at 80 Hz):
 - ``state``: (39,) float32 MetaWorld observation vector (hand xyz first, then gripper opening, object
   poses, previous step, goal).
 
-Action: our 7-D ``[dx, dy, dz, droll, dpitch, dyaw, gripper]`` (SPEC 4 convention) mapped to MetaWorld's
+Action: our 7-D ``[dx, dy, dz, droll, dpitch, dyaw, gripper]`` (DESIGN.md section 4 convention) mapped to MetaWorld's
 4-D ``[dx, dy, dz, grab_effort]`` by :func:`to_metaworld_action`:
 
 - translation in metres per step: MetaWorld moves its mocap target by ``0.01 * a`` metres for an action

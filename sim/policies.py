@@ -7,7 +7,7 @@ policies (the scripted expert, random) become batch policies through :class:`Per
 instance per environment; the model is batched natively by :class:`ModelBatchPolicy`, so one model call
 serves every environment that needs a new chunk at that step.
 
-Chunk execution (SPEC 10) of :class:`ModelBatchPolicy`, for a model predicting T-step chunks:
+Chunk execution (DESIGN.md section 10) of :class:`ModelBatchPolicy`, for a model predicting T-step chunks:
 
 - ``chunk``: execute the whole chunk, then re-plan (one call per T steps);
 - ``receding``: execute the first ``k < T`` actions, then re-plan (receding horizon);

@@ -157,7 +157,7 @@ def test_torch_encode_decode_on_fixture(expected, actions_test_set, gs_bridge):
 
 # ------------------------------------------------------------------------------------ edges
 def _independent_edges(mu: float, sigma: float, lo: float, hi: float, m: int) -> np.ndarray:
-    """SPEC formula via scipy's truncated normal: equal-mass quantiles of N(mu, sigma) on [lo, hi]."""
+    """The grid formula of docs/DESIGN.md section 4 via scipy's truncated normal: equal-mass quantiles of N(mu, sigma) on [lo, hi]."""
     a, b = (lo - mu) / sigma, (hi - mu) / sigma
     inner = truncnorm.ppf(np.arange(1, m) / m, a, b, loc=mu, scale=sigma)
     return np.concatenate([[lo], inner, [hi]])
@@ -174,7 +174,7 @@ def test_edges_equal_independent_scipy_evaluation(gs_file):
         np.testing.assert_allclose(
             tok.edges[name], _independent_edges(mu, sigma, lo, hi, m), rtol=0, atol=1e-12
         )
-        # and the literal cdf/ppf form of the SPEC
+        # and the literal cdf/ppf form of docs/DESIGN.md section 4
         dist = norm(mu, sigma)
         literal = np.clip(dist.ppf(np.linspace(dist.cdf(lo), dist.cdf(hi), m + 1)), lo, hi)
         np.testing.assert_array_equal(tok.edges[name], literal)

@@ -672,7 +672,7 @@ def test_saved_folder_loads_through_automodel_in_clean_subprocess(tiny, tmp_path
 
 
 def test_image_features_and_zoedepth_are_batch_invariant():
-    """An image's ZoeDepth depth and image features are the same alone or in a batch of 4 (SPEC 11)."""
+    """An image's ZoeDepth depth and image features are the same alone or in a batch of 4 (DESIGN.md section 11)."""
     model = make_tiny_model(use_vision_zoe=True)
     pixels = torch.rand(4, 3, 224, 224, generator=torch.Generator().manual_seed(3))
     K = torch.tensor([[200.0, 0.0, 112.0], [0.0, 180.0, 100.0], [0.0, 0.0, 1.0]]).expand(4, 3, 3)

@@ -1,4 +1,4 @@
-"""Build a SpatialVLA to pre-train from a base VLM: PaliGemma2 (+ ZoeDepth), as in the paper (SPEC 2, 9).
+"""Build a SpatialVLA to pre-train from a base VLM: PaliGemma2 (+ ZoeDepth), as in the paper (DESIGN.md section 2, 9).
 
     model, processor = spatialvla_from_paligemma(
         "paligemma2-3b-pt-224/", action_tokenizer, zoedepth_dir="zoedepth-nyu-kitti/", statistics=stats

@@ -6,7 +6,7 @@ Sample dict (numpy; the default collate turns arrays into tensors and strings in
 - ``depth_m`` (H, W) float32 metres (0 = invalid), when a depth feature is configured.
 - ``intrinsic`` (3, 3) float32 in the pixels of ``image`` (after any crop), when K is known.
 - ``instruction`` str, ``dataset_key`` str, ``intrinsics_key`` str, ``index`` int.
-- ``actions`` (T, 7) float32 raw, ``actions_norm`` (T, 7) float32 (SPEC 4, see ``stats.normalize_actions``),
+- ``actions`` (T, 7) float32 raw, ``actions_norm`` (T, 7) float32 (DESIGN.md section 4, see ``stats.normalize_actions``),
   ``action_mask`` (T,) bool.
 
 Chunk padding rule: steps past the episode end repeat the episode's last action (LeRobot's index
@@ -104,7 +104,7 @@ def fixed_intrinsic(spec: Any, image_hw: tuple[int, int], key: str | None = None
 # ---------------------------------------------------------------------------------------------- augmentation
 @dataclass(frozen=True)
 class AugmentConfig:
-    """Training augmentation (SPEC 9): random-resized crop + colour jitter (dlimp/TF semantics).
+    """Training augmentation (DESIGN.md section 9): random-resized crop + colour jitter (dlimp/TF semantics).
 
     crop_scale: crop area fraction; crop_ratio: crop aspect w/h relative to the image's (1 keeps the
     image's aspect, so cropping at native resolution and then squashing to 224x224 in the processor equals

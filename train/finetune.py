@@ -7,7 +7,7 @@ LoRA (peft, r=32, alpha=32 by default) goes on every ``nn.Linear`` of the SigLIP
 the Gemma2 decoder and the Ego3D MLP, never on the frozen depth model nor the output head; the
 action-token table ``spatial_embed_tokens`` is trained in full (``modules_to_save``). ``--adapt_grids``
 re-fits the grids on the new data (``min_sigma`` 0 by default) and re-initialises the input *and* output
-action-token rows by trilinear interpolation from the old grids (SPEC 5); the new statistics are added
+action-token rows by trilinear interpolation from the old grids (DESIGN.md section 5); the new statistics are added
 to the processor under the dataset key.
 
 A LoRA output folder is self-describing: ``adapter_config.json`` names the base checkpoint by its absolute
@@ -62,7 +62,7 @@ class FinetuneArguments:
     )
     lora_alpha: int = field(default=32, metadata={"help": "LoRA scaling alpha (update scale alpha / r)"})
     lora_dropout: float = field(default=0.0, metadata={"help": "dropout on the LoRA branch"})
-    adapt_grids: bool = field(default=False, metadata={"help": "spatial embedding adaptation (SPEC 5)"})
+    adapt_grids: bool = field(default=False, metadata={"help": "spatial embedding adaptation (DESIGN.md section 5)"})
     min_sigma: float = field(default=0.0, metadata={"help": "sigma floor of the re-fitted grids"})
     grids: str | None = field(
         default=None,

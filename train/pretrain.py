@@ -3,7 +3,7 @@
     python -m spatialvla.train.pretrain --tiny --dataset bridge=/data/bridge_lerobot \
         --output_dir runs/tiny --max_steps 300 --per_device_train_batch_size 8 --learning_rate 1e-3
 
-Recipe (SPEC 9 / paper): frozen text embeddings and depth model, grids from Gaussians fitted on the
+Recipe (DESIGN.md section 9 / paper): frozen text embeddings and depth model, grids from Gaussians fitted on the
 normalised data with ``min_sigma`` 0.5, the dataset mixture, AdamW, linear schedule. Every checkpoint
 folder holds the model *and* the processor (statistics, bin policy, intrinsics), loads through
 ``AutoModel`` / ``AutoProcessor`` with ``trust_remote_code=True`` and resumes with
@@ -101,7 +101,7 @@ def build(model_args: ModelArguments, data_args: DataArguments, training_args: T
         register_datasets(processor, frames)
     elif model_args.model:
         model, processor = load_model_and_processor(model_args.model)
-        if model_args.refit_grids or model_args.grids:  # new grids: re-grid the trained rows too (SPEC 5)
+        if model_args.refit_grids or model_args.grids:  # new grids: re-grid the trained rows too (DESIGN.md section 5)
             from .finetune import adapt_action_grids
 
             new = load_grids_file(model_args.grids) if model_args.grids else None

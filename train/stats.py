@@ -1,4 +1,4 @@
-"""Dataset statistics (released format, SPEC 7), action normalisation and grid Gaussians (SPEC 4).
+"""Dataset statistics (released format, DESIGN.md section 7), action normalisation and grid Gaussians (DESIGN.md section 4).
 
 CLI::
 
@@ -72,7 +72,7 @@ def compute_statistics(
 
 
 def normalize_actions(actions: np.ndarray, action_stats: Mapping[str, Any]) -> np.ndarray:
-    """SPEC 4 normalisation of raw actions (..., D) -> float32 (..., D).
+    """DESIGN.md section 4 normalisation of raw actions (..., D) -> float32 (..., D).
 
     Masked dims: a_n = 2 (a - q01) / (q99 - q01) - 1 clipped to [-1, 1] (a zero range maps to 0).
     Unmasked dims (gripper): not normalised, binarised (>= 0.5 -> 1 else 0).
