@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from .action_tokenizer import ROTATION_NAMES, VARIABLE_RANGES, SpatialActionTokenizer
+from .train.grids import fit_gaussians, gaussian_grids, quantile_grids
 
 GRIDS_DESCRIPTION = """\
 Build SpatialVLA adaptive action grids and write them to DIR:
@@ -35,7 +36,7 @@ fitted on normalised actions) or an .npy array (N, 7) of normalised actions
 
 GRIDS_EPILOG = """\
 examples:
-  spatialvla-grids ../shared/reference/gs_bridge.json --out grids_bridge
+  spatialvla-grids assets/reference/gs_bridge.json --out grids_bridge
   spatialvla-grids actions_norm.npy --out grids_mine --min-sigma 0.0
   spatialvla-grids actions_norm.npy --out grids_q --quantile \\
       --num-bins '{"translation": {"theta_bins": 8, "phi_bins": 16, "r_bins": 4},
@@ -109,18 +110,16 @@ def build_tokenizer_from_stats(
                 f"{stats_path}: expected normalised actions of shape (N, 7), got {actions_norm.shape}"
             )
         if quantile:
-            tok = SpatialActionTokenizer.from_quantiles(actions_norm, num_bins, use_spherical=use_spherical)
+            tok = quantile_grids(actions_norm, num_bins, use_spherical=use_spherical)
             return tok, None, f"quantiles of {stats_path.name} ({len(actions_norm)} actions)"
-        gaussians = SpatialActionTokenizer.fit_gaussians(actions_norm)
+        gaussians = fit_gaussians(actions_norm)
         source = f"Gaussians fitted on {stats_path.name} ({len(actions_norm)} actions)"
     else:
         if quantile:
             raise SystemExit("--quantile needs an .npy of normalised actions, not a statistics file")
         gaussians = json.loads(stats_path.read_text())
         source = f"Gaussians from {stats_path.name}"
-    tok = SpatialActionTokenizer.from_gaussians(
-        gaussians, num_bins, min_sigma=min_sigma, use_spherical=use_spherical
-    )
+    tok = gaussian_grids(gaussians, num_bins, min_sigma=min_sigma, use_spherical=use_spherical)
     return tok, gaussians, source
 
 

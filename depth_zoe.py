@@ -2,9 +2,10 @@
 ``ZoeDepthForDepthEstimation`` with the NYU/KITTI head chosen per image, and the 4.47 -> 5.x weight names.
 
 The model holds the library's ``ZoeDepthForDepthEstimation`` as ``vision_zoe_model`` (built from
-``config.vision_zoe_config``; 4.47 checkpoints load through :data:`ZOEDEPTH_KEY_MAPPING`, registered by
-``modeling_spatialvla`` with ``register_checkpoint_conversion_mapping``) and calls :func:`estimate_depth`.
-That is the one loading path: there is no separate depth wrapper.
+``config.vision_zoe_config``; the 4.47 BEiT weight names of a released checkpoint are renamed by the
+library's own ``BeitBackbone`` conversion mapping, :data:`ZOEDEPTH_KEY_MAPPING` is the same renaming for a
+standalone ``from_pretrained(key_mapping=...)``) and calls :func:`estimate_depth`. That is the one loading
+path: there is no separate depth wrapper.
 
 Units and shapes: images ``(B, 3, H, W)`` RGB in [0, 1]; depth ``(B, 1, H, W)`` float32 metres at the
 input size; the raw prediction ``(B, 384, 384)`` metres. Released processing (DESIGN.md section 3): reflect-pad

@@ -35,10 +35,14 @@ __all__ = [
     "backproject_patches",
     "crop_intrinsics",
     "frequency_encoding",
+    "intrinsics_problems",
+    "intrinsics_valid",
+    "masked_area_pool",
     "plot_depth_and_points",
     "random_resized_crop_intrinsics",
     "scale_intrinsics",
     "sub_patch_centers",
+    "valid_depth_mask",
     "validate_intrinsics",
 ]
 
@@ -74,6 +78,40 @@ def _to_numpy64(K) -> np.ndarray:
     return np.asarray(K, dtype=np.float64)
 
 
+#: tolerance of the pinhole structure checks (K[1, 0] relative to max(|fy|, 1); the bottom row absolute)
+PINHOLE_TOL = 1e-6
+
+
+def intrinsics_problems(K_b) -> dict:
+    """The one pinhole-validity rule: ``K_b`` ``(B, 3, 3)`` (numpy or torch, any device) -> ``{problem: (B,)
+    bool}`` True where that K has it, in the order the messages name them: ``"non_finite"`` (NaN / inf),
+    ``"fx"`` / ``"fy"`` (focal length <= 0), ``"lower"`` (``K[1, 0] != 0``: a pinhole K is upper triangular,
+    which also rules out a singular K), ``"bottom"`` (bottom row other than ``[0, 0, 1]``). Vectorised; no
+    host synchronisation for torch."""
+    torch_in = _is_torch(K_b)
+    finite = (torch.isfinite(K_b) if torch_in else np.isfinite(K_b)).reshape(-1, 9).all(1)
+    fx, fy, lower, bottom = K_b[:, 0, 0], K_b[:, 1, 1], K_b[:, 1, 0], K_b[:, 2]
+    scale = abs(fy).clamp_min(1.0) if torch_in else np.maximum(abs(fy), 1.0)
+    bottom_ok = (abs(bottom[:, 0]) <= PINHOLE_TOL) & (abs(bottom[:, 1]) <= PINHOLE_TOL)
+    bottom_ok = bottom_ok & (abs(bottom[:, 2] - 1.0) <= PINHOLE_TOL)
+    return {
+        "non_finite": ~finite,
+        "fx": finite & ~(fx > 0),
+        "fy": finite & ~(fy > 0),
+        "lower": finite & (abs(lower) > PINHOLE_TOL * scale),
+        "bottom": finite & ~bottom_ok,
+    }
+
+
+def intrinsics_valid(K):
+    """``(B,)`` bool (``()`` for one ``(3, 3)``): True where K is a valid pinhole matrix (the rule of
+    :func:`intrinsics_problems`). numpy or torch in, same out; messages: :func:`validate_intrinsics`."""
+    K_b = K.reshape(-1, 3, 3)
+    bad = intrinsics_problems(K_b)
+    ok = ~(bad["non_finite"] | bad["fx"] | bad["fy"] | bad["lower"] | bad["bottom"])
+    return ok.reshape(K.shape[:-2])
+
+
 def validate_intrinsics(K, height=None, width=None, name: str = "intrinsics K"):
     """Check pinhole intrinsics; return K unchanged.
 
@@ -97,25 +135,25 @@ def validate_intrinsics(K, height=None, width=None, name: str = "intrinsics K"):
     def _where(bad: np.ndarray) -> str:
         return f" (batch indices {np.flatnonzero(bad).tolist()})" if K_np.ndim == 3 else ""
 
-    bad = ~np.isfinite(K_b).all(axis=(1, 2))
-    if bad.any():
-        raise ValueError(f"{name} has non-finite entries{_where(bad)}: {K_b[bad][0].tolist()}")
-    for label, vals in (("fx = K[0, 0]", K_b[:, 0, 0]), ("fy = K[1, 1]", K_b[:, 1, 1])):
-        if (vals <= 0).any():
+    bad = intrinsics_problems(K_b)
+    if bad["non_finite"].any():
+        raise ValueError(
+            f"{name} has non-finite entries{_where(bad['non_finite'])}: {K_b[bad['non_finite']][0].tolist()}"
+        )
+    for label, key, vals in (("fx = K[0, 0]", "fx", K_b[:, 0, 0]), ("fy = K[1, 1]", "fy", K_b[:, 1, 1])):
+        if bad[key].any():
             raise ValueError(
-                f"{name}: {label} must be > 0 (focal length in pixels); got {vals[vals <= 0].tolist()}"
-                f"{_where(vals <= 0)}"
+                f"{name}: {label} must be > 0 (focal length in pixels); got {vals[bad[key]].tolist()}"
+                f"{_where(bad[key])}"
             )
-    lower = np.abs(K_b[:, 1, 0]) > 1e-6 * np.maximum(np.abs(K_b[:, 1, 1]), 1.0)
-    if lower.any():
+    if bad["lower"].any():
         raise ValueError(
             f"{name}: K[1, 0] must be 0 (pinhole K = [[fx, s, cx], [0, fy, cy], [0, 0, 1]]); got "
-            f"{K_b[lower][:, 1, 0].tolist()}{_where(lower)}"
+            f"{K_b[bad['lower']][:, 1, 0].tolist()}{_where(bad['lower'])}"
         )
-    bottom_ok = np.abs(K_b[:, 2, :] - np.array([0.0, 0.0, 1.0])).max(axis=1) <= 1e-6
-    if not bottom_ok.all():
+    if bad["bottom"].any():
         raise ValueError(
-            f"{name}: bottom row must be [0, 0, 1]; got {K_b[~bottom_ok][:, 2, :].tolist()}{_where(~bottom_ok)}"
+            f"{name}: bottom row must be [0, 0, 1]; got {K_b[bad['bottom']][:, 2, :].tolist()}{_where(bad['bottom'])}"
         )
     cx, cy = K_b[:, 0, 2], K_b[:, 1, 2]
     outside = np.zeros(len(K_b), dtype=bool)
@@ -180,8 +218,9 @@ def crop_intrinsics(K, top: float, left: float):
 def random_resized_crop_intrinsics(K, crop_box: Sequence[float], out_hw: Sequence[float]):
     """Intrinsics after a (random-)resized crop.
 
-    ``crop_box = (top, left, height, width)`` in pixels of the input image (torchvision's
-    ``RandomResizedCrop.get_params`` order ``i, j, h, w``); the crop is then resized to ``out_hw``.
+    ``crop_box = (top, left, height, width)`` in pixels of the input image (the order of every crop box,
+    ``conventions.CROP_BOX_ORDER``: torchvision's ``RandomResizedCrop.get_params`` ``i, j, h, w``); the
+    crop is then resized to ``out_hw``.
     """
     top, left, h, w = crop_box
     return scale_intrinsics(crop_intrinsics(K, top, left), (h, w), out_hw)
@@ -246,6 +285,41 @@ def sub_patch_centers(
     return u, v
 
 
+def valid_depth_mask(depth_m: torch.Tensor, max_depth_m: float | None = None) -> torch.Tensor:
+    """Bool mask of the pixels holding a measurement: finite, > 0 and (if given) ``<= max_depth_m``.
+
+    The comparisons are False for NaN, so NaN, +-inf, 0 (the invalid marker), negative depths and depths
+    beyond ``max_depth_m`` are all invalid.
+    """
+    upper_ok = depth_m < float("inf") if max_depth_m is None else depth_m <= max_depth_m
+    return (depth_m > 0) & upper_ok
+
+
+def masked_area_pool(
+    depth_m: torch.Tensor, out_hw: Sequence[int], max_depth_m: float | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The one masked-area depth resize: area means over the valid pixels only (docs/DESIGN.md section 3).
+
+    Args:
+        depth_m: ``(B, 1, H, W)`` depth in metres (any float dtype; invalid pixels allowed).
+        out_hw: output ``(h, w)``; each output pixel covers the input pixels ``adaptive_avg_pool2d`` assigns it.
+        max_depth_m: see :func:`valid_depth_mask`.
+
+    Returns:
+        ``(masked_mean_m, valid_frac)``, two float32 ``(B, 1, h, w)``: ``masked_mean_m = mean(d * valid)``
+        over the covered pixels (the valid depth sum / covered count) and ``valid_frac = mean(valid)``; the
+        mean of the valid pixels is ``masked_mean_m / valid_frac`` where ``valid_frac > 0`` (bit-identical
+        to the plain area mean when every pixel is valid, so holes never pull depths towards 0). Where an
+        output pixel covers no valid pixel, the caller decides: the processor keeps it invalid (0), the
+        back-projection fills it (:func:`backproject_patches`).
+    """
+    d = depth_m.to(torch.float32)
+    valid = valid_depth_mask(d, max_depth_m)
+    d_valid = torch.where(valid, d, 0.0)
+    size = (int(out_hw[0]), int(out_hw[1]))
+    return F.adaptive_avg_pool2d(d_valid, size), F.adaptive_avg_pool2d(valid.to(torch.float32), size)
+
+
 _warned_empty_images = False
 
 
@@ -257,17 +331,9 @@ def _block_mean_depth(depth_m: torch.Tensor, block_px: int, max_depth_m: float |
     (with a one-time warning).
     """
     global _warned_empty_images
-    d = depth_m[:, 0].to(torch.float32)
-    b, h, w = d.shape
-    # Comparisons are False for NaN, so these two exclude NaN, +-inf, <= 0 and > max_depth_m.
-    upper_ok = d < float("inf") if max_depth_m is None else d <= max_depth_m
-    valid = (d > 0) & upper_ok
-    d_valid = torch.where(valid, d, 0.0)
-    # Block means by adaptive average pooling (the released "area" resize). Masked mean =
-    # mean(d * valid) / mean(valid): bit-identical to the plain block mean when every pixel is valid.
-    out_hw = (h // block_px, w // block_px)
-    mean_masked = F.adaptive_avg_pool2d(d_valid[:, None], out_hw)[:, 0]
-    valid_frac = F.adaptive_avg_pool2d(valid[:, None].to(torch.float32), out_hw)[:, 0]
+    _, _, h, w = depth_m.shape
+    mean_masked, valid_frac = masked_area_pool(depth_m, (h // block_px, w // block_px), max_depth_m)
+    mean_masked, valid_frac = mean_masked[:, 0], valid_frac[:, 0]
     has_valid = valid_frac > 0
     image_frac = valid_frac.sum(dim=(1, 2), keepdim=True)
     empty_images = image_frac == 0

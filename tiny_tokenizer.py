@@ -28,9 +28,11 @@ from collections.abc import Sequence
 from tokenizers import AddedToken, Tokenizer, models, pre_tokenizers
 from transformers import PreTrainedTokenizerFast
 
-SPECIAL_TOKENS = ("<pad>", "<eos>", "<bos>", "<unk>")
+from .conventions import BOS_TOKEN, EOS_TOKEN, IMAGE_TOKEN, PAD_TOKEN, UNK_TOKEN, action_token
+
+#: ids 0..3, in PaliGemma's order
+SPECIAL_TOKENS = (PAD_TOKEN, EOS_TOKEN, BOS_TOKEN, UNK_TOKEN)
 NEWLINE = "\n"
-IMAGE_TOKEN = "<image>"
 NUM_LOC_TOKENS = 1024
 NUM_SEG_TOKENS = 128
 
@@ -42,11 +44,6 @@ DEFAULT_WORDS = (
     "lift push pull slide turn flip stack knock over it and then object can bottle lid table sink microwave "
     "cabinet small large coke"
 ).split()
-
-
-def action_token(i: int) -> str:
-    """Name of the ``i``-th action token, e.g. ``action_token(5) == "<ACTION00005>"``."""
-    return f"<ACTION{i:05d}>"
 
 
 def normalise_words(words: Sequence[str]) -> list[str]:

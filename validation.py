@@ -3,9 +3,11 @@
 Every check runs once, where a user's value enters, is vectorised, and raises with a message that names
 the argument, what was received and what is accepted. Loading helpers fail fast on local paths that do not
 exist (no Hub retries), name corrupt ``safetensors`` files from their header alone, and refuse pickle
-weight files.
+weight files. The model's input checks (:func:`check_image_inputs`, :func:`check_text_only_ids`,
+:func:`check_predict_arguments`) read a tensor's values with a few reductions and one host copy, and
+take the slow path that names the problem only when a check fails.
 
-A ``trust_remote_code`` Hub file: it imports only the standard library and numpy.
+A ``trust_remote_code`` Hub file: it imports the standard library, numpy, torch and ``conventions``.
 """
 
 from __future__ import annotations
@@ -19,24 +21,32 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
+
+from .conventions import ACTION_DIM_NAMES, MAX_DEPTH_M
 
 __all__ = [
     "ACTION_DIM_NAMES",
     "check_finite",
+    "check_image_inputs",
+    "check_predict_arguments",
     "check_safetensors_file",
     "check_statistics",
+    "check_text_only_ids",
     "check_weights_folder",
     "describe",
     "folder_listing",
+    "left_padded_prompt_mask",
     "local_folder",
     "positive_int",
 ]
 
-ACTION_DIM_NAMES = ("x", "y", "z", "roll", "pitch", "yaw", "gripper")
 PICKLE_SUFFIXES = (".bin", ".pt", ".pth", ".ckpt", ".pkl", ".pickle")
 # a Hub repo id: "name" or "namespace/name" (huggingface_hub's rule, slightly simplified)
 _REPO_ID = re.compile(r"^[A-Za-z0-9][\w.\-]{0,95}(/[A-Za-z0-9][\w.\-]{0,95})?$")
 _MAX_SAFETENSORS_HEADER = 100 * 1024 * 1024
+#: tolerance of the [0, 1] pixel range check (bf16 rounding of the processor's values stays inside)
+PIXEL_RANGE_TOL = 1e-3
 
 
 # ----------------------------------------------------------------------------------------------- messages
@@ -289,3 +299,235 @@ def check_weights_folder(folder: Path) -> list[Path]:
     for f in files:
         check_safetensors_file(f)
     return files
+
+
+# ----------------------------------------------------------------------------------------------- model inputs
+def check_image_inputs(config, pixel_values, intrinsic, depth, input_ids=None) -> None:
+    """Validate the image inputs (and ``input_ids``) where they enter the model, with one host sync.
+
+    ``pixel_values`` ``(B, 3, S, S)`` float in [0, 1] (S = ``config.vision_config.image_size``), finite;
+    ``intrinsic`` ``(B, 3, 3)`` / ``(3, 3)`` a valid pinhole K at the S x S input (required with
+    ``config.use_ego3d``; principal point outside the input: a warning); ``depth`` ``(B, 1, S, S)`` finite
+    metres in ``[0, MAX_DEPTH_M]``; ``input_ids`` ``(B, L)`` ids in ``[0, text_config.vocab_size)``.
+    Shapes are checked without touching the values; the value checks are reductions on the inputs' device.
+    """
+    size = int(config.vision_config.image_size)
+    _check_image_shapes(config, pixel_values, intrinsic, depth, size)
+    b = pixel_values.shape[0]
+    if input_ids is not None and input_ids.shape[0] != b:
+        raise ValueError(f"input_ids has batch size {input_ids.shape[0]}, pixel_values {b}")
+    vocab = int(config.text_config.vocab_size)
+    flags = _input_flags(pixel_values, intrinsic, depth, input_ids, size, vocab)
+    if any(flags):
+        _raise_input_problem(flags, pixel_values, intrinsic, depth, input_ids, size, vocab)
+
+
+def _check_image_shapes(config, pixel_values, intrinsic, depth, size: int) -> None:
+    """Presence, types and shapes of the image inputs (no values read)."""
+    if pixel_values is None:
+        raise ValueError(
+            f"pixel_values (B, 3, {size}, {size}) in [0, 1] are required (the processor's output): the policy "
+            "cannot act without an image"
+        )
+    if intrinsic is None and config.use_ego3d:
+        raise ValueError("intrinsic (B, 3, 3) scaled to the model input is required with pixel_values")
+    if not isinstance(pixel_values, torch.Tensor):
+        raise TypeError(
+            f"pixel_values must be a torch tensor (B, 3, {size}, {size}), got {describe(pixel_values)}"
+        )
+    if pixel_values.ndim != 4 or tuple(pixel_values.shape[1:]) != (3, size, size):
+        raise ValueError(
+            f"pixel_values must have shape (B, 3, {size}, {size}) (the processor's output), got "
+            f"{tuple(pixel_values.shape)}"
+        )
+    if not pixel_values.is_floating_point():
+        raise TypeError(
+            f"pixel_values must be floating point in [0, 1], got {pixel_values.dtype} (uint8 pixels? use the "
+            "processor, which rescales by 1/255)"
+        )
+    b = pixel_values.shape[0]
+    if intrinsic is not None:  # None only reaches here for a use_ego3d=False model
+        if not isinstance(intrinsic, torch.Tensor):
+            raise TypeError(f"intrinsic must be a torch tensor (B, 3, 3), got {describe(intrinsic)}")
+        if tuple(intrinsic.shape) not in ((b, 3, 3), (3, 3)):
+            raise ValueError(f"intrinsic must have shape ({b}, 3, 3) or (3, 3), got {tuple(intrinsic.shape)}")
+    if depth is not None:
+        if not isinstance(depth, torch.Tensor):
+            raise TypeError(
+                f"depth must be a torch tensor (B, 1, {size}, {size}) in metres, got {describe(depth)}"
+            )
+        if tuple(depth.shape) != (b, 1, size, size):
+            raise ValueError(
+                f"depth must have shape ({b}, 1, {size}, {size}) (metres, the processor's output), got "
+                f"{tuple(depth.shape)}"
+            )
+        if not depth.is_floating_point():
+            raise TypeError(f"depth must be floating point metres, got {depth.dtype} (millimetres? the "
+                            "processor converts with depth_unit='mm')")  # fmt: skip
+
+
+def _input_flags(pixel_values, intrinsic, depth, input_ids, size: int, vocab: int) -> list[bool]:
+    """``[pixels bad, K bad, principal point outside, depth bad, ids bad]``: a few reductions on the
+    inputs' device and one device-to-host copy (comparisons with NaN are False, so NaN counts as bad)."""
+    with torch.no_grad():
+        dev = pixel_values.device
+        if intrinsic is None:  # only a use_ego3d=False model accepts none
+            k_checks = torch.ones(2, dtype=torch.bool, device=dev)
+        else:
+            k = intrinsic.detach().reshape(-1, 9).to(device=dev, dtype=torch.float32)
+            k_lo, k_hi, c_lo, c_hi = _intrinsic_bounds(dev, size)
+            k_ok = ((k >= k_lo) & (k <= k_hi)).all(1) & (k[:, 3].abs() <= 1e-6 * k[:, 4].abs().clamp_min(1.0))
+            k_checks = torch.stack([k_ok.all(), ((k >= c_lo) & (k <= c_hi)).all()])
+        parts = [torch.stack(torch.aminmax(pixel_values.detach())).float(), k_checks]
+        if depth is not None:
+            parts.append(torch.stack(torch.aminmax(depth.detach())).float().to(dev))
+        if input_ids is not None:
+            parts.append(torch.stack(torch.aminmax(input_ids.detach())).float().to(dev))
+        values = torch.cat([t.float() for t in parts]).tolist()
+    p_lo, p_hi, k_good, centre_good = values[:4]
+    rest = values[4:]
+    depth_bad = ids_bad = False
+    if depth is not None:
+        d_lo, d_hi = rest[:2]
+        depth_bad = not (d_lo >= 0 and d_hi <= MAX_DEPTH_M)
+        rest = rest[2:]
+    if input_ids is not None:
+        ids_bad = not (rest[0] >= 0 and rest[1] < vocab)
+    pixels_bad = not (p_lo >= -PIXEL_RANGE_TOL and p_hi <= 1 + PIXEL_RANGE_TOL)
+    return [pixels_bad, not k_good, not centre_good, depth_bad, ids_bad]
+
+
+#: (device, input size) -> element bounds of a valid flattened K (built once per device and size)
+_K_BOUNDS: dict[tuple[str, int], tuple[torch.Tensor, ...]] = {}
+
+
+def _intrinsic_bounds(device, size: int) -> tuple[torch.Tensor, ...]:
+    """Element bounds ``(k_lo, k_hi, c_lo, c_hi)`` (each ``(9,)`` float32) of a flattened valid K (``fx, fy
+    > 0``, finite, bottom row ``[0, 0, 1]``) and of a principal point inside the ``size`` x ``size`` input."""
+    key = (str(device), int(size))
+    if key not in _K_BOUNDS:
+        big = torch.finfo(torch.float32).max
+        tiny = 1e-45  # the smallest float32 above 0: ``>= tiny`` is ``> 0``
+        tol = 1e-6
+        inf = float("inf")
+        bounds = (
+            [tiny, -big, -big, -big, tiny, -big, -tol, -tol, 1 - tol],
+            [big, big, big, big, big, big, tol, tol, 1 + tol],
+            [-inf, -inf, 0.0, -inf, -inf, 0.0, -inf, -inf, -inf],
+            [inf, inf, float(size), inf, inf, float(size), inf, inf, inf],
+        )
+        _K_BOUNDS[key] = tuple(torch.tensor(v, dtype=torch.float32, device=device) for v in bounds)
+    return _K_BOUNDS[key]
+
+
+def _raise_input_problem(flags, pixel_values, intrinsic, depth, input_ids, size: int, vocab: int) -> None:
+    """Slow path of :func:`check_image_inputs`: the detailed message (or the principal-point warning)."""
+    from .ego3d import validate_intrinsics  # the geometry module names the K problem (error path only)
+
+    pixels_bad, k_bad, outside, depth_bad, ids_bad = flags
+    if pixels_bad:
+        _raise_pixel_problem(pixel_values)
+    if k_bad:
+        validate_intrinsics(intrinsic, name="intrinsic")  # raises naming the problem
+        raise ValueError(f"intrinsic is not a valid pinhole K: {intrinsic.tolist()}")  # pragma: no cover
+    if depth_bad:
+        _raise_depth_problem(depth)
+    if ids_bad:
+        lo, hi = int(input_ids.min()), int(input_ids.max())
+        raise ValueError(
+            f"input_ids must lie in [0, {vocab}) (the model's vocabulary), got min {lo}, max {hi}"
+        )
+    if outside:
+        validate_intrinsics(intrinsic, size, size, name="intrinsic (scaled to the model input)")
+
+
+def _first_non_finite(name: str, values: torch.Tensor, axes: str, hint: str = "") -> None:
+    finite = torch.isfinite(values)
+    if not bool(finite.all()):
+        idx = tuple(int(i) for i in torch.nonzero(~finite)[0])
+        raise ValueError(
+            f"{name} hold{'s' if name == 'depth' else ''} {int((~finite).sum())} NaN/inf value(s); the first at "
+            f"({axes}) = {idx}{hint}"
+        )
+
+
+def _raise_pixel_problem(pixel_values: torch.Tensor) -> None:
+    pv = pixel_values.detach().float()
+    _first_non_finite("pixel_values", pv, "batch, channel, row, col")
+    lo, hi = float(pv.min()), float(pv.max())
+    if hi > 1 + PIXEL_RANGE_TOL:
+        hint = "0..255 pixels? divide by 255, or use the processor" if hi > 2 else "rescale to [0, 1]"
+    else:
+        hint = (
+            "already normalised to [-1, 1]? pass the processor's pixel_values (the model normalises "
+            "with mean = std = 0.5 itself)"
+        )
+    raise ValueError(f"pixel_values must lie in [0, 1] (RGB / 255), got min {lo:g}, max {hi:g}: {hint}")
+
+
+def _raise_depth_problem(depth: torch.Tensor) -> None:
+    d = depth.detach().float()
+    _first_non_finite("depth", d, "batch, 0, row, col", "; mark missing readings with 0 (the processor does)")
+    lo, hi = float(d.min()), float(d.max())
+    if lo < 0:
+        raise ValueError(f"depth must be >= 0 metres (0 = no reading), got min {lo:g}")
+    raise ValueError(
+        f"depth reaches {hi:g} m (limit {MAX_DEPTH_M:g} m): millimetres? convert to metres (the processor "
+        "does with depth_unit='mm')"
+    )
+
+
+def check_text_only_ids(config, input_ids: torch.Tensor) -> None:
+    """A prefill without pixel_values: ``(B, L)`` integer ids in the vocabulary and no ``<image>`` token (it
+    would be embedded as text, silently: the model would act without seeing an image)."""
+    if input_ids.is_floating_point() or input_ids.ndim != 2:
+        raise ValueError(f"input_ids must be integer ids (B, L), got {describe(input_ids)}")
+    vocab = config.text_config.vocab_size
+    lo, hi = torch.aminmax(input_ids.detach())
+    n_image, lo, hi = torch.stack([(input_ids == config.image_token_index).sum(), lo, hi]).tolist()
+    if lo < 0 or hi >= vocab:
+        raise ValueError(
+            f"input_ids must lie in [0, {vocab}) (the model's vocabulary), got min {lo}, max {hi}"
+        )
+    if n_image:
+        raise ValueError(
+            f"input_ids hold {n_image} <image> tokens but pixel_values is None: pass pixel_values (B, 3, S, S) "
+            "in [0, 1] and intrinsic from the processor"
+        )
+
+
+def check_predict_arguments(
+    input_ids, attention_mask, token_type_ids, max_new_tokens, unconstrained, compile
+):
+    """Types and shapes of ``predict_action``'s prompt arguments (no values read)."""
+    if not isinstance(input_ids, torch.Tensor) or input_ids.ndim != 2 or input_ids.is_floating_point():
+        raise ValueError(
+            f"input_ids must be an integer tensor (B, L) from the processor, got {describe(input_ids)}"
+        )
+    for name, value in (("attention_mask", attention_mask), ("token_type_ids", token_type_ids)):
+        if value is not None and (not isinstance(value, torch.Tensor) or value.shape != input_ids.shape):
+            raise ValueError(
+                f"{name} must be a tensor of input_ids' shape {tuple(input_ids.shape)}, got {describe(value)}"
+            )
+    if max_new_tokens is not None:
+        if not unconstrained:
+            raise ValueError(
+                "max_new_tokens is only used with unconstrained=True; constrained decoding always makes "
+                "num_steps * tokens_per_step tokens (set num_steps instead)"
+            )
+        positive_int("max_new_tokens", max_new_tokens)
+    if not isinstance(compile, (bool, dict)):
+        raise TypeError(
+            f"compile must be True / False or a dict of torch.compile options, got {describe(compile)}"
+        )
+
+
+def left_padded_prompt_mask(input_ids: torch.Tensor, attention_mask: torch.Tensor | None) -> torch.Tensor:
+    """``(B, L)`` int64 prompt mask on the ids' device (all ones without one); the prompts must be left
+    padded (the last position of every row real), else ``ValueError``."""
+    if attention_mask is None:
+        return torch.ones_like(input_ids, dtype=torch.long)
+    mask = attention_mask.to(device=input_ids.device, dtype=torch.long)
+    if not bool(mask[:, -1].all()):
+        raise ValueError("predict_action needs left-padded prompts (the last position of every row real)")
+    return mask

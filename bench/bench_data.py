@@ -18,8 +18,8 @@ import time
 import numpy as np
 import torch
 
+from spatialvla.lerobot_io import LeRobotDataset, pick_video_codec, write_synthetic_dataset
 from spatialvla.train.data import SpatialVLAFrameDataset
-from spatialvla.train.lerobot_dataset import LeRobotDataset, pick_video_codec, write_synthetic_dataset
 
 
 def _loader_rate(ds: SpatialVLAFrameDataset, workers: int, batch_size: int, shuffle: bool) -> float:

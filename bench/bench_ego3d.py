@@ -2,7 +2,7 @@
 
 Run ``python bench/bench_ego3d.py``; prints one JSON object (``zoedepth_metric_head``: the depth head's
 domain classifier once vs the earlier classifier-twice implementation, same run). ZoeDepth uses the fixture's
-``vision_zoe_config`` when ``$SPATIALVLA_SHARED/fixtures/official_a`` exists, else the tiny two-head preset
+``vision_zoe_config`` when ``tests/fixtures/official_a`` exists, else the tiny two-head preset
 ``zoedepth_config_dict("tiny")`` (random weights: timing only).
 """
 
@@ -29,8 +29,7 @@ def _zoe_model() -> tuple[torch.nn.Module, str]:
 
     from spatialvla.configuration_spatialvla import SpatialVLAConfig
 
-    shared = Path(os.environ.get("SPATIALVLA_SHARED", Path(__file__).resolve().parents[1].parent / "shared"))
-    folder = shared / "fixtures" / "official_a" / "checkpoint"
+    folder = Path(__file__).resolve().parents[1] / "tests" / "fixtures" / "official_a" / "checkpoint"
     if (folder / "config.json").exists():
         config, source = SpatialVLAConfig.from_pretrained(folder), "fixture official_a vision_zoe_config"
     else:

@@ -93,7 +93,7 @@ def make_model(config, dtype: torch.dtype, device: str):
     with torch.device(device):
         model = SpatialVLAForConditionalGeneration(config)
     with torch.no_grad():
-        model.language_model.lm_head.weight.normal_(0.0, 0.5)
+        model.lm_head.weight.normal_(0.0, 0.5)
     return model.to(dtype).eval()
 
 
@@ -179,7 +179,7 @@ class PhaseTimer:
     def run(self, fn: Callable[[], torch.Tensor]) -> tuple[float, float, float, torch.Tensor]:
         """``(total_s, prefill_s, decode_step_s, output)`` of one call."""
         self.starts = []
-        handle = self.model.language_model.model.register_forward_pre_hook(self._mark, with_kwargs=True)
+        handle = self.model.model.language_model.register_forward_pre_hook(self._mark, with_kwargs=True)
         try:
             _sync(self.device)
             t0 = time.perf_counter()
@@ -231,13 +231,11 @@ def head_seconds(model, batch: int, path: str, repeats: int, device: str) -> flo
     ``lm_head`` + softcap + fp32 copy (``generate``) or the slot rows of every slot in turn (``fast``)."""
     from spatialvla.modeling_spatialvla import SlotHead
 
-    weight = model.language_model.lm_head.weight
+    weight = model.lm_head.weight
     hidden = torch.randn(batch, weight.shape[1], device=weight.device).to(weight.dtype)
     layout = model.action_token_layout
     if path == "fast":
-        head = SlotHead(
-            model.language_model.lm_head, layout, model.config.text_config.final_logit_softcapping
-        )
+        head = SlotHead(model.lm_head, layout, model.config.text_config.final_logit_softcapping)
 
         def step(j):
             return head(hidden, j)
@@ -245,7 +243,7 @@ def head_seconds(model, batch: int, path: str, repeats: int, device: str) -> flo
     else:
 
         def step(j):
-            return model._lm_logits(hidden[:, None]).float().argmax(-1)
+            return model.lm_logits(hidden[:, None]).float().argmax(-1)
 
     k = layout.tokens_per_step
     for j in range(k):
@@ -263,10 +261,10 @@ def decode_bytes(model, batch: int, seq_len: int, path: str) -> int:
     """Bytes read per decode step: every decoder-layer weight + the final norm, the head rows the path
     reads (all V rows for ``generate``, the mean slot size for ``fast``), and the KV cache of ``seq_len``
     tokens."""
-    lm = model.language_model.model
+    lm = model.model.language_model
     layer_bytes = sum(p.numel() * p.element_size() for p in lm.layers.parameters())
     layer_bytes += sum(p.numel() * p.element_size() for p in lm.norm.parameters())
-    weight = model.language_model.lm_head.weight
+    weight = model.lm_head.weight
     row_bytes = weight.shape[1] * weight.element_size()
     sizes = model.action_token_layout.slot_sizes
     head_rows = weight.shape[0] if path == "generate" else sum(sizes) / len(sizes)
@@ -422,7 +420,7 @@ def _memory_worker(batch: int, full: bool, queue) -> None:
     labels = torch.full_like(ids, -100)
     labels[:, -N_SUPERVISED:] = ids[:, -N_SUPERVISED:]
     logits_bytes = []
-    hook = model.language_model.lm_head.register_forward_hook(
+    hook = model.lm_head.register_forward_hook(
         lambda m, i, o: logits_bytes.append(o.numel() * o.element_size())
     )
     base = _status_mb("VmRSS")

@@ -18,9 +18,9 @@ import numpy as np
 import torch
 
 if __package__ in (None, ""):  # run as a script: use the installed package (`pip install -e .`)
-    from spatialvla.action_tokenizer import SpatialActionTokenizer
+    from spatialvla.train.grids import gaussian_grids
 else:
-    from ..action_tokenizer import SpatialActionTokenizer
+    from ..train.grids import gaussian_grids
 
 # bridge-like statistics, so the benchmark needs no shared/ folder
 BENCH_GAUSSIANS = {
@@ -54,7 +54,7 @@ def run(num_actions: int = 1_000_000, repeats: int = 5, embed_dim: int = 2304) -
     rng = np.random.default_rng(0)
     actions_norm = np.clip(rng.normal(0.0, 0.4, size=(num_actions, 7)), -1.2, 1.2).astype(np.float32)
     actions_norm[:, 6] = rng.random(num_actions) > 0.5
-    tok = SpatialActionTokenizer.from_gaussians(BENCH_GAUSSIANS)
+    tok = gaussian_grids(BENCH_GAUSSIANS)
     offsets = tok.encode(actions_norm)
     actions_t, offsets_t = torch.from_numpy(actions_norm), torch.from_numpy(offsets)
     assert torch.equal(tok.encode(actions_t), offsets_t), "torch and numpy encode disagree"
@@ -73,7 +73,7 @@ def run(num_actions: int = 1_000_000, repeats: int = 5, embed_dim: int = 2304) -
         timings["decode_torch_1thread"] = best_seconds(lambda: tok.decode(offsets_t), repeats)
     finally:
         torch.set_num_threads(threads)
-    new_tok = SpatialActionTokenizer.from_gaussians(NEW_GAUSSIANS)
+    new_tok = gaussian_grids(NEW_GAUSSIANS)
     table = torch.randn(tok.vocab_size, embed_dim, generator=torch.Generator().manual_seed(0))
     adapt_s = best_seconds(lambda: tok.adapt_embeddings(new_tok, table), max(1, repeats // 2))
     result = {

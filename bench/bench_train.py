@@ -22,10 +22,11 @@ import time
 
 import torch
 
+from spatialvla.lerobot_io import LeRobotDataset, write_synthetic_dataset
+from spatialvla.train.builders import fit_grids, pooled_actions_norm, tiny_model_and_processor
 from spatialvla.train.collator import SpatialVLACollator
-from spatialvla.train.common import TINY_NUM_BINS, fit_grids, pooled_actions_norm, tiny_model_and_processor
 from spatialvla.train.data import SpatialVLAFrameDataset
-from spatialvla.train.lerobot_dataset import LeRobotDataset, write_synthetic_dataset
+from spatialvla.train.presets import TINY_NUM_BINS
 
 
 def _frames(root, train: bool) -> SpatialVLAFrameDataset:

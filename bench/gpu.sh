@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Released-layout inference benchmark on one GPU, in one short session (< 8 minutes with set-up).
+# Released-layout inference benchmark on one GPU, in one short run (< 8 minutes with set-up).
 #
 #   bash bench/gpu.sh [OUT_DIR]        # from anywhere; OUT_DIR defaults to $OUT or /tmp/spatialvla_gpu
 #

@@ -2,7 +2,7 @@
 
     spatialvla-demo [--episodes 3] [--tasks reach push ...] [--out runs/demo]
 
-Loads ``examples/metaworld_policy`` (a policy trained from scratch by ``examples/train_metaworld.py``)
+Loads ``examples/metaworld_policy`` (a policy trained from scratch by ``python -m recipes.metaworld``)
 through ``AutoModel`` / ``AutoProcessor`` with ``trust_remote_code=True``, runs a few *held-out*
 configurations per task (never seen in training) in the real simulator from RGB + metric depth + K and
 the instruction, prints per-task success, and writes ``report.json`` plus a rollout video (MP4 + GIF) per

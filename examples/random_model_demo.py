@@ -70,12 +70,13 @@ DEMO_WORDS = "put pick place the a an red blue green cube block plate bowl on in
 
 def build_and_save(out: Path, seed: int = 0) -> Path:
     """Build the tiny random model + processor and save them as a Hub folder; returns the folder."""
-    from spatialvla import SpatialActionTokenizer, SpatialVLAConfig, SpatialVLAForConditionalGeneration
+    from spatialvla import SpatialVLAConfig, SpatialVLAForConditionalGeneration
     from spatialvla.hub import save_hub_folder
     from spatialvla.tiny_tokenizer import build_tiny_processor
+    from spatialvla.train.grids import gaussian_grids
 
     torch.manual_seed(seed)
-    grids = SpatialActionTokenizer.from_gaussians(DEMO_GAUSSIANS, num_bins=DEMO_NUM_BINS)
+    grids = gaussian_grids(DEMO_GAUSSIANS, num_bins=DEMO_NUM_BINS)
     processor = build_tiny_processor(grids, DEMO_STATISTICS, words=DEMO_WORDS, intrinsic_config=DEMO_CAMERA)
     config = SpatialVLAConfig.tiny(
         base_vocab_size=len(processor.tokenizer) - grids.vocab_size,

@@ -27,10 +27,14 @@ from pathlib import Path
 
 import numpy as np
 
+CLONE = Path(__file__).resolve().parents[1]  # holds recipes/ (the MetaWorld recipe is not installed)
+if str(CLONE) not in sys.path:
+    sys.path.append(str(CLONE))
+
 
 def _episode_columns(root: Path, keys: list[str]) -> dict[tuple[str, int], dict[str, np.ndarray]]:
     """{(task, k-th episode of that task): {key: (L, ...) array}} of a LeRobot dataset."""
-    from spatialvla.train.lerobot_dataset import LeRobotDataset
+    from spatialvla.lerobot_io import LeRobotDataset
 
     ds = LeRobotDataset(root)
     cols = {k: ds.column(k) for k in keys}
@@ -44,7 +48,8 @@ def _episode_columns(root: Path, keys: list[str]) -> dict[tuple[str, int], dict[
 
 
 def check_collection(work: Path, episodes: int) -> dict:
-    from spatialvla.examples.train_metaworld import COLLECT, TASKS, collected_noise_m
+    from recipes.metaworld.collect import collected_noise_m
+    from recipes.metaworld.records import COLLECT, TASKS
     from spatialvla.sim.collect import collect
 
     keys = ["action", "observation.state", "observation.depth", "observation.intrinsic"]
@@ -71,9 +76,11 @@ def same_tensors(a: Path, b: Path) -> dict:
 
 
 def check_training(work: Path, steps: int, threads: int, checkpoint_step: int | None = None) -> dict:
-    from spatialvla.examples.train_metaworld import TrainRecipe, checkpoints, read_recipe, train_argv
+    from recipes.metaworld.records import read_recipe
+    from recipes.metaworld.train import TrainRecipe, train_argv
+    from spatialvla.train.checkpoints import list_checkpoints
 
-    state = json.loads((checkpoints(work / "train")[-1] / "trainer_state.json").read_text())
+    state = json.loads((list_checkpoints(work / "train")[-1] / "trainer_state.json").read_text())
     reference = {r["step"]: r["loss"] for r in state["log_history"] if "loss" in r and r["step"] <= steps}
     record = read_recipe(work)
     options = record["options"] if record is not None else {}
@@ -134,7 +141,8 @@ def main(argv=None) -> int:
     )
     args = p.parse_args(argv)
     if args.threads is None:
-        from spatialvla.examples.train_metaworld import SEEDS, default_threads
+        from recipes.metaworld.records import SEEDS
+        from recipes.metaworld.train import default_threads
 
         args.threads = default_threads(len(SEEDS))
     work = Path(args.workdir).resolve()

@@ -1,4 +1,5 @@
-"""Do two runs of ``examples/train_metaworld.py`` agree, stage by stage? A measurement, no training.
+"""Do two runs of the MetaWorld recipe (``python -m recipes.metaworld``) agree, stage by stage? A
+measurement, no training.
 
     python scripts/compare_runs.py RUN_A RUN_B [--out compare.json]
 
@@ -161,13 +162,13 @@ def compare_runs(a: Path, b: Path) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("run_a", type=Path, help="a train_metaworld --workdir")
+    p.add_argument("run_a", type=Path, help="a recipes.metaworld --workdir")
     p.add_argument("run_b", type=Path, help="another one")
     p.add_argument("--out", type=Path, help="also write the JSON here")
     args = p.parse_args(argv)
     for run in (args.run_a, args.run_b):
         if not run.is_dir():
-            p.error(f"{run} is not a folder (a train_metaworld --workdir)")
+            p.error(f"{run} is not a folder (a recipes.metaworld --workdir)")
     text = json.dumps(compare_runs(args.run_a, args.run_b), indent=1)
     if args.out:
         args.out.write_text(text + "\n")

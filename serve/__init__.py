@@ -1,12 +1,14 @@
 """``spatialvla.serve``: a websocket policy server (openpi's protocol) with dynamic batching, and clients.
 
+- :mod:`.protocol`: the wire names (observation keys, action names, :class:`RequestError`) that server
+  and clients share;
 - :mod:`.codec`: msgpack-numpy, byte-compatible with ``openpi_client.msgpack_numpy``, strict decoding;
 - :mod:`.engine`: request validation and batched ``predict_action`` (:class:`PolicyEngine`);
 - :mod:`.batcher`: :class:`DynamicBatcher` (max batch, max wait, bounded queue, worker thread);
 - :mod:`.server`: :class:`PolicyServer` and the ``spatialvla-serve`` command;
 - :mod:`.client`: :class:`PolicyClient`, :func:`connect_openpi`, :class:`RemotePolicy` (chunk queue,
   temporal ensembling, asynchronous prefetch);
-- :mod:`.sim_client`: :class:`ServerBatchPolicy` for ``spatialvla-eval --server``.
+- :mod:`.sim_client`: :class:`ServerBatchPolicy` and ``spatialvla-eval-remote`` (MetaWorld through a server).
 
 Needs the ``[serve]`` extra (``websockets``, ``msgpack``). Importing this package is cheap: names load on
 first use.
@@ -22,10 +24,11 @@ _EXPORTS = {
     "packb": "codec",
     "unpackb": "codec",
     "CodecError": "codec",
-    "ObservationKeys": "engine",
+    "ObservationKeys": "protocol",
+    "RequestError": "protocol",
+    "make_observation": "protocol",
     "PolicyEngine": "engine",
     "PolicyRequest": "engine",
-    "RequestError": "engine",
     "DynamicBatcher": "batcher",
     "PolicyServer": "server",
     "RunningServer": "server",
@@ -34,8 +37,8 @@ _EXPORTS = {
     "RemotePolicy": "client",
     "OpenpiClientAdapter": "client",
     "connect_openpi": "client",
-    "make_observation": "client",
     "ServerBatchPolicy": "sim_client",
+    "ServerChunkPredictor": "sim_client",
 }
 
 __all__ = sorted(_EXPORTS)

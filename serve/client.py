@@ -5,25 +5,26 @@
   call reconnects.
 - :func:`connect_openpi`: the same interface around ``openpi_client``'s ``WebsocketClientPolicy`` when
   that package is installed.
-- :class:`RemotePolicy`: ``reset`` / ``select_action`` for a control loop, with the chunk queue or the
-  temporal ensembling of :class:`spatialvla.policy.SpatialVLAPolicy`, and an asynchronous *prefetch*
-  mode that asks for the next chunk while the current one is still executing.
-- :func:`make_observation`: a request dict from numpy inputs.
+- :class:`RemotePolicy`: ``reset`` / ``select_action`` for a control loop: chunks from the server executed
+  by :class:`spatialvla.executor.ChunkExecutor` (the chunk queue, receding horizon or temporal ensembling
+  of :class:`spatialvla.policy.SpatialVLAPolicy`, and an asynchronous *prefetch* mode that asks for the
+  next chunk while the current one is still executing).
+- :func:`make_observation` (from :mod:`.protocol`): a request dict from numpy inputs.
+
+The client speaks the protocol (:mod:`.protocol`, :mod:`.codec`); it never imports the server's engine.
 """
 
 from __future__ import annotations
 
-import time
-from collections import deque
-from collections.abc import Mapping
-from concurrent.futures import Future, ThreadPoolExecutor
+from collections.abc import Mapping, Sequence
 from contextlib import ExitStack
-from typing import Any
 
 import numpy as np
 
+from ..conventions import ACTION_DIM
+from ..executor import ChunkExecutor
 from .codec import packb, unpackb
-from .engine import ObservationKeys
+from .protocol import ObservationKeys, keys_from_metadata, make_observation
 
 __all__ = [
     "ServerError",
@@ -41,27 +42,6 @@ class ServerError(RuntimeError):
     def __init__(self, message: str, code: int | None = None) -> None:
         super().__init__(message)
         self.code = code
-
-
-def make_observation(
-    image,
-    prompt: str,
-    depth=None,
-    intrinsic=None,
-    unnorm_key: str | None = None,
-    keys: ObservationKeys | None = None,
-) -> dict:
-    """A request dict: ``image`` (H, W, 3) uint8, ``prompt``, optional ``depth`` (H, W) metres (sent as
-    float32), ``intrinsic`` (3, 3) (sent as float32) and ``unnorm_key``."""
-    k = keys or ObservationKeys()
-    obs: dict[str, Any] = {k.image: np.ascontiguousarray(image), k.prompt: str(prompt)}
-    if depth is not None:
-        obs[k.depth] = np.asarray(depth, np.float32)
-    if intrinsic is not None:
-        obs[k.intrinsic] = np.asarray(intrinsic, np.float32)
-    if unnorm_key is not None:
-        obs[k.unnorm_key] = unnorm_key
-    return obs
 
 
 class PolicyClient:
@@ -199,21 +179,14 @@ def connect_openpi(url: str = "ws://127.0.0.1:8000", api_key: str | None = None)
     return OpenpiClientAdapter(WebsocketClientPolicy(host=url, api_key=api_key))
 
 
-def _keys_from_metadata(meta: Mapping) -> ObservationKeys:
-    """The request key names a spatialvla-serve metadata frame announces (defaults for other servers)."""
-    names = meta.get("observation_keys")
-    if not isinstance(names, Mapping):
-        return ObservationKeys()
-    fields = ("image", "prompt", "depth", "intrinsic", "unnorm_key")
-    return ObservationKeys(**{k: str(v) for k, v in names.items() if k in fields})
-
-
 class RemotePolicy:
-    """``select_action`` over a policy server, for one episode at a time (``reset()`` between episodes).
+    """``select_action`` over a policy server, for one episode at a time (``reset()`` between episodes): the
+    server's chunks executed by a :class:`~spatialvla.executor.ChunkExecutor`.
 
     Modes:
 
-    - chunk queue (default): ask for a chunk of T actions, execute them in order, ask again when empty;
+    - chunk queue (default): ask for a chunk of T actions, execute them in order, ask again when empty
+      (``execution="receding"``, ``replan_every=k``: execute only the first k);
     - ``ensemble_decay=a``: ask every step and execute the weighted mean of the chunks' actions for the
       current step (age k weighs ``exp(-a k)``, as :class:`spatialvla.policy.SpatialVLAPolicy`);
     - ``prefetch=True`` (chunk queue only): once only ``prefetch_at`` actions are left, the current
@@ -231,6 +204,10 @@ class RemotePolicy:
         prefetch_at: queued actions left when the next request is sent (0 <= prefetch_at < T).
         skip_elapsed: drop the actions of steps that passed while a prefetched chunk was on its way.
         keys: request key names (the server's defaults unless it was started with others).
+        execution: ``chunk`` | ``receding`` | ``ensemble``; None: ``ensemble`` when ``ensemble_decay`` is
+            given, else ``chunk``.
+        replan_every: with ``receding``: actions executed per chunk.
+        sticky_gripper: hold a gripper change for this many steps (0: off).
     """
 
     def __init__(
@@ -242,50 +219,58 @@ class RemotePolicy:
         prefetch_at: int = 1,
         skip_elapsed: bool = True,
         keys: ObservationKeys | None = None,
+        *,
+        execution: str | None = None,
+        replan_every: int | None = None,
+        sticky_gripper: int = 0,
     ) -> None:
         self.client = client
         meta = client.metadata
         if "action_chunk_size" not in meta:
             raise ValueError(f"the server's metadata has no 'action_chunk_size' (got keys {sorted(meta)})")
         self.chunk_size = int(meta["action_chunk_size"])
-        if ensemble_decay is not None and not ensemble_decay >= 0:
-            raise ValueError(f"ensemble_decay must be None or >= 0, got {ensemble_decay}")
-        if prefetch and ensemble_decay is not None:
-            raise ValueError("prefetch=True works with the chunk queue only (ensemble_decay=None)")
-        if not 0 <= int(prefetch_at) < self.chunk_size:
-            raise ValueError(
-                f"prefetch_at must be in [0, {self.chunk_size - 1}] (chunk size - 1), got {prefetch_at}"
-            )
-        self.keys = keys or _keys_from_metadata(meta)
+        if execution is None:
+            execution = "chunk" if ensemble_decay is None else "ensemble"
+        self.keys = keys or keys_from_metadata(meta)
         self.unnorm_key, self.ensemble_decay = unnorm_key, ensemble_decay
-        self.prefetch, self.prefetch_at, self.skip_elapsed = (
-            bool(prefetch),
-            int(prefetch_at),
-            bool(skip_elapsed),
-        )
-        self._executor = (
-            ThreadPoolExecutor(max_workers=1, thread_name_prefix="spatialvla-prefetch") if prefetch else None
-        )
         self.requests = 0  # chunks asked for
-        self.stalls = 0  # times select_action waited for a prefetched chunk still on its way
-        self.wait_s = 0.0  # total time select_action spent waiting for the server
         self.last_reply: dict | None = None
-        self.reset()
+        self.executor = ChunkExecutor(
+            self._predict_chunks,
+            self.chunk_size,
+            execution=execution,
+            replan_every=replan_every,
+            ensemble_decay=0.8 if ensemble_decay is None else ensemble_decay,
+            sticky_gripper=sticky_gripper,
+            prefetch=prefetch,
+            prefetch_at=prefetch_at,
+            skip_elapsed=skip_elapsed,
+        )
+        self.prefetch, self.prefetch_at, self.skip_elapsed = (
+            self.executor.prefetch,
+            self.executor.prefetch_at,
+            self.executor.skip_elapsed,
+        )
+
+    @property
+    def stalls(self) -> int:
+        """Times ``select_action`` waited for a prefetched chunk still on its way."""
+        return self.executor.stalls
+
+    @property
+    def wait_s(self) -> float:
+        """Total seconds ``select_action`` spent waiting for the server."""
+        return self.executor.wait_s
+
+    @property
+    def last_origin(self) -> tuple[int, int] | None:
+        """``(r, i)``: the last executed action is entry i of the chunk of step r (None before the first)."""
+        r, i = (int(v) for v in self.executor.last_origin[0])
+        return None if r < 0 else (r, i)
 
     def reset(self) -> None:
         """Forget queued actions, past chunks and any request still on its way (start of an episode)."""
-        pending = getattr(self, "_pending", None)
-        if pending is not None:
-            pending[0].cancel()
-            try:
-                pending[0].result()
-            except Exception:  # noqa: BLE001 - the episode it was for is over
-                pass
-        self._pending: tuple[Future, int] | None = None
-        self._queue: deque[tuple[int, int, np.ndarray]] = deque()  # (step of the observation, index, action)
-        self._chunks: deque[np.ndarray] = deque(maxlen=self.chunk_size)
-        self._step = 0
-        self.last_origin: tuple[int, int] | None = None
+        self.executor.reset(1)
 
     def request_chunk(self, image, instruction: str, depth=None, intrinsic=None) -> np.ndarray:
         """One blocking request: the (T, 7) float64 chunk for this observation."""
@@ -299,59 +284,25 @@ class RemotePolicy:
         self.requests += 1
         self.last_reply = reply
         actions = np.asarray(reply["actions"], np.float64)
-        if actions.shape != (self.chunk_size, 7):
-            raise ServerError(f"expected a ({self.chunk_size}, 7) chunk from the server, got {actions.shape}")
+        if actions.shape != (self.chunk_size, ACTION_DIM):
+            raise ServerError(
+                f"expected a ({self.chunk_size}, {ACTION_DIM}) chunk from the server, got {actions.shape}"
+            )
         return actions
+
+    def _predict_chunks(self, observations: Sequence[dict]) -> np.ndarray:
+        """The executor's predictor: (1, T, 7) for the one request of this episode."""
+        (obs,) = observations
+        return self._infer(obs)[None]
 
     def select_action(self, image, instruction: str, depth=None, intrinsic=None) -> np.ndarray:
         """The (7,) float64 action to execute now; ``image`` (H, W, 3) uint8, ``depth`` (H, W) metres,
         ``intrinsic`` (3, 3) at the image's size."""
-        obs = self._observation(image, instruction, depth, intrinsic)
-        if self.ensemble_decay is not None:
-            action = self._ensembled(obs)
-        else:
-            if not self._queue:
-                self._refill(obs)
-            r, i, action = self._queue.popleft()
-            self.last_origin = (r, i)
-            if self.prefetch and self._pending is None and len(self._queue) <= self.prefetch_at:
-                self._pending = (self._executor.submit(self._infer, obs), self._step)
-        self._step += 1
-        return action
-
-    def _ensembled(self, obs: dict) -> np.ndarray:
-        from ..policy import ensemble_actions
-
-        t0 = time.perf_counter()
-        self._chunks.append(self._infer(obs))
-        self.wait_s += time.perf_counter() - t0
-        n = len(self._chunks)
-        self.last_origin = (self._step, 0)
-        return ensemble_actions([c[n - 1 - j] for j, c in enumerate(self._chunks)], self.ensemble_decay)
-
-    def _refill(self, obs: dict) -> None:
-        """Fill the empty queue: the prefetched chunk (its still-future actions) or a fresh request."""
-        t0 = time.perf_counter()
-        if self._pending is not None:
-            future, r = self._pending
-            self._pending = None
-            if not future.done():
-                self.stalls += 1
-            chunk = future.result()
-            skip = self._step - r if self.skip_elapsed else 0
-            if skip < len(chunk):
-                self._queue.extend((r, i, chunk[i]) for i in range(skip, len(chunk)))
-                self.wait_s += time.perf_counter() - t0
-                return
-        chunk = self._infer(obs)
-        self._queue.extend((self._step, i, a) for i, a in enumerate(chunk))
-        self.wait_s += time.perf_counter() - t0
+        return self.executor.act([self._observation(image, instruction, depth, intrinsic)])[0]
 
     def close(self) -> None:
         """Finish a pending request, stop the prefetch thread and close the client."""
-        self.reset()
-        if self._executor is not None:
-            self._executor.shutdown(wait=True)
+        self.executor.close()
         close = getattr(self.client, "close", None)
         if close is not None:
             close()

@@ -1,10 +1,17 @@
 """The model side of the server: request validation and one batched ``predict_action`` call.
 
-:class:`PolicyEngine` turns a decoded request dict (openpi's observation keys plus ours) into a checked
+:class:`PolicyEngine` turns a decoded request dict (the keys of :mod:`.protocol`) into a
 :class:`PolicyRequest` and runs lists of them through the processor and the model's fast path. Requests
 that carry the same optional inputs (depth given or not, intrinsics given or not) share one model call;
 the model is batch-invariant (left padding, per-sample statistics keys), so every request gets exactly
 the chunk it would get alone.
+
+The engine checks only what the wire decides: the keys (missing, misspelt, required by this checkpoint),
+the types and sizes of their values (uint8 (H, W, 3) image within ``max_image_side``, str prompt within
+``max_prompt_chars``, float depth of the image's size, (3, 3) numeric intrinsics, str statistics key).
+Everything about the values themselves (statistics key, intrinsics validity, depth range, ...) is the
+processor's check; its ``ValueError`` / ``TypeError`` becomes a :class:`RequestError` with its message, for
+the request that caused it only.
 """
 
 from __future__ import annotations
@@ -12,6 +19,7 @@ from __future__ import annotations
 import difflib
 import time
 from collections.abc import Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -19,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from .codec import brief
+from .protocol import ACTION_NAMES, ObservationKeys, RequestError
 
 __all__ = [
     "ObservationKeys",
@@ -28,31 +37,6 @@ __all__ = [
     "PolicyEngine",
     "ACTION_NAMES",
 ]
-
-#: the 7 action dimensions of a SpatialVLA chunk row
-ACTION_NAMES = ("dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper")
-#: openpi observation keys that other clients send and this server does not use
-OPENPI_IGNORED_KEYS = ("observation/wrist_image", "observation/state")
-
-
-class RequestError(ValueError):
-    """A request the server cannot answer (bad keys, types, shapes or values); the text is sent back."""
-
-
-@dataclass(frozen=True)
-class ObservationKeys:
-    """Names of the request keys (openpi's ``observation/image`` / ``prompt`` plus SpatialVLA's own)."""
-
-    image: str = "observation/image"
-    prompt: str = "prompt"
-    depth: str = "observation/depth"
-    intrinsic: str = "observation/intrinsic"
-    unnorm_key: str = "unnorm_key"
-    ignored: tuple[str, ...] = OPENPI_IGNORED_KEYS
-
-    def known(self) -> list[str]:
-        """The keys this server reads."""
-        return [self.image, self.prompt, self.depth, self.intrinsic, self.unnorm_key]
 
 
 @dataclass
@@ -263,7 +247,7 @@ class PolicyEngine:
         return p
 
     def _unnorm_key(self, value: Any) -> str:
-        """The statistics key: the request's (checked) or the default."""
+        """The statistics key: the request's (a str, resolved by the processor) or the default."""
         name = self.keys.unnorm_key
         if value is None:
             if self.default_unnorm_key is None:
@@ -275,9 +259,8 @@ class PolicyEngine:
             raise RequestError(
                 f"{name!r} must be a str, one of {self.unnorm_keys}; got {type(value).__name__}"
             )
-        if value not in self.unnorm_keys:
-            raise RequestError(f"unknown {name} {brief(value)}; valid keys: {self.unnorm_keys}")
-        return value
+        with processor_errors():
+            return self.processor.resolve_unnorm_keys(value, 1)[0]
 
     def _depth(self, x: Any, hw: tuple[int, int]) -> np.ndarray | None:
         """(H, W) float32 metres at the image's size, or None."""
@@ -299,7 +282,7 @@ class PolicyEngine:
         return x.astype(np.float32)
 
     def _intrinsic(self, x: Any) -> np.ndarray | None:
-        """(3, 3) float32 pinhole matrix at the image's size, or None."""
+        """(3, 3) float32 matrix at the image's size, or None (a valid pinhole K: checked by the processor)."""
         name = self.keys.intrinsic
         if x is None:
             return None
@@ -312,41 +295,48 @@ class PolicyEngine:
             raise RequestError(f"{name!r} must be a (3, 3) float array, got {type(x).__name__}")
         if x.shape != (3, 3):
             raise RequestError(f"{name!r} must be (3, 3), got shape {x.shape}")
-        k = x.astype(np.float32)
-        if not np.isfinite(k).all() or k[0, 0] <= 0 or k[1, 1] <= 0:
-            raise RequestError(f"{name!r} must be finite with focal lengths fx, fy > 0, got {k.tolist()}")
-        return k
+        return x.astype(np.float32)  # its values: the processor's check (validate_intrinsics)
 
     def _has_camera(self, key: str) -> bool:
         cams = getattr(self.processor, "intrinsic_config", {}) or {}
         return key in cams or "default" in cams
 
     # ------------------------------------------------------------------ inference
-    def predict(self, requests: Sequence[PolicyRequest]) -> np.ndarray:
-        """One processor + ``predict_action`` call for requests of one group: (B, T, 7) float32."""
-        import torch
-
+    def encode(self, requests: Sequence[PolicyRequest]) -> dict:
+        """The processor's inputs for requests of one group (its checks raise ``RequestError``)."""
         group = {r.group for r in requests}
         if len(group) != 1:
-            raise ValueError(f"predict() needs requests of one group (depth, intrinsic given), got {group}")
+            raise ValueError(f"encode() needs requests of one group (depth, intrinsic given), got {group}")
         has_depth, has_k = group.pop()
-        keys = [r.unnorm_key for r in requests]
-        inputs = self.processor(
-            images=[r.image for r in requests],
-            text=[r.prompt for r in requests],
-            unnorm_key=keys,
-            depth=[r.depth for r in requests] if has_depth else None,
-            intrinsic=np.stack([r.intrinsic for r in requests]) if has_k else None,
-        )
-        inputs = {k: v.to(self.device) if hasattr(v, "to") else v for k, v in inputs.items()}
+        with processor_errors():
+            inputs = self.processor(
+                images=[r.image for r in requests],
+                text=[r.prompt for r in requests],
+                unnorm_key=[r.unnorm_key for r in requests],
+                depth=[r.depth for r in requests] if has_depth else None,
+                intrinsic=np.stack([r.intrinsic for r in requests]) if has_k else None,
+            )
+        return {k: v.to(self.device) if hasattr(v, "to") else v for k, v in inputs.items()}
+
+    def run(self, inputs: dict, unnorm_keys: list[str]) -> np.ndarray:
+        """One ``predict_action`` call on encoded inputs: (B, T, 7) float32 actions."""
+        import torch
+
         extra = {"compile": True} if self.compile else {}  # older remote code has no compile argument
         with torch.inference_mode():
-            out = self.model.predict_action(**inputs, processor=self.processor, unnorm_key=keys, **extra)
+            out = self.model.predict_action(
+                **inputs, processor=self.processor, unnorm_key=unnorm_keys, **extra
+            )
         return out.actions.detach().to(torch.float32).cpu().numpy()
 
+    def predict(self, requests: Sequence[PolicyRequest]) -> np.ndarray:
+        """One processor + ``predict_action`` call for requests of one group: (B, T, 7) float32."""
+        return self.run(self.encode(requests), [r.unnorm_key for r in requests])
+
     def infer_batch(self, requests: Sequence[PolicyRequest]) -> list[BatchOutcome]:
-        """Answer every request (one model call per group); a failing group is retried one by one so an
-        error reaches only the request that caused it. Never raises."""
+        """Answer every request (one model call per group); an error reaches only the request that caused
+        it (a request the processor refuses is found by encoding the group's requests one by one, a failing
+        model call is retried one by one). Never raises."""
         outcomes: list[BatchOutcome | None] = [None] * len(requests)
         groups: dict[tuple[bool, bool], list[int]] = {}
         for i, r in enumerate(requests):
@@ -359,10 +349,45 @@ class PolicyEngine:
     def _run_group(self, requests: list[PolicyRequest]) -> list[BatchOutcome]:
         t0 = time.perf_counter()
         try:
-            actions = self.predict(requests)
+            inputs = self.encode(requests)
+        except RequestError as exc:
+            if len(requests) == 1:
+                return [BatchOutcome(None, exc, (time.perf_counter() - t0) * 1e3, 1)]
+            return self._without_refused(requests)
+        try:
+            actions = self.run(inputs, [r.unnorm_key for r in requests])
         except Exception as exc:
             if len(requests) > 1:
                 return [o for r in requests for o in self._run_group([r])]
             return [BatchOutcome(None, exc, (time.perf_counter() - t0) * 1e3, 1)]
         ms = (time.perf_counter() - t0) * 1e3
         return [BatchOutcome(a, None, ms, len(requests)) for a in actions]
+
+    def _without_refused(self, requests: list[PolicyRequest]) -> list[BatchOutcome]:
+        """The processor refused a group: its errors for the requests it refuses alone, one model call for
+        the others."""
+        outcomes: list[BatchOutcome | None] = [None] * len(requests)
+        good: list[int] = []
+        for i, r in enumerate(requests):
+            try:
+                self.encode([r])
+                good.append(i)
+            except Exception as exc:
+                outcomes[i] = BatchOutcome(None, exc, 0.0, 1)
+        if len(good) == len(requests):  # refused only together: answer them one by one
+            return [o for r in requests for o in self._run_group([r])]
+        if good:
+            for i, outcome in zip(good, self._run_group([requests[i] for i in good])):
+                outcomes[i] = outcome
+        return outcomes  # type: ignore[return-value]
+
+
+@contextmanager
+def processor_errors():
+    """The processor's ``ValueError`` / ``TypeError`` -> :class:`RequestError` with its message."""
+    try:
+        yield
+    except RequestError:
+        raise
+    except (ValueError, TypeError) as exc:
+        raise RequestError(str(exc)) from exc

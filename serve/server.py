@@ -39,7 +39,8 @@ from collections.abc import Callable, Sequence
 
 from .batcher import DynamicBatcher
 from .codec import CodecError, packb, unpackb
-from .engine import ObservationKeys, PolicyEngine, RequestError
+from .engine import PolicyEngine
+from .protocol import ObservationKeys, RequestError
 
 __all__ = ["PolicyServer", "RunningServer", "build_parser", "main", "DEFAULT_PORT"]
 

@@ -2,5 +2,4 @@
 
 from ..extras import require_extra
 
-require_extra("sim", "spatialvla.sim")
-require_extra("train", "spatialvla.sim (datasets and videos)")
+require_extra("sim", "spatialvla.sim")  # [sim] includes [data] (datasets and videos)

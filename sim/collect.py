@@ -33,7 +33,8 @@ from pathlib import Path
 import numpy as np
 
 from ..atomic import write_json
-from ..train.lerobot_dataset import depth_to_mm
+from ..conventions import ACTION_DIM_NAMES
+from ..lerobot_io import depth_to_mm
 from .metaworld_env import ACTION_SCALE_M, CameraSpec, MetaWorldEnv
 
 __all__ = ["collect", "main", "dataset_features", "rollout_expert", "parse_crop", "parse_episodes"]
@@ -54,7 +55,7 @@ def dataset_features(image_size: int) -> dict[str, dict]:
         "action": {
             "dtype": "float32",
             "shape": [7],
-            "names": ["x", "y", "z", "roll", "pitch", "yaw", "gripper"],
+            "names": list(ACTION_DIM_NAMES),
         },
     }
 
@@ -213,7 +214,7 @@ def collect(
     """
     from tqdm.auto import tqdm
 
-    from ..train.lerobot_dataset import LeRobotWriter
+    from ..lerobot_io import LeRobotWriter
 
     counts = dict(episodes) if isinstance(episodes, Mapping) else parse_episodes(episodes, tasks)
     if workers < 1:

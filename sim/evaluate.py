@@ -2,14 +2,15 @@
 
     spatialvla-eval --policy examples/metaworld_policy --tasks reach push --episodes 50 --seed 0 --out runs/eval
     spatialvla-eval --policy expert --tasks reach --episodes 50 --out runs/eval_expert
-    spatialvla-eval --policy examples/metaworld_policy --server ws://127.0.0.1:8000 --tasks reach --out runs/eval_ws
+    spatialvla-eval-remote --policy examples/metaworld_policy --server ws://127.0.0.1:8000 --tasks reach --out runs/eval_ws
 
 ``--policy`` is ``expert`` (MetaWorld's scripted expert), ``random`` or a SpatialVLA checkpoint folder
 (loaded with ``AutoModel`` / ``AutoProcessor.from_pretrained(..., trust_remote_code=True)``). Episode ``e``
 of a task runs held-out configuration ``e`` of ``--seed`` (``split="heldout"``: never a configuration that
 ``spatialvla-collect --seed S`` used, for any S). ``--num-envs K`` steps K environments in lockstep and
 calls the model once per step for all of them that need a chunk; the model is batch-invariant, so the
-per-episode results equal one-at-a-time evaluation (``--num-envs 1``).
+per-episode results equal one-at-a-time evaluation (``--num-envs 1``). ``spatialvla-eval-remote`` (in
+:mod:`spatialvla.serve.sim_client`) is the same evaluation with the chunks from a policy server.
 
 The camera (name, image size, crop) and the robot's largest step (``action_scale_m``) default to the
 checkpoint's ``metaworld.json`` (written by the shipped policy's training script); ``--camera`` /
@@ -40,7 +41,15 @@ from ..atomic import write_json
 from .metaworld_env import ACTION_SCALE_M, CameraSpec, make_envs
 from .policies import EXECUTIONS, ExpertPolicy, ModelBatchPolicy, PerEnvPolicy, RandomPolicy
 
-__all__ = ["wilson_interval", "evaluate_task", "evaluate", "TaskResult", "load_model_policy", "main"]
+__all__ = [
+    "wilson_interval",
+    "evaluate_task",
+    "evaluate",
+    "TaskResult",
+    "load_model_policy",
+    "print_report",
+    "main",
+]
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
@@ -215,24 +224,7 @@ def action_scale_for_policy(policy: str, action_scale_m: float | None) -> float:
 
 
 def make_policy(args) -> object:
-    """``expert`` | ``random`` | checkpoint folder -> a batch policy; with ``--server`` the chunks come
-    from that policy server (``--policy`` then only names the checkpoint for the camera and the report)."""
-    if getattr(args, "server", None):
-        import os
-
-        from ..serve.sim_client import ServerBatchPolicy
-
-        return ServerBatchPolicy(
-            args.server,
-            api_key=os.environ.get("SPATIALVLA_API_KEY"),
-            unnorm_key=args.unnorm_key,
-            execution=args.execution,
-            replan_every=args.replan_every,
-            ensemble_decay=args.ensemble_decay,
-            sticky_gripper=args.sticky_gripper,
-            blank_images=args.blank_image,
-            blank_depths=args.blank_depth,
-        )
+    """``expert`` | ``random`` | checkpoint folder -> a batch policy (None for ``expert``: built per task)."""
     if args.policy == "expert":
         return None  # built per task
     if args.policy == "random":
@@ -253,21 +245,22 @@ def make_policy(args) -> object:
     )
 
 
-def evaluate(args) -> dict:
-    """Run the evaluation described by parsed ``args``; writes and returns the report."""
+def evaluate(args, policy=None) -> dict:
+    """Run the evaluation described by parsed ``args``; writes and returns the report. ``policy``: a batch
+    policy to evaluate instead of the one ``args.policy`` names (which then only picks the camera)."""
     from tqdm.auto import tqdm
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     camera = camera_for_policy(args.policy, args.camera, args.image_size, args.crop)
     scale_m = action_scale_for_policy(args.policy, args.action_scale_m)
-    policy = make_policy(args)
+    policy = make_policy(args) if policy is None else policy
     t0 = time.perf_counter()
     report: dict = {"tasks": {}}
     bar = tqdm(total=args.episodes * len(args.tasks), desc="eval", unit="ep", disable=args.quiet)
     for task in args.tasks:
         bar.set_postfix(task=task)
-        if args.policy == "expert":
+        if policy is None and args.policy == "expert":
             task_policy = PerEnvPolicy(lambda e, t=task: ExpertPolicy(t, action_scale_m=scale_m))
         else:
             task_policy = policy
@@ -336,11 +329,6 @@ def build_parser() -> argparse.ArgumentParser:
         help="replace every depth map by a constant one (its median valid depth): the depth check",
     )
     p.add_argument("--unnorm-key", default=None, help="statistics key (default: the checkpoint's only one)")
-    p.add_argument(
-        "--server",
-        default=None,
-        help="ws://HOST:PORT of spatialvla-serve: chunks come from it (API key: $SPATIALVLA_API_KEY)",
-    )
     p.add_argument("--max-steps", type=int, default=200, help="episode length limit")
     p.add_argument(
         "--camera",
@@ -372,17 +360,27 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    if args.episodes < 1:
-        raise SystemExit("--episodes must be >= 1")
-    report = evaluate(args)
+def print_report(report: dict, out: str | Path) -> None:
+    """One line per task (successes, rate, 95% interval) and the report's path."""
     for task, r in report["tasks"].items():
         lo, hi = r["ci95"]
         print(
             f"{task:24s} success {r['successes']}/{r['episodes']} = {r['success_rate']:.2f}  [{lo:.2f}, {hi:.2f}]"
         )
-    print(f"report: {Path(args.out) / 'report.json'}")
+    print(f"report: {Path(out) / 'report.json'}")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if any(a == "--server" or a.startswith("--server=") for a in argv):
+        raise SystemExit(
+            "spatialvla-eval runs the policy in this process; to take the chunks from a policy server run "
+            "spatialvla-eval-remote --server ws://HOST:PORT with the same other arguments"
+        )
+    args = build_parser().parse_args(argv)
+    if args.episodes < 1:
+        raise SystemExit("--episodes must be >= 1")
+    print_report(evaluate(args), args.out)
     return 0
 
 

@@ -14,7 +14,7 @@ Observation (a dict, one environment step = one control step at 80 Hz):
   poses, previous step, goal).
 
 Action: our 7-D ``[dx, dy, dz, droll, dpitch, dyaw, gripper]`` (DESIGN.md section 4 convention) mapped to MetaWorld's
-4-D ``[dx, dy, dz, grab_effort]`` by :func:`to_metaworld_action`:
+4-D ``[dx, dy, dz, grab_effort]`` by :func:`to_metaworld_action` (:mod:`spatialvla.sim.actions`, re-exported here):
 
 - translation in metres per step: MetaWorld moves its mocap target by ``0.01 * a`` metres for an action
   ``a`` in [-1, 1] (values outside saturate inside MetaWorld), so ``a_xyz = d_xyz_m / 0.01``;
@@ -47,6 +47,11 @@ from typing import Any
 
 import numpy as np
 
+from .actions import ACTION_SCALE_M, from_metaworld_action, to_metaworld_action
+from .expert import ExpertPolicy
+from .tasks import TASK_INSTRUCTIONS, metaworld_env_name, task_instruction
+from .tasks import require_metaworld as _require_metaworld
+
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 __all__ = [
@@ -62,82 +67,7 @@ __all__ = [
     "ACTION_SCALE_M",
 ]
 
-#: Metres the mocap target moves per unit MetaWorld action (``SawyerXYZEnv.action_scale``).
-ACTION_SCALE_M = 0.01
-
-#: Instructions as LeRobot's MetaWorld config words them (short task names, without "-v3").
-TASK_INSTRUCTIONS: dict[str, str] = {
-    "reach": "Reach a goal position",
-    "push": "Push the puck to a goal",
-    "pick-place": "Pick and place a puck to a goal",
-    "door-open": "Open a door with a revolving joint",
-    "drawer-open": "Open a drawer",
-    "drawer-close": "Push and close a drawer",
-    "button-press-topdown": "Press a button from the top",
-    "peg-insert-side": "Insert a peg sideways",
-    "window-open": "Push and open a window",
-    "window-close": "Push and close a window",
-}
-
 CORNER_CAMERAS = ("corner", "corner2", "corner3", "corner4")
-
-
-def _require_metaworld():
-    try:
-        import metaworld  # noqa: F401
-        import mujoco  # noqa: F401
-    except ImportError as err:  # pragma: no cover - depends on the install
-        raise ImportError("the MetaWorld environment needs the [sim] extra: pip install -e '.[sim]'") from err
-    import metaworld
-    import mujoco
-
-    return metaworld, mujoco
-
-
-def metaworld_env_name(task: str) -> str:
-    """``reach`` -> ``reach-v3`` (MetaWorld's name); raises with the valid names for an unknown task."""
-    metaworld, _ = _require_metaworld()
-    from metaworld.env_dict import ALL_V3_ENVIRONMENTS
-
-    name = task if task.endswith("-v3") else f"{task}-v3"
-    if name not in ALL_V3_ENVIRONMENTS:
-        valid = sorted(n[: -len("-v3")] for n in ALL_V3_ENVIRONMENTS)
-        raise ValueError(f"unknown MetaWorld task {task!r}; valid tasks: {', '.join(valid)}")
-    return name
-
-
-def task_instruction(task: str) -> str:
-    """The instruction of a task (LeRobot's wording where known, else the task name in words)."""
-    short = task[: -len("-v3")] if task.endswith("-v3") else task
-    return TASK_INSTRUCTIONS.get(short, short.replace("-", " ").capitalize())
-
-
-# ------------------------------------------------------------------------------------------------ actions
-def to_metaworld_action(action_7d: np.ndarray, scale_m: float = ACTION_SCALE_M) -> np.ndarray:
-    """Our 7-D action(s) ``(..., 7)`` -> MetaWorld's ``(..., 4)`` float32 (see module docstring);
-    ``scale_m``: metres per unit MetaWorld action of the environment (``MetaWorldEnv.action_scale_m``)."""
-    a = np.asarray(action_7d, dtype=np.float64)
-    if a.shape[-1] != 7:
-        raise ValueError(
-            f"expected 7-D actions [dx, dy, dz, droll, dpitch, dyaw, gripper], got shape {a.shape}"
-        )
-    if not np.isfinite(a).all():
-        raise ValueError(f"action has non-finite values: {a.tolist()}")
-    xyz = a[..., :3] / scale_m
-    effort = 1.0 - 2.0 * a[..., 6:7]
-    return np.concatenate([xyz, effort], axis=-1).astype(np.float32)
-
-
-def from_metaworld_action(action_4d: np.ndarray, scale_m: float = ACTION_SCALE_M) -> np.ndarray:
-    """MetaWorld action(s) ``(..., 4)`` -> our 7-D float32; clipped to MetaWorld's box [-1, 1] first
-    (what the simulator executes: scripted experts can exceed it)."""
-    a = np.clip(np.asarray(action_4d, dtype=np.float64), -1.0, 1.0)
-    if a.shape[-1] != 4:
-        raise ValueError(f"expected MetaWorld 4-D actions [dx, dy, dz, effort], got shape {a.shape}")
-    out = np.zeros((*a.shape[:-1], 7), dtype=np.float64)
-    out[..., :3] = a[..., :3] * scale_m
-    out[..., 6] = (1.0 - a[..., 3]) / 2.0
-    return out.astype(np.float32)
 
 
 # ---------------------------------------------------------------------------------------- configurations
@@ -467,8 +397,6 @@ class MetaWorldEnv(_gym().Env):
 
     def expert_action(self) -> np.ndarray:
         """The scripted expert's action for the current state, as our 7-D action (clipped to the box)."""
-        from .policies import ExpertPolicy
-
         if not hasattr(self, "_expert"):
             self._expert = ExpertPolicy(self.task, action_scale_m=self.action_scale_m)
         return self._expert.select_action({"state": self._raw_obs})  # the full-precision state

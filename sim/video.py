@@ -35,13 +35,13 @@ def write_mp4(path: str | Path, frames: Sequence[np.ndarray], fps: int = 20) -> 
     the encoder LeRobot datasets use here. Odd sizes lose their last row / column."""
     import av
 
-    from ..train.lerobot_dataset import _VideoEncoder, pick_video_codec
+    from ..lerobot_io import VideoEncoder, pick_video_codec
 
     path = Path(path)
     encoder = "libx264" if "libx264" in av.codecs_available else pick_video_codec()[0]
     h, w = frames[0].shape[:2]
     h, w = h - h % 2, w - w % 2
-    video = _VideoEncoder(path, fps, h, w, encoder, crf=23)  # libx264's default quality
+    video = VideoEncoder(path, fps, h, w, encoder, crf=23)  # libx264's default quality
     video.add(np.stack([f[:h, :w] for f in frames]))
     video.close()
     return path

@@ -1,7 +1,10 @@
-"""Shared test fixtures: the path to ``shared/`` (fixtures), and tiny random SpatialVLA configs/models.
+"""Shared test fixtures: the authors'-parity fixture and reference data in the repository, and tiny random
+SpatialVLA configs/models.
 
-``SPATIALVLA_SHARED`` overrides the location of the shared folder (default: ``<repo>/../shared``); tests
-that need ``shared/fixtures/official_a`` skip with a clear reason when it is absent.
+``tests/fixtures/official_a`` is the authors' fixture (their checkpoint layout, inputs and outputs, reduced
+as ``tests/fixtures/README.md`` describes); ``assets/reference`` holds the authors' Gaussian action
+statistics, bin configuration, intrinsics and pre-training mixture. Both are part of the repository, so
+the parity tests never skip for want of them: a checkout without them fails naming the missing path.
 """
 
 from __future__ import annotations
@@ -14,7 +17,7 @@ import pytest
 import torch
 
 # MuJoCo picks its OpenGL backend when it is first imported (any test importing metaworld first would
-# otherwise get GLFW, which needs a display): headless EGL for the whole session, as the package sets it
+# otherwise get GLFW, which needs a display): headless EGL for the whole test run, as the package sets it
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 
@@ -29,26 +32,29 @@ def pytest_configure(config):
         torch.set_num_threads(max(1, (os.cpu_count() or 1) // workers))
 
 
-SHARED_DIR = Path(os.environ.get("SPATIALVLA_SHARED", Path(__file__).resolve().parents[1].parent / "shared"))
-FIXTURE_DIR = SHARED_DIR / "fixtures" / "official_a"
+REPO_ROOT = Path(__file__).resolve().parents[1]
+FIXTURE_DIR = REPO_ROOT / "tests" / "fixtures" / "official_a"
 FIXTURE_CHECKPOINT = FIXTURE_DIR / "checkpoint"
-
-requires_fixture = pytest.mark.skipif(
-    not (FIXTURE_CHECKPOINT / "model.safetensors").exists(),
-    reason=f"fixture {FIXTURE_DIR} not found (set SPATIALVLA_SHARED to the folder holding fixtures/official_a)",
-)
+REFERENCE_DIR = REPO_ROOT / "assets" / "reference"
 
 
-@pytest.fixture(scope="session")
-def shared_dir() -> Path:
-    return SHARED_DIR
+def check_fixture() -> Path:
+    """``FIXTURE_DIR``; fails (never skips) naming the missing file when the checkout lacks the fixture."""
+    for path in (FIXTURE_CHECKPOINT / "model.safetensors", FIXTURE_DIR / "expected.npz", REFERENCE_DIR):
+        if not path.exists():
+            pytest.fail(
+                f"{path} is missing: the authors' fixture is part of the repository (tests/fixtures/README.md)"
+            )
+    return FIXTURE_DIR
 
 
 @pytest.fixture(scope="session")
 def fixture_dir() -> Path:
-    if not FIXTURE_CHECKPOINT.exists():
-        pytest.skip(f"fixture {FIXTURE_DIR} not found (set SPATIALVLA_SHARED)")
-    return FIXTURE_DIR
+    return check_fixture()
+
+
+#: marks a test that reads the fixture (fails, never skips, when it is missing)
+requires_fixture = pytest.mark.usefixtures("fixture_dir")
 
 
 def make_tiny_config(**kwargs):
@@ -71,7 +77,7 @@ def make_tiny_model(seed: int = 0, **kwargs):
     model = SpatialVLAForConditionalGeneration(make_tiny_config(**kwargs)).eval()
     # random weights are tiny by default; widen the LM head so greedy decoding has clear margins
     with torch.no_grad():
-        model.language_model.lm_head.weight.normal_(0.0, 0.5)
+        model.lm_head.weight.normal_(0.0, 0.5)
     return model
 
 

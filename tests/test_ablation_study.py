@@ -1,5 +1,5 @@
-"""``python -m spatialvla.examples.ablation_study`` end to end at toy scale: real collection, real
-pre-training / LoRA runs, real closed-loop evaluation, the cached resume and the report."""
+"""``python -m recipes.ablation`` end to end at toy scale: real collection, real pre-training / LoRA runs,
+real closed-loop evaluation, the cached resume and the report."""
 
 from __future__ import annotations
 
@@ -12,18 +12,20 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # before metaworld imports mujoco (se
 pytest.importorskip("metaworld")
 pytest.importorskip("matplotlib")
 
-from spatialvla.examples import ablation_study as study  # noqa: E402
+from recipes.ablation.cli import main  # noqa: E402
+from recipes.ablation.study import NEW_SETUP, PRETRAIN_SETUP, Setup, Study  # noqa: E402
+
+TOY = Study(
+    tasks=("reach", "drawer-close"),
+    pretrain=Setup("corner4", PRETRAIN_SETUP.crop, 0.01, ("2",)),
+    new=Setup("corner3", NEW_SETUP.crop, 0.015, ("2",)),
+)
 
 
-def test_study_runs_resumes_and_reports(tmp_path, monkeypatch):
-    monkeypatch.setattr(
-        study, "PRETRAIN_SETUP", study.Setup("corner4", study.PRETRAIN_SETUP.crop, 0.01, ("2",))
-    )
-    monkeypatch.setattr(study, "NEW_SETUP", study.Setup("corner3", study.NEW_SETUP.crop, 0.015, ("2",)))
-    monkeypatch.setattr(study, "STUDY_TASKS", ["reach", "drawer-close"])
+def test_study_runs_resumes_and_reports(tmp_path):
     argv = ["--workdir", str(tmp_path), "--steps", "2", "--adapt-steps", "2", "--episodes", "1", "--episode-steps", "40",
             "--threads", "1", "--variants", "gaussian", "no_ego3d", "--adaptations", "lora_adapt", "scratch"]  # fmt: skip
-    assert study.main(argv) == 0
+    assert main(argv, study=TOY) == 0
     rows = [json.loads(line) for line in (tmp_path / "results.jsonl").read_text().splitlines()]
     assert [(r["group"], r["run"]) for r in rows] == [
         ("grid", "gaussian"), ("grid", "no_ego3d"), ("adapt", "lora_adapt"), ("adapt", "scratch"),
@@ -45,6 +47,6 @@ def test_study_runs_resumes_and_reports(tmp_path, monkeypatch):
     assert (tmp_path / "results.png").stat().st_size > 10_000
     # re-running continues from the cache: nothing is trained or evaluated again, no row is duplicated
     stamp = (tmp_path / "runs/gaussian-s0/train_results.json").stat().st_mtime_ns
-    assert study.main(argv) == 0
+    assert main(argv, study=TOY) == 0
     assert (tmp_path / "runs/gaussian-s0/train_results.json").stat().st_mtime_ns == stamp
     assert len((tmp_path / "results.jsonl").read_text().splitlines()) == 4

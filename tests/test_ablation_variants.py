@@ -12,9 +12,10 @@ import torch
 from transformers import AutoModel, AutoProcessor, HfArgumentParser, TrainingArguments
 
 from spatialvla import SpatialVLAConfig, SpatialVLAForConditionalGeneration
+from spatialvla.lerobot_io import write_synthetic_dataset
 from spatialvla.train import pretrain
-from spatialvla.train.common import DataArguments, ModelArguments, train_and_save
-from spatialvla.train.lerobot_dataset import write_synthetic_dataset
+from spatialvla.train.arguments import DataArguments, ModelArguments
+from spatialvla.train.trainer import train_and_save
 
 S = 224  # the tiny config's image side
 
@@ -48,8 +49,8 @@ def test_config_default_and_the_depth_model_conflict():
 
 def test_without_ego3d_depth_and_intrinsics_change_nothing_while_the_default_model_sees_them():
     plain, ego = _tiny(False), _tiny(True)
-    assert not any(k.startswith("position_embedding_3d") for k in plain.state_dict())
-    assert any(k.startswith("position_embedding_3d") for k in ego.state_dict())
+    assert not any(k.startswith("model.position_embedding_3d") for k in plain.state_dict())
+    assert any(k.startswith("model.position_embedding_3d") for k in ego.state_dict())
     near, far = _inputs(3, depth_m=0.5, focal=150.0), _inputs(3, depth_m=3.0, focal=400.0)
     with torch.no_grad():
         a, b = plain(**near).logits, plain(**far).logits
@@ -136,15 +137,14 @@ def test_model_card_says_when_there_is_no_ego3d():
 
 def test_grid_kind_is_recorded_round_trips_and_is_validated():
     from spatialvla.action_tokenizer import SpatialActionTokenizer, build_action_tokenizer
+    from spatialvla.train.grids import fit_gaussians, gaussian_grids, quantile_grids
     from spatialvla.train.presets import TINY_NUM_BINS
 
     actions = np.random.default_rng(0).uniform(-1, 1, (500, 7))
     kinds = {
         "uniform": SpatialActionTokenizer.uniform(TINY_NUM_BINS),
-        "quantile": SpatialActionTokenizer.from_quantiles(actions, TINY_NUM_BINS),
-        "gaussian": SpatialActionTokenizer.from_gaussians(
-            SpatialActionTokenizer.fit_gaussians(actions), TINY_NUM_BINS
-        ),
+        "quantile": quantile_grids(actions, TINY_NUM_BINS),
+        "gaussian": gaussian_grids(fit_gaussians(actions), TINY_NUM_BINS),
     }
     for kind, tok in kinds.items():
         assert tok.distribution == kind and tok.action_config["distribution"] == kind

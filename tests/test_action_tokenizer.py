@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import re
 import warnings
 from pathlib import Path
@@ -18,18 +17,12 @@ from hypothesis.extra.numpy import arrays
 from scipy.stats import norm, truncnorm
 
 from spatialvla.action_tokenizer import LinearActionTokenizer, SpatialActionTokenizer
+from spatialvla.train.grids import fit_gaussians, gaussian_grids, quantile_grids
 
-SHARED = Path(os.environ.get("SPATIALVLA_SHARED", Path(__file__).resolve().parents[1].parent / "shared"))
-FIXTURE = SHARED / "fixtures" / "official_a"
-REFERENCE = SHARED / "reference"
-needs_fixture = pytest.mark.skipif(
-    not (FIXTURE / "expected.npz").exists(),
-    reason=f"fixture not found at {FIXTURE} (set SPATIALVLA_SHARED to the shared/ folder)",
-)
-needs_reference = pytest.mark.skipif(
-    not (REFERENCE / "gs_bridge.json").exists(),
-    reason=f"reference statistics not found at {REFERENCE} (set SPATIALVLA_SHARED)",
-)
+FIXTURE = Path(__file__).resolve().parent / "fixtures" / "official_a"
+REFERENCE = Path(__file__).resolve().parents[1] / "assets" / "reference"
+needs_fixture = pytest.mark.usefixtures("fixture_dir")  # conftest: fails naming the path when absent
+needs_reference = pytest.mark.usefixtures("fixture_dir")  # checks assets/reference as well
 TINY_BINS = {
     "translation": {"theta_bins": 4, "phi_bins": 8, "r_bins": 2},
     "rotation": {"roll_bins": 4, "pitch_bins": 4, "yaw_bins": 4},
@@ -85,13 +78,13 @@ def gs_bridge():
 
 @pytest.fixture(scope="module")
 def small_tok():
-    return SpatialActionTokenizer.from_gaussians(SYNTHETIC_GS, SMALL_BINS)
+    return gaussian_grids(SYNTHETIC_GS, SMALL_BINS)
 
 
 # ------------------------------------------------------------------------------------ fixture parity
 @needs_fixture
 def test_released_grid_token_offsets_match(expected, actions_test_set, gs_bridge):
-    tok = SpatialActionTokenizer.from_gaussians(gs_bridge)
+    tok = gaussian_grids(gs_bridge)
     assert tok.vocab_size == 8194
     offsets = tok.encode(actions_test_set)
     assert offsets.dtype == np.int64 and offsets.shape == (1000, 3)
@@ -100,14 +93,14 @@ def test_released_grid_token_offsets_match(expected, actions_test_set, gs_bridge
 
 @needs_fixture
 def test_released_grid_decode_matches(expected, gs_bridge):
-    tok = SpatialActionTokenizer.from_gaussians(gs_bridge)
+    tok = gaussian_grids(gs_bridge)
     decoded = tok.decode(expected["act_real/sample_offsets"])
     np.testing.assert_allclose(decoded, expected["act_real/sample_decoded"], rtol=0, atol=1e-9)
 
 
 @needs_fixture
 def test_released_bin_policy_matches_fixture_edges(gs_bridge):
-    tok = SpatialActionTokenizer.from_gaussians(gs_bridge)
+    tok = gaussian_grids(gs_bridge)
     fixture_policy = _load_json(FIXTURE / "expected.json")["act_real"]["bin_policy"]
     for group, lists in fixture_policy.items():
         for key, edges in lists.items():
@@ -116,7 +109,7 @@ def test_released_bin_policy_matches_fixture_edges(gs_bridge):
 
 @needs_fixture
 def test_tiny_grid_token_ids_and_all_valid_decode(expected, actions_test_set, gs_bridge):
-    tok = SpatialActionTokenizer.from_gaussians(gs_bridge, TINY_BINS, min_sigma=0.0)
+    tok = gaussian_grids(gs_bridge, TINY_BINS, min_sigma=0.0)
     assert tok.vocab_size == 130
     assert (tok.encode(actions_test_set) == expected["act/token_ids"] - FIRST_ACTION_ID).all()
     decoded = tok.decode(expected["act/all_valid_ids"] - FIRST_ACTION_ID)
@@ -129,7 +122,7 @@ def test_tiny_grid_token_ids_and_all_valid_decode(expected, actions_test_set, gs
 def test_checkpoint_bin_policy_loads_and_encodes_the_same(expected, actions_test_set, gs_bridge):
     config = _load_json(FIXTURE / "checkpoint" / "processor_config.json")
     tok = SpatialActionTokenizer.from_bin_policy(config["bin_policy"], config["action_config"]["num_bins"])
-    assert tok == SpatialActionTokenizer.from_gaussians(gs_bridge, TINY_BINS)
+    assert tok == gaussian_grids(gs_bridge, TINY_BINS)
     assert (tok.encode(actions_test_set) == expected["act/token_ids"] - FIRST_ACTION_ID).all()
     # loaded verbatim, never recomputed
     assert tok.bin_policy["rotation"]["roll_bins"] == config["bin_policy"]["rotation"]["roll_bins"]
@@ -137,7 +130,7 @@ def test_checkpoint_bin_policy_loads_and_encodes_the_same(expected, actions_test
 
 @needs_fixture
 def test_out_of_range_clip_rule_and_raise(expected, gs_bridge):
-    tok = SpatialActionTokenizer.from_gaussians(gs_bridge, TINY_BINS)
+    tok = gaussian_grids(gs_bridge, TINY_BINS)
     bad = expected["act/out_of_range_ids"] - FIRST_ACTION_ID
     decoded = tok.decode(bad, on_invalid="clip")
     np.testing.assert_allclose(decoded, expected["act/out_of_range_decoded"], rtol=0, atol=1e-9)
@@ -147,7 +140,7 @@ def test_out_of_range_clip_rule_and_raise(expected, gs_bridge):
 
 @needs_fixture
 def test_torch_encode_decode_on_fixture(expected, actions_test_set, gs_bridge):
-    tok = SpatialActionTokenizer.from_gaussians(gs_bridge)
+    tok = gaussian_grids(gs_bridge)
     offsets = tok.encode(torch.from_numpy(actions_test_set))
     assert offsets.dtype == torch.int64
     assert torch.equal(offsets, torch.from_numpy(expected["act_real/token_offsets"]))
@@ -167,7 +160,7 @@ def _independent_edges(mu: float, sigma: float, lo: float, hi: float, m: int) ->
 @pytest.mark.parametrize("gs_file", ["gs_bridge.json", "gs_fractal.json", "gs_spatialvla_plus.json"])
 def test_edges_equal_independent_scipy_evaluation(gs_file):
     gaussians = _load_json(REFERENCE / gs_file)
-    tok = SpatialActionTokenizer.from_gaussians(gaussians)
+    tok = gaussian_grids(gaussians)
     for name, (lo, hi) in RANGES.items():
         m = tok.bins[name]
         mu, sigma = gaussians[name]["mu"], gaussians[name]["sigma"]
@@ -181,7 +174,7 @@ def test_edges_equal_independent_scipy_evaluation(gs_file):
 
 
 def test_min_sigma_floor_and_uniform():
-    tok = SpatialActionTokenizer.from_gaussians(SYNTHETIC_GS, SMALL_BINS, min_sigma=5.0)
+    tok = gaussian_grids(SYNTHETIC_GS, SMALL_BINS, min_sigma=5.0)
     wide = _independent_edges(0.0, 5.0, -1.0, 1.0, 4)
     np.testing.assert_allclose(tok.edges["roll"], wide, atol=1e-12)
     uni = SpatialActionTokenizer.uniform(SMALL_BINS)
@@ -227,7 +220,7 @@ def _digitize_reference(tok: SpatialActionTokenizer, actions: np.ndarray) -> np.
 @pytest.mark.parametrize("roll_sigma", [0.3, 1e-4, 5e-5, 1e-5])
 def test_bucketing_matches_digitize_reference_incl_exact_edges(roll_sigma):
     gs = dict(SYNTHETIC_GS, roll={"mu": 0.2, "sigma": roll_sigma})
-    tok = SpatialActionTokenizer.from_gaussians(gs)
+    tok = gaussian_grids(gs)
     rng = np.random.default_rng(7)
     actions = rng.normal(0, 0.6, size=(4000, 7))
     actions[:, 3] = 0.2 + rng.normal(0, 4 * roll_sigma, 4000)
@@ -291,7 +284,7 @@ def test_properties_and_json_roundtrip(small_tok):
 
 
 def test_cartesian_grid():
-    tok = SpatialActionTokenizer.from_gaussians(SYNTHETIC_GS, SMALL_BINS, use_spherical=False)
+    tok = gaussian_grids(SYNTHETIC_GS, SMALL_BINS, use_spherical=False)
     assert tok.translation_names == ("x", "y", "z")
     np.testing.assert_allclose(tok.edges["z"], _independent_edges(-0.2, 0.4, -1, 1, 3), atol=1e-12)
     centres = tok.cell_centres()["translation"]
@@ -305,7 +298,7 @@ def test_cartesian_grid():
 def test_fit_gaussians_recovers_parameters():
     rng = np.random.default_rng(0)
     actions = np.clip(rng.normal(0.1, 0.2, size=(20000, 7)), -1, 1)
-    gs = SpatialActionTokenizer.fit_gaussians(actions)
+    gs = fit_gaussians(actions)
     assert set(gs) == {"x", "y", "z", "theta", "phi", "r", "roll", "pitch", "yaw"}
     assert abs(gs["roll"]["mu"] - 0.1) < 0.01 and abs(gs["roll"]["sigma"] - 0.2) < 0.01
 
@@ -316,10 +309,10 @@ def test_fit_gaussians_degenerate_dims_warn_and_give_valid_edges():
     actions[:, 0] = rng.normal(0, 0.3, 500)  # only x moves: theta/phi degenerate-ish, rotation fixed
     actions[:, 4] = 0.25  # fixed pitch
     with pytest.warns(RuntimeWarning, match="degenerate"):
-        gs = SpatialActionTokenizer.fit_gaussians(actions)
+        gs = fit_gaussians(actions)
     assert gs["pitch"]["sigma"] == 0.0
     with pytest.warns(RuntimeWarning, match="degenerate"):
-        tok = SpatialActionTokenizer.from_gaussians(gs)
+        tok = gaussian_grids(gs)
     for edges in tok.edges.values():
         assert np.all(np.isfinite(edges)) and np.all(np.diff(edges) > 0)
     assert np.isfinite(tok.decode(tok.encode(actions))).all()
@@ -329,7 +322,7 @@ def test_gaussian_far_outside_range_falls_back():
     gs = dict(SYNTHETIC_GS, roll={"mu": 40.0, "sigma": 0.5}, yaw={"mu": 3.0, "sigma": 0.3})
     with warnings.catch_warnings(record=True):
         warnings.simplefilter("always")
-        tok = SpatialActionTokenizer.from_gaussians(gs, SMALL_BINS)
+        tok = gaussian_grids(gs, SMALL_BINS)
     for name in ("roll", "yaw"):
         assert np.all(np.diff(tok.edges[name]) > 0) and np.isfinite(tok.edges[name]).all()
 
@@ -337,12 +330,12 @@ def test_gaussian_far_outside_range_falls_back():
 def test_from_quantiles_equal_mass_and_degenerate():
     rng = np.random.default_rng(0)
     actions = np.clip(rng.normal(0, 0.3, size=(40000, 7)), -1, 1)
-    tok = SpatialActionTokenizer.from_quantiles(actions, SMALL_BINS)
+    tok = quantile_grids(actions, SMALL_BINS)
     counts = np.bincount((tok.encode(actions)[:, 1] - tok.num_translation) // (6 * 3), minlength=4)
     assert np.allclose(counts / len(actions), 0.25, atol=0.01)
     actions[:, 5] = 0.0
     with pytest.warns(RuntimeWarning):
-        tok = SpatialActionTokenizer.from_quantiles(actions, SMALL_BINS)
+        tok = quantile_grids(actions, SMALL_BINS)
     assert np.all(np.diff(tok.edges["yaw"]) > 0)
 
 
@@ -364,9 +357,9 @@ def test_adapt_identity(small_tok):
 
 
 def test_adapt_reproduces_linear_field_inside_old_hull():
-    old = SpatialActionTokenizer.from_gaussians(SYNTHETIC_GS, SMALL_BINS)
+    old = gaussian_grids(SYNTHETIC_GS, SMALL_BINS)
     new_gs = {k: {"mu": v["mu"] * 0.5, "sigma": v["sigma"] * 1.3} for k, v in SYNTHETIC_GS.items()}
-    new = SpatialActionTokenizer.from_gaussians(new_gs, SMALL_BINS)
+    new = gaussian_grids(new_gs, SMALL_BINS)
     rng = np.random.default_rng(3)
     coef_t, coef_r = rng.normal(size=(3, 5)), rng.normal(size=(3, 5))
     old_t, old_axes_t = _normalised_cell_centres(old, ("theta", "phi", "r"))
@@ -396,10 +389,8 @@ def test_adapt_reproduces_linear_field_inside_old_hull():
 def test_adapt_matches_fixture_corrected_not_buggy(expected, gs_bridge):
     info = _load_json(FIXTURE / "expected.json")["adapt"]
     old = SpatialActionTokenizer.from_bin_policy(info["from_bin_policy"], TINY_BINS)
-    assert old == SpatialActionTokenizer.from_gaussians(gs_bridge, TINY_BINS)
-    new = SpatialActionTokenizer.from_gaussians(
-        _load_json(REFERENCE / info["gs_file"]), TINY_BINS, min_sigma=info["min_sigma"]
-    )
+    assert old == gaussian_grids(gs_bridge, TINY_BINS)
+    new = gaussian_grids(_load_json(REFERENCE / info["gs_file"]), TINY_BINS, min_sigma=info["min_sigma"])
     assert new.bin_policy == info["new_bin_policy"]
     before = expected["adapt/spatial_embed_before"]
     out = old.adapt_embeddings(new, torch.from_numpy(before))
@@ -487,7 +478,7 @@ def _translation_centre_inside_cube(tok: SpatialActionTokenizer, trans: np.ndarr
 def test_roundtrip_all_cells_inside_cube(small_tok, grid):
     tok = {
         "small": small_tok,
-        "released_synthetic": SpatialActionTokenizer.from_gaussians(SYNTHETIC_GS),
+        "released_synthetic": gaussian_grids(SYNTHETIC_GS),
         "released_uniform": SpatialActionTokenizer.uniform(),
     }[grid]
     nt, nr = tok.num_translation, tok.num_rotation

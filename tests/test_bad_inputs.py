@@ -28,6 +28,7 @@ from hypothesis.extra import numpy as hnp
 from PIL import Image
 
 from spatialvla.action_tokenizer import LinearActionTokenizer, SpatialActionTokenizer
+from spatialvla.checkpoint_spatialvla import adopt_processor_layout, check_processor
 from spatialvla.configuration_spatialvla import SpatialVLAConfig
 from spatialvla.ego3d import (
     backproject_patches,
@@ -36,13 +37,14 @@ from spatialvla.ego3d import (
     scale_intrinsics,
     validate_intrinsics,
 )
+from spatialvla.lerobot_io import LeRobotDataset, LeRobotWriter, synthetic_episode
 from spatialvla.modeling_spatialvla import SpatialVLAForConditionalGeneration
 from spatialvla.policy import SpatialVLAPolicy, ensemble_actions
 from spatialvla.processing_spatialvla import SpatialVLAProcessor
 from spatialvla.tiny_tokenizer import build_tiny_processor
-from spatialvla.train import common, stats
+from spatialvla.train import builders, checkpoints, stats
 from spatialvla.train.data import MixtureDataset, SpatialVLAFrameDataset, load_mixture_weights
-from spatialvla.train.lerobot_dataset import LeRobotDataset, LeRobotWriter, synthetic_episode
+from spatialvla.train.grids import gaussian_grids
 from spatialvla.train.trainer import NonFiniteLossError, SpatialVLATrainer, check_epoch_reaches_workers
 
 BINS = {
@@ -264,6 +266,10 @@ CASES: list[Case] = [
     C("processor", "images_empty", lambda c: _call(c, images=[], text=[]), ValueError, "`images` is empty"),
     C("processor", "image_path_str", lambda c: _call(c, images="scene.png"), TypeError, r"images\[0\].*file path"),
     C("processor", "image_none_item", lambda c: _call(c, images=[None]), TypeError, r"images\[0\] must be"),
+    C("processor", "image_sample_without_image", lambda c: _call(c, images=[[]]), ValueError,
+      r"images\[0\] holds 0 images: SpatialVLA takes exactly one image per sample"),
+    C("processor", "image_sample_two_images", lambda c: _call(c, images=[[_image(), _image()]]), ValueError,
+      r"images\[0\] holds 2 images"),
     C("processor", "image_float01", lambda c: _call(c, images=[np.zeros((8, 8, 3), np.float32)]), ValueError,
       r"uint8 \(0..255\).*\* 255"),
     C("processor", "image_float255", lambda c: _call(c, images=[np.full((8, 8, 3), 200.0)]), ValueError,
@@ -391,6 +397,17 @@ CASES: list[Case] = [
       "action_chunk_size must be an integer >= 1, got 0"),
     C("processor", "init_do_normalize", lambda c: _proc_with(c, image_processor=type(c.proc.image_processor)(
       size={"height": 224, "width": 224}, do_normalize=True)), ValueError, "do_normalize=True"),
+    C("processor", "init_rescale_factor", lambda c: _proc_with(c, image_processor=type(c.proc.image_processor)(
+      size={"height": 224, "width": 224}, do_normalize=False, rescale_factor=2.0)), None,
+      r"the image processor has: rescale_factor=2\.0 .*outside \[0, 1\]", UserWarning),
+    C("processor", "call_rescale_factor", lambda c: _call(c, rescale_factor=-1.0), None,
+      r"images_kwargs: rescale_factor=-1\.0 .*outside \[0, 1\].*refuses", UserWarning),
+    C("processor", "call_do_rescale_off", lambda c: _call(c, images_kwargs={"do_rescale": False}), None,
+      r"do_rescale=False \(pixel_values stay in \[0, 255\]\)", UserWarning),
+    C("processor", "call_do_normalize", lambda c: _call(c, do_normalize=True), ValueError,
+      r"do_normalize=True \(the model normalises"),
+    C("processor", "call_image_option_unknown", lambda c: _call(c, images_kwargs={"resampel": 0}), TypeError,
+      r"images_kwargs \['resampel'\] are not options of the image processor; valid: .*'resample'"),
     C("processor", "decode_float_ids", lambda c: c.proc.decode_actions(np.full((1, 12), 1239.7)), TypeError,
       "token_ids must be integer"),
     C("processor", "decode_unknown_key", lambda c: c.proc.decode_actions(
@@ -452,7 +469,7 @@ CASES: list[Case] = [
     C("model", "processor_chunk_mismatch", lambda c: c.model.predict_action(**c.inp,
       processor=_proc_with(c, action_chunk_size=2)), ValueError,
       r"disagree.*action chunk size: processor 2 vs model 4 \(config action_chunk_size\)"),
-    C("model", "processor_image_size", lambda c: c.model.attach_processor(build_tiny_processor(c.grids, STATS,
+    C("model", "processor_image_size", lambda c: adopt_processor_layout(c.model.config, build_tiny_processor(c.grids, STATS,
       image_size=112)), ValueError, r"image size: processor 112 vs model 224.*<image> tokens per image: processor 64"),
     # -- policy
     C("policy", "decay_nan", lambda c: _policy(c, ensemble_decay=float("nan")), ValueError,
@@ -585,32 +602,32 @@ CASES: list[Case] = [
     C("stats", "normalize_nan_stats", lambda c: stats.normalize_actions(np.zeros((3, 7)), _stats(q99=np.nan)["action"]),
       ValueError, r"\['q99'\] holds 7 NaN"),
     # -- training
-    C("training", "resume_explicit_corrupt", lambda c: common.resolve_resume(_train_args(
+    C("training", "resume_explicit_corrupt", lambda c: checkpoints.resolve_resume(_train_args(
       _resume_dir(c, "explicit", (True, False)), resume=str(c.tmp / "resume" / "explicit" / "checkpoint-4"))),
       ValueError, r"--resume_from_checkpoint .*checkpoint-4: truncated safetensors file"),
-    C("training", "resume_all_corrupt", lambda c: common.resolve_resume(_train_args(
+    C("training", "resume_all_corrupt", lambda c: checkpoints.resolve_resume(_train_args(
       _resume_dir(c, "all_bad", (False, False)))), ValueError, "every checkpoint in .* is corrupt"),
-    C("training", "resume_skips_corrupt_last", lambda c: common.resolve_resume(_train_args(
+    C("training", "resume_skips_corrupt_last", lambda c: checkpoints.resolve_resume(_train_args(
       _resume_dir(c, "skip", (True, False)))), None, r"skipping the corrupt checkpoint .*checkpoint-4 "
       r"\(truncated safetensors", UserWarning),
-    C("training", "mixture_without_weight", lambda c: common.build_train_dataset(
+    C("training", "mixture_without_weight", lambda c: builders.build_train_dataset(
       {"a": _frames(c), "b": _frames(c)}, _data_args(c, mixture=str(_write(c.tmp / "mix1.json",
       json.dumps({"m": [["a", 1.0]]})))), 0), ValueError, r"no weight to the --dataset key\(s\) \['b'\]"),
-    C("training", "mixture_extra_key", lambda c: common.build_train_dataset(
+    C("training", "mixture_extra_key", lambda c: builders.build_train_dataset(
       {"a": _frames(c), "b": _frames(c)}, _data_args(c, mixture=str(_write(c.tmp / "mix2.json",
       json.dumps({"a": 1.0, "b": 1.0, "zzz": 2.0})))), 0), None, r"name no --dataset and are left out: \['zzz'\]",
       UserWarning),
     C("training", "persistent_workers_with_augmentation", lambda c: check_epoch_reaches_workers(
       _frames(c, train=True), SimpleNamespace(dataloader_persistent_workers=True, dataloader_num_workers=2)),
       ValueError, r"persistent workers keep epoch 0's copy .* Drop --dataloader_persistent_workers"),
-    C("training", "mixture_bad_json", lambda c: common.build_train_dataset({"a": _frames(c), "b": _frames(c)},
+    C("training", "mixture_bad_json", lambda c: builders.build_train_dataset({"a": _frames(c), "b": _frames(c)},
       _data_args(c, mixture=str(_write(c.tmp / "mix3.json", "{oops"))), 0), ValueError, "is not valid JSON"),
-    C("training", "duplicate_dataset_keys", lambda c: common.build_frame_datasets(_data_args(c,
+    C("training", "duplicate_dataset_keys", lambda c: builders.build_frame_datasets(_data_args(c,
       dataset=[str(c.data), f"data={c.data}"]), horizon=4, seed=0), ValueError, r"keys \['data'\] are given more"),
-    C("training", "intrinsics_json_missing", lambda c: common.build_frame_datasets(_data_args(c,
+    C("training", "intrinsics_json_missing", lambda c: builders.build_frame_datasets(_data_args(c,
       intrinsics_json=str(c.tmp / "nope.json")), horizon=4, seed=0), FileNotFoundError,
       "--intrinsics_json: .*nope.json does not exist"),
-    C("training", "register_nan_statistics", lambda c: common.register_datasets(_proc_with(c),
+    C("training", "register_nan_statistics", lambda c: builders.register_datasets(_proc_with(c),
       {"syn": SimpleNamespace(statistics=_stats(q99=np.nan), fixed_K=None, intrinsic_feature=None,
        ds=c.lerobot, image_key="observation.images.image")}), ValueError, r"statistics\['syn'\].*NaN"),
     # -- action tokenizers
@@ -817,21 +834,21 @@ def test_nan_loss_stops_training_with_the_step_and_keeps_the_last_checkpoint(tmp
         trainer.train()
     assert torch.isfinite(model.w).all()  # the NaN step was never applied
     assert sorted(p.name for p in tmp_path.glob("checkpoint-*")) == ["checkpoint-2", "checkpoint-4"]
-    assert common.checkpoint_problem(tmp_path / "checkpoint-4") is None
+    assert checkpoints.checkpoint_problem(tmp_path / "checkpoint-4") is None
 
 
 def test_resume_skips_a_corrupt_last_checkpoint_for_the_previous_one(ctx):
     out = _resume_dir(ctx, "skip_value", (True, True, False))
     with pytest.warns(UserWarning, match="skipping the corrupt checkpoint"):
-        assert common.resolve_resume(_train_args(out)) == str(out / "checkpoint-4")
+        assert checkpoints.resolve_resume(_train_args(out)) == str(out / "checkpoint-4")
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         good = _resume_dir(ctx, "all_good", (True, True))
-        assert common.resolve_resume(_train_args(good)).endswith("checkpoint-4")
+        assert checkpoints.resolve_resume(_train_args(good)).endswith("checkpoint-4")
         lora = good / "checkpoint-6"  # a LoRA run's checkpoint holds the adapter, not model.safetensors
         _fake_checkpoint(lora)
         (lora / "model.safetensors").rename(lora / "adapter_model.safetensors")
-        assert common.resolve_resume(_train_args(good)) == str(lora)
+        assert checkpoints.resolve_resume(_train_args(good)) == str(lora)
 
 
 # ---------------------------------------------------------------------------------------------- no pickle
@@ -864,13 +881,13 @@ def test_no_pickle_on_any_load_path(ctx, tmp_path, monkeypatch):
     SpatialVLAConfig.from_pretrained(ctx.ckpt)
     model = SpatialVLAForConditionalGeneration.from_pretrained(ctx.ckpt)
     proc = SpatialVLAProcessor.from_pretrained(ctx.ckpt)
-    model.check_processor(proc)
+    check_processor(model.config, proc)
     ds = LeRobotDataset(ctx.data)
     stats.compute_statistics(ds)
     SpatialVLAFrameDataset(ds, horizon=4, depth_key="observation.depth")[0]
     args.max_steps = 3
     SpatialVLATrainer(model=_NanAfter(nan_call=0), args=args, train_dataset=data).train(
-        resume_from_checkpoint=common.resolve_resume(SimpleNamespace(resume_from_checkpoint="last",
+        resume_from_checkpoint=checkpoints.resolve_resume(SimpleNamespace(resume_from_checkpoint="last",
                                                                      output_dir=str(tmp_path)))
     )  # fmt: skip
     assert calls and all(calls)  # the resume did go through torch.load (rng state), always weights_only
@@ -1046,7 +1063,7 @@ def test_fuzz_intrinsics_helpers(k, upper, sizes, box):
         assert torch.isfinite(pts).all()
 
 
-_GAUSS = SpatialActionTokenizer.from_gaussians(
+_GAUSS = gaussian_grids(
     {n: {"mu": 0.1, "sigma": 0.4} for n in ("x", "y", "z", "roll", "pitch", "yaw")}
     | {"theta": {"mu": 1.5, "sigma": 0.7}, "phi": {"mu": 0.0, "sigma": 1.5}, "r": {"mu": 0.5, "sigma": 0.3}},
     num_bins=BINS,
@@ -1133,9 +1150,9 @@ def test_fuzz_processor_decode_actions(small_proc, ids, clip):
 
 
 def test_fuzz_ran_at_least_10000_cases():
-    """Runs after the fuzz tests (file order): they generated >= 10,000 cases in this session."""
+    """Runs after the fuzz tests (file order): they generated >= 10,000 cases in this pytest run."""
     if len(FUZZ_COUNTS) < 5:
-        pytest.skip("the fuzz tests did not all run in this session (e.g. -k selection)")
+        pytest.skip("the fuzz tests did not all run in this pytest run (e.g. -k selection)")
     assert sum(FUZZ_COUNTS.values()) >= 10_000, FUZZ_COUNTS
     # the generators reach the accepting branch often enough for its properties to mean something
     for name in ("processor", "intrinsics"):

@@ -17,12 +17,12 @@ from transformers import (
     ZoeDepthForDepthEstimation,
 )
 
-from spatialvla.action_tokenizer import SpatialActionTokenizer
 from spatialvla.configuration_spatialvla import SpatialVLAConfig
+from spatialvla.lerobot_io import write_synthetic_dataset
 from spatialvla.tiny_tokenizer import build_tiny_tokenizer
 from spatialvla.train.base_vlm import spatialvla_from_paligemma
-from spatialvla.train.common import TINY_NUM_BINS
-from spatialvla.train.lerobot_dataset import write_synthetic_dataset
+from spatialvla.train.grids import fit_gaussians, gaussian_grids
+from spatialvla.train.presets import TINY_NUM_BINS
 
 HIDDEN = 48  # sqrt(48) is not a power of two, so the image-feature rescaling rounds (as at 2304)
 BASE_VOCAB = 1239  # the tiny tokenizer without action tokens: <image> = 1238
@@ -89,8 +89,8 @@ def dirs(tmp_path_factory):
 @pytest.fixture(scope="module")
 def grids():
     actions = np.random.default_rng(0).uniform(-1, 1, (256, 7))
-    gaussians = SpatialActionTokenizer.fit_gaussians(actions)
-    return SpatialActionTokenizer.from_gaussians(gaussians, num_bins=TINY_NUM_BINS, min_sigma=0.5)
+    gaussians = fit_gaussians(actions)
+    return gaussian_grids(gaussians, num_bins=TINY_NUM_BINS, min_sigma=0.5)
 
 
 @pytest.fixture(scope="module")
@@ -110,13 +110,16 @@ def test_every_copied_tensor_equals_the_source(converted, dirs):
     model, processor, pg = converted
     n = len(build_tiny_tokenizer(num_action_tokens=0))
     ours = model.state_dict()
-    src = {f"vision_tower.{k}": v for k, v in pg.model.vision_tower.state_dict().items()}
+    src = {f"model.vision_tower.{k}": v for k, v in pg.model.vision_tower.state_dict().items()}
     src.update(
-        {f"multi_modal_projector.{k}": v for k, v in pg.model.multi_modal_projector.state_dict().items()}
+        {
+            f"model.multi_modal_projector.{k}": v
+            for k, v in pg.model.multi_modal_projector.state_dict().items()
+        }
     )
     for k, v in pg.model.language_model.state_dict().items():
         if k != "embed_tokens.weight":
-            src[f"language_model.model.{k}"] = v
+            src[f"model.language_model.{k}"] = v
     assert len(src) > 40
     bad = [k for k, v in src.items() if not _eq(ours[k], v)]
     assert not bad, bad
@@ -124,8 +127,8 @@ def test_every_copied_tensor_equals_the_source(converted, dirs):
     ours_copied = [
         k
         for k in ours
-        if k.startswith(("vision_tower.", "multi_modal_projector.", "language_model.model."))
-        and k != "language_model.model.embed_tokens.weight"
+        if k.startswith(("model.vision_tower.", "model.multi_modal_projector.", "model.language_model."))
+        and k != "model.language_model.embed_tokens.weight"
     ]
     assert sorted(ours_copied) == sorted(src)
     pg_embed = pg.get_input_embeddings().weight

@@ -9,6 +9,7 @@ import pytest
 
 from spatialvla.action_tokenizer import SpatialActionTokenizer
 from spatialvla.cli import grids_main
+from spatialvla.train.grids import gaussian_grids
 
 TINY = '{"translation": {"theta_bins": 4, "phi_bins": 8, "r_bins": 2}, "rotation": {"roll_bins": 4, "pitch_bins": 4, "yaw_bins": 4}, "gripper": 2}'
 GS = {n: {"mu": 0.1, "sigma": 0.4} for n in ("x", "y", "z", "theta", "phi", "r", "roll", "pitch", "yaw")}
@@ -23,7 +24,7 @@ def test_grids_from_gs_json(tmp_path, capsys):
     )
     record = json.loads((tmp_path / "out" / "bin_policy.json").read_text())
     tok = SpatialActionTokenizer.from_bin_policy(record["bin_policy"], record["num_bins"])
-    assert tok == SpatialActionTokenizer.from_gaussians(GS, json.loads(TINY), min_sigma=0.5)
+    assert tok == gaussian_grids(GS, json.loads(TINY), min_sigma=0.5)
     assert (tmp_path / "out" / "grids.png").stat().st_size > 10_000
     assert json.loads(capsys.readouterr().out)["vocab_size"] == 130
 

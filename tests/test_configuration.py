@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import warnings
+from pathlib import Path
 
 import pytest
 from conftest import FIXTURE_CHECKPOINT, FIXTURE_DIR, requires_fixture
@@ -171,6 +173,41 @@ def test_valid_attention_modes(mode):
 def test_invalid_attention_mode_lists_choices():
     with pytest.raises(ValueError, match=r"causal.*prefix"):
         SpatialVLAConfig.tiny(use_vision_zoe=False, attention_mode="bidirectional")
+
+
+def test_checks_run_through_transformers_strict_validators(tmp_path):
+    from huggingface_hub.errors import StrictDataclassClassValidationError
+
+    ours = {v.__name__ for v in SpatialVLAConfig.__class_validators__}
+    assert {"validate_attention_mode", "validate_untied_head", "validate_depth_modules",
+            "validate_action_tokens", "validate_token_ids"} <= ours  # fmt: skip
+    config = SpatialVLAConfig.tiny(use_vision_zoe=False)
+    config.validate()
+    config.attention_mode = "bidirectional"  # a later bad value is caught before it is saved
+    with pytest.raises(
+        StrictDataclassClassValidationError, match=r"(?s)validate_attention_mode.*causal.*prefix"
+    ):
+        config.save_pretrained(tmp_path)
+    assert not (tmp_path / "config.json").exists()
+    config = SpatialVLAConfig.tiny(use_vision_zoe=False)
+    config.action_token_layout = {"slot_names": ["a"], "slot_ranges": [[0, 10]]}
+    with pytest.raises(
+        StrictDataclassClassValidationError, match=r"must lie in the action tokens \[1239, 1369\)"
+    ):
+        config.validate()
+
+
+@pytest.mark.parametrize(
+    "folder", [FIXTURE_CHECKPOINT, Path(__file__).resolve().parents[1] / "examples" / "metaworld_policy"]
+)
+def test_released_config_files_pass_the_strict_validators(folder):
+    if not (folder / "config.json").is_file():
+        pytest.skip(f"{folder} not found")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the released file has no action-token layout (warned elsewhere)
+        config = SpatialVLAConfig.from_pretrained(folder)
+    config.validate()
+    assert config.attention_mode == "causal" and not config.tie_word_embeddings
 
 
 def test_invalid_slot_sizes():

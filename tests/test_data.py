@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from spatialvla.lerobot_io import LeRobotDataset, write_synthetic_dataset
 from spatialvla.train.data import (
     AugmentConfig,
     MixtureDataset,
@@ -22,12 +23,11 @@ from spatialvla.train.data import (
     resized_crop,
     rgb_to_hsv,
 )
-from spatialvla.train.lerobot_dataset import LeRobotDataset, write_synthetic_dataset
 from spatialvla.train.stats import compute_statistics
 
 LENGTHS = (10, 14, 18)
 T = 4
-MIXTURE_JSON = Path("/work/shared/reference/pretrain_mixture.json")
+MIXTURE_JSON = Path(__file__).resolve().parents[1] / "assets" / "reference" / "pretrain_mixture.json"
 
 
 @pytest.fixture(scope="module")
@@ -149,7 +149,7 @@ def test_crop_updates_K_plane_preserved():
     n0, d0 = plane(depth_m, K)
     assert np.degrees(np.arccos(min(1.0, n0 @ n_true))) < 0.1 and abs(d0 - d_true) < 2e-3
 
-    box = (9, 3, 100, 100)  # x0, y0, w, h: 0.8 of the area, then resized back to 112x112
+    box = (3, 9, 100, 100)  # top, left, height, width: 0.8 of the area, then resized back to 112x112
     depth_c = resized_crop(depth_m, box, nearest=True)
     K_c = crop_resize_intrinsics(K, box, (h, w))
     n1, d1 = plane(depth_c, K_c)
@@ -210,12 +210,8 @@ def _frames_from_cli(root, *extra):
     """The training frame dataset ``pretrain`` builds from these command-line options."""
     from transformers import TrainingArguments
 
-    from spatialvla.train.common import (
-        DataArguments,
-        ModelArguments,
-        build_frame_datasets,
-        parse_training_cli,
-    )
+    from spatialvla.train.arguments import DataArguments, ModelArguments, parse_training_cli
+    from spatialvla.train.builders import build_frame_datasets
 
     argv = ["--tiny", "--dataset", f"syn={root}", "--depth_key", "observation.depth",
             "--intrinsic_feature", "observation.intrinsic", "--output_dir", str(root.parent / "o"), *extra]  # fmt: skip
@@ -345,9 +341,8 @@ def test_mixture_frequencies_match_weights(mixture_parts):
 
 
 def test_mixture_weights_file_and_determinism(mixture_parts):
-    if MIXTURE_JSON.exists():
-        w = load_mixture_weights(json.loads(MIXTURE_JSON.read_text()))
-        assert w["bridge_orig/1.0.0"] == 1.0 and len(w) > 10
+    w = load_mixture_weights(json.loads(MIXTURE_JSON.read_text()))  # the authors' pre-training mixture
+    assert w["bridge_orig/1.0.0"] == 1.0 and len(w) > 10
     m1 = MixtureDataset(mixture_parts, {"a": 1, "b": 1}, seed=4)
     m2 = MixtureDataset(mixture_parts, {"a": 1, "b": 1}, seed=4)
     m3 = MixtureDataset(mixture_parts, {"a": 1, "b": 1}, seed=5)
@@ -362,7 +357,7 @@ def test_samples_per_epoch_acts_on_a_single_dataset(mixture_parts):
     """``--samples_per_epoch`` with one dataset used to be ignored silently (the frames were returned)."""
     from types import SimpleNamespace
 
-    from spatialvla.train.common import build_train_dataset
+    from spatialvla.train.builders import build_train_dataset
 
     one = {"a": mixture_parts["a"]}
     args = SimpleNamespace(mixture=None, mixture_name=None, samples_per_epoch=None)

@@ -9,8 +9,8 @@ import sys
 import numpy as np
 import pytest
 
+from spatialvla.lerobot_io import LeRobotDataset
 from spatialvla.train.dataset_cli import convert_npz_folder, dataset_info, main
-from spatialvla.train.lerobot_dataset import LeRobotDataset
 
 
 def _episode(rng: np.random.Generator, length: int, hw=(24, 32), depth="m", K=True, state=True) -> dict:

@@ -3,7 +3,6 @@ batch independence of the ZoeDepth head choice, bf16 behaviour, key mapping and 
 
 from __future__ import annotations
 
-import os
 import re
 import warnings
 from pathlib import Path
@@ -33,12 +32,8 @@ from spatialvla.ego3d import (
     validate_intrinsics,
 )
 
-SHARED = Path(os.environ.get("SPATIALVLA_SHARED", Path(__file__).resolve().parents[1].parent / "shared"))
-FIXTURE = SHARED / "fixtures" / "official_a"
-needs_fixture = pytest.mark.skipif(
-    not (FIXTURE / "expected.npz").exists(),
-    reason=f"fixture {FIXTURE} not found (set SPATIALVLA_SHARED to the folder holding fixtures/official_a)",
-)
+FIXTURE = Path(__file__).resolve().parent / "fixtures" / "official_a"
+needs_fixture = pytest.mark.usefixtures("fixture_dir")  # conftest: fails naming the path when absent
 CALLS = (0, 1, 2)
 
 
@@ -356,11 +351,11 @@ def test_fixture_points_and_frequency_encoding(expected, k):
     pts = backproject_patches(_get(expected, k, "vision/depth"), _get(expected, k, "vision/intrinsic_used"))
     torch.testing.assert_close(pts, _get(expected, k, "vision/xyz"), atol=1e-5, rtol=0)
     pe = Ego3DPositionEncoding(reso=2, hidden_size=32, n_freqs=8)
-    ref_enc = _get(expected, k, "vision/freq_enc")
+    ref_enc = _get(expected, k, "vision/freq_enc_every4")  # every 4th patch is stored (tests/fixtures)
     torch.testing.assert_close(
-        pe.frequency_encoding(_get(expected, k, "vision/xyz")), ref_enc, atol=1e-5, rtol=0
+        pe.frequency_encoding(_get(expected, k, "vision/xyz"))[:, ::4], ref_enc, atol=1e-5, rtol=0
     )
-    torch.testing.assert_close(pe.frequency_encoding(pts), ref_enc, atol=1e-5, rtol=0)  # end to end
+    torch.testing.assert_close(pe.frequency_encoding(pts)[:, ::4], ref_enc, atol=1e-5, rtol=0)  # end to end
     torch.testing.assert_close(
         _get(expected, k, "vision/intrinsic_used"), _get(expected, k, "proc_infer/intrinsic"), atol=0, rtol=0
     )
@@ -397,7 +392,10 @@ def zoe_alone(zoe_model, zoe_images):
 @pytest.mark.parametrize("k", CALLS)
 def test_fixture_zoedepth(expected, zoe_alone, k):
     raw, logits = zoe_alone[k]
-    torch.testing.assert_close(raw, _get(expected, k, "vision/zoe_predicted_depth"), rtol=1e-4, atol=0)
+    assert raw.shape == (1, 384, 384)  # every 2nd row and column is stored (tests/fixtures)
+    torch.testing.assert_close(
+        raw[..., ::2, ::2], _get(expected, k, "vision/zoe_predicted_depth_stride2"), rtol=1e-4, atol=0
+    )
     torch.testing.assert_close(logits, _get(expected, k, "vision/zoe_domain_logits"), rtol=1e-4, atol=1e-5)
     depth = zoedepth_postprocess(raw, (224, 224))  # = estimate_depth (checked in the batch test)
     assert depth.shape == (1, 1, 224, 224) and depth.dtype == torch.float32
@@ -414,7 +412,7 @@ def test_zoedepth_config_and_key_mapping(checkpoint_sd, loaded_model):
     renamed = {k: _rename(k) for k in legacy}
     assert sum(k != v for k, v in renamed.items()) == 75
     assert all(_rename(v) == v for v in renamed.values())  # idempotent on new names
-    zoe_sd = model.state_dict()
+    zoe_sd = model.base_model.state_dict()  # names below the base model (``base_model_prefix``)
     for old, new in renamed.items():  # every released ZoeDepth tensor landed under its new name
         torch.testing.assert_close(zoe_sd[new], checkpoint_sd[old], rtol=0, atol=0)
     assert {k for k in zoe_sd if k.startswith("vision_zoe_model.")} == set(renamed.values())

@@ -38,4 +38,17 @@ def test_pyproject_extras_declare_every_module_of_extras_py():
             assert dist_of.get(module, module) in names, (extra, module, names)
     core = {re.split(r"[<>=\[ ]", req)[0].lower() for req in project["dependencies"]}
     assert not core & {m for mods in extras.EXTRAS.values() for m in mods}  # the core stays lean
-    assert "spatialvla[train,plot,serve]" in optional["test"] and "spatialvla[train]" in optional["sim"]
+    assert "spatialvla[train,plot,serve]" in optional["test"]
+    for extra, included in extras.INCLUDES.items():  # an included extra is installed along (pyproject)
+        assert all(f"spatialvla[{inner}]" in optional[extra] for inner in included), (extra, included)
+    # the simulator writes datasets and videos ([data]) and needs nothing of the training stack
+    assert "spatialvla[data]" in optional["sim"] and not any("train" in req for req in optional["sim"])
+
+
+def test_an_extra_checks_the_modules_of_the_extras_it_includes(monkeypatch):
+    monkeypatch.setitem(extras.EXTRAS, "data", ("pyarrow", "no_such_data_module_xyz"))
+    assert "no_such_data_module_xyz" in extras.missing_modules("sim")
+    assert "no_such_data_module_xyz" in extras.missing_modules("train")
+    assert "no_such_data_module_xyz" not in extras.missing_modules("serve")
+    with pytest.raises(ImportError, match=r"\[sim\] extra \(missing: no_such_data_module_xyz\)"):
+        extras.require_extra("sim", "spatialvla.sim")

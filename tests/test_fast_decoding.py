@@ -12,7 +12,7 @@ from transformers import DynamicCache, LogitsProcessorList
 
 from spatialvla import ActionSlotLogitsProcessor
 from spatialvla.action_tokenizer import LinearActionTokenizer
-from spatialvla.modeling_spatialvla import build_attention_masks, static_cache_masks
+from spatialvla.masks_spatialvla import build_attention_masks, static_cache_masks
 
 LAYOUTS = {"gaussian": {}, "linear": {"action_tokenizer": LinearActionTokenizer(256)}}
 MODES = ["causal", "prefix"]
@@ -30,7 +30,7 @@ def small_image_model(seed: int, **kwargs):
     torch.manual_seed(seed)
     model = SpatialVLAForConditionalGeneration(config).eval()
     with torch.no_grad():
-        model.language_model.lm_head.weight.normal_(0.0, 0.5)
+        model.lm_head.weight.normal_(0.0, 0.5)
     return model
 
 
@@ -174,7 +174,7 @@ def test_ties_resolve_to_the_first_id_on_every_path(mode):
     (t_lo, _), (r_lo, r_hi), (g_lo, g_hi) = layout.slot_ranges
     g = torch.Generator().manual_seed(0)
     with torch.no_grad():
-        weight = model.language_model.lm_head.weight
+        weight = model.lm_head.weight
         weight[r_lo:r_hi] = 1e4 * torch.randn(weight.shape[1], generator=g)
         weight[g_lo:g_hi] = 1e4 * torch.randn(weight.shape[1], generator=g)
         weight[t_lo + 9] = weight[t_lo + 5] = 1e4 * torch.randn(weight.shape[1], generator=g)

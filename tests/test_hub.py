@@ -1,15 +1,21 @@
-"""Hub packaging: the model card's metadata and usage snippet, and the README demo."""
+"""Hub packaging: the model card's metadata, usage snippet and results (a saved tiny folder and the shipped
+MetaWorld policy's card), and the README demo."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
 from huggingface_hub import ModelCard
 
 from spatialvla.examples import random_model_demo as demo
+
+ROOT = Path(__file__).resolve().parents[1]
+SHIPPED = ROOT / "examples" / "metaworld_policy"
 
 
 @pytest.fixture(scope="module")
@@ -44,17 +50,107 @@ def test_saved_folder_is_self_contained(hub_folder):
     assert processor_config["auto_map"]["AutoProcessor"] == "processing_spatialvla.SpatialVLAProcessor"
 
 
-def test_card_usage_snippet_runs_as_written(hub_folder):
-    text = (hub_folder / "README.md").read_text()
-    snippet = re.search(r"```python\n(.*?)```", text, re.S).group(1)
-    # the snippet names a user's image file: point it at the shipped example, nothing else changes
-    snippet = snippet.replace('"scene.png"', repr(str(demo.EXAMPLE_IMAGE)))
+def run_card_snippet(card: Path) -> np.ndarray:
+    """Execute the first python block of a card exactly as written; returns its ``actions``."""
+    snippet = re.search(r"```python\n(.*?)```", card.read_text(), re.S).group(1)
     namespace: dict = {}
-    exec(compile(snippet, "model_card_snippet", "exec"), namespace)
-    actions = np.asarray(namespace["actions"])
+    exec(compile(snippet, f"{card} snippet", "exec"), namespace)
+    return np.asarray(namespace["actions"])
+
+
+def test_card_usage_snippet_runs_as_written(hub_folder):
+    actions = run_card_snippet(hub_folder / "README.md")
     assert actions.shape == (1, 4, 7)
     assert np.isfinite(actions).all()
     assert set(np.unique(actions[..., 6])) <= {0.0, 1.0}
+
+
+def test_shipped_card_is_a_hub_card():
+    card = ModelCard.load(SHIPPED / "README.md")
+    meta = card.data.to_dict()
+    assert meta["library_name"] == "transformers" and meta["pipeline_tag"] == "robotics"
+    assert meta["license"] == "mit"
+    assert {"robotics", "vision-language-action", "spatialvla", "metaworld"} <= set(meta["tags"])
+    headings = re.findall(r"^## (.+)$", card.text, re.M)
+    assert headings[:4] == ["Usage", "Results", "Training data and budget", "Limitations"], headings
+    assert "2501.15830" in card.text  # the paper
+    local = [t for t in re.findall(r"\]\(([^)]+)\)", card.text) if not t.startswith("http")]
+    assert local and all((SHIPPED / t).is_file() for t in local), local  # the learning curve travels with it
+
+
+def test_shipped_card_snippet_runs_as_written(monkeypatch):
+    monkeypatch.chdir(ROOT)  # the snippet names the folder as the repository holds it
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    weights = hashlib.sha256((SHIPPED / "model.safetensors").read_bytes()).hexdigest()
+    actions = run_card_snippet(SHIPPED / "README.md")
+    assert actions.shape == (1, 4, 7) and actions.dtype == np.float32
+    assert np.isfinite(actions).all()
+    assert set(np.unique(actions[..., 6])) <= {0.0, 1.0}
+    assert hashlib.sha256((SHIPPED / "model.safetensors").read_bytes()).hexdigest() == weights
+
+
+def test_shipped_card_results_equal_results_json():
+    results = json.loads((SHIPPED / "results.json").read_text())
+    text = (SHIPPED / "README.md").read_text()
+    rows = {ln.split("|")[1].strip(): [c.strip() for c in ln.strip().strip("|").split("|")[1:]]
+            for ln in text.splitlines() if ln.startswith("| ") and ln.split("|")[1].strip() in results["main"]["tasks"]}  # fmt: skip
+    assert list(rows) == list(results["main"]["tasks"])
+    for task, r in results["main"]["tasks"].items():
+        success, interval = rows[task][:2]
+        assert success == f"{r['successes']}/{r['episodes']} = {r['success_rate']:.2f}"
+        assert interval == "[{:.2f}, {:.2f}]".format(*r["ci95"])
+        blank = results["blank"]["tasks"].get(task)
+        assert (f"{blank['successes']}/{blank['episodes']}" if blank else "-") in rows[task][2:]
+
+
+def test_results_table_columns():
+    from spatialvla.hub import results_table
+
+    results = {
+        "main": {"tasks": {"a": {"successes": 3, "episodes": 4, "ci95": [0.30, 0.954], "mean_steps_to_success": 12.4},
+                           "b": {"successes": 0, "episodes": 4, "ci95": [0.0, 0.49], "mean_steps_to_success": None}}},
+        "blank": {"tasks": {"a": {"successes": 1, "episodes": 2, "ci95": [0.1, 0.9]}}},
+    }  # fmt: skip
+    assert results_table(results).splitlines() == [
+        "| task | success (4 episodes) | Wilson 95% | mean steps to success | constant image (2 ep.) |",
+        "|---|---|---|---|---|",
+        "| a | 3/4 = 0.75 | [0.30, 0.95] | 12 | 1/2 |",
+        "| b | 0/4 = 0.00 | [0.00, 0.49] | - | - |",
+    ]
+
+
+def test_metaworld_card_fields(tmp_path):
+    from spatialvla.hub import METAWORLD_LIMITATIONS, metaworld_card
+
+    results = {"main": {"tasks": {"reach": {"successes": 9, "episodes": 10, "ci95": [0.6, 0.98]},
+                                  "push": {"successes": 1, "episodes": 10, "ci95": [0.02, 0.4]}}}}  # fmt: skip
+    card = metaworld_card(
+        results=results, command="python -m x --workdir w", demos={"reach": 3, "push": 2},
+        collection={"seed": 0, "camera": "corner4", "crop": [0.1, 0.2, 0.5, 0.5], "image_size": 64,
+                    "max_steps": 50, "action_noise_m": 0.002, "eval_seed": 0},
+        budget={"collect_s": 600.0, "frames": 1234, "train_s": 1200.0, "trained_on": ["cpu X"]},
+        training="Training: T.", selection="Checkpoint: C.", limitations=["Own."], instruction="Reach a goal position",
+    )  # fmt: skip
+    assert card["limitations"] == ["Below 80% held-out success: push 0.10.", "Own.", *METAWORLD_LIMITATIONS]
+    assert card["instruction"] == "Reach a goal position" and card["extra_tags"] == ["metaworld"]
+    data = card["training_data"]
+    assert data.startswith("5 successful scripted-expert demos (reach 3, push 2)")
+    assert "2 mm/step" in data and "resized to 64 px" in data
+    assert "Budget: collection 600 s (1,234 frames), training 1,200 s = 30 minutes on cpu X." in data
+    assert "```bash\npython -m x --workdir w\n```" in data
+    assert "seed 0 (never used for collection), 50-step limit" in card["results_setting"]
+
+
+def test_write_model_card_leaves_the_weights_alone(hub_folder):
+    from spatialvla.hub import write_model_card
+
+    weights = (hub_folder / "model.safetensors").read_bytes()
+    before = (hub_folder / "README.md").read_text()
+    write_model_card(hub_folder, title="Renamed", repo_id=str(hub_folder))
+    after = (hub_folder / "README.md").read_text()
+    assert "# Renamed" in after and after.replace("# Renamed", "# SpatialVLA tiny random demo") == before
+    assert (hub_folder / "model.safetensors").read_bytes() == weights
+    write_model_card(hub_folder, title="SpatialVLA tiny random demo", repo_id=str(hub_folder))  # restore
 
 
 def test_demo_main_prints_a_chunk(tmp_path, capsys):
@@ -70,10 +166,11 @@ def test_demo_main_prints_a_chunk(tmp_path, capsys):
 
 
 def _tiny_pair(slot_sizes):
-    from spatialvla import SpatialActionTokenizer, SpatialVLAConfig, SpatialVLAForConditionalGeneration
+    from spatialvla import SpatialVLAConfig, SpatialVLAForConditionalGeneration
     from spatialvla.tiny_tokenizer import build_tiny_processor
+    from spatialvla.train.grids import gaussian_grids
 
-    grids = SpatialActionTokenizer.from_gaussians(demo.DEMO_GAUSSIANS, num_bins=demo.DEMO_NUM_BINS)
+    grids = gaussian_grids(demo.DEMO_GAUSSIANS, num_bins=demo.DEMO_NUM_BINS)
     processor = build_tiny_processor(grids, demo.DEMO_STATISTICS, words=demo.DEMO_WORDS)
     config = SpatialVLAConfig.tiny(
         use_vision_zoe=False,

@@ -15,7 +15,7 @@ import pyarrow.parquet as pq
 import pytest
 from PIL import Image
 
-from spatialvla.train.lerobot_dataset import (
+from spatialvla.lerobot_io import (
     LeRobotDataset,
     LeRobotWriter,
     synthetic_episode,
@@ -347,3 +347,34 @@ def test_synthetic_helper(tmp_path):
     ds = LeRobotDataset(root)
     assert len(ds) == 12 and ds.get_frame(11)[IMG].shape == (32, 48, 3)
     assert ds.column("observation.depth").dtype == np.uint16
+
+
+def test_frame_conversion_without_threads_argument_gives_the_same_frames(written, monkeypatch):
+    """PyAV < 17 takes no ``reformat(threads=)``: the guarded call converts to the same RGB frames."""
+    from spatialvla.lerobot_io import video
+
+    root, _ = written
+    assert video.REFORMAT_TAKES_THREADS == (int(av.__version__.split(".")[0]) >= 17)
+    with_threads = LeRobotDataset(root, cache_episodes=0).decode_video(IMG, 1)
+    monkeypatch.setattr(video, "REFORMAT_TAKES_THREADS", False)
+    without = LeRobotDataset(root, cache_episodes=0).decode_video(IMG, 1)
+    assert with_threads.shape == (LENGTHS[1], 64, 64, 3)
+    np.testing.assert_array_equal(without, with_threads)
+
+
+def test_dataset_io_and_the_simulator_do_not_import_the_training_stack():
+    """``spatialvla.lerobot_io`` (the [data] extra) and ``spatialvla.sim`` work without [train]."""
+    import subprocess
+    import sys
+
+    from spatialvla.extras import missing_modules
+
+    modules = ["spatialvla.lerobot_io"]
+    if not missing_modules("sim"):  # the simulator's writers where [sim] is installed
+        modules += ["spatialvla.sim.collect", "spatialvla.sim.video"]
+    code = (
+        f"import sys, {', '.join(modules)}; "
+        "print(sorted(m for m in ('spatialvla.train', 'peft', 'accelerate') if m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 import torch
 
-from spatialvla.train.lerobot_dataset import write_synthetic_dataset
+from spatialvla.lerobot_io import write_synthetic_dataset
 
 DATA_ARGS = [
     "--intrinsic_feature", "observation.intrinsic", "--depth_key", "observation.depth", "--augment", "false",
@@ -46,12 +46,8 @@ def _frames(root: Path, key: str):
 def _make_base(folder: Path, data: Path) -> Path:
     """A tiny random base checkpoint with grids fitted on ``data`` and a wide output head (clear logits)."""
     from spatialvla.hub import save_hub_folder
-    from spatialvla.train.common import (
-        TINY_NUM_BINS,
-        fit_grids,
-        pooled_actions_norm,
-        tiny_model_and_processor,
-    )
+    from spatialvla.train.builders import fit_grids, pooled_actions_norm, tiny_model_and_processor
+    from spatialvla.train.presets import TINY_NUM_BINS
 
     frames = {"syn": _frames(data, "syn")}
     torch.manual_seed(0)
@@ -59,7 +55,7 @@ def _make_base(folder: Path, data: Path) -> Path:
         frames, fit_grids(pooled_actions_norm(frames), TINY_NUM_BINS, 0.5)
     )
     with torch.no_grad():
-        model.language_model.lm_head.weight.normal_(0.0, 0.5)
+        model.lm_head.weight.normal_(0.0, 0.5)
         model.spatial_embed_tokens.weight.normal_(0.0, 0.5)
     return save_hub_folder(model, processor, folder, title="tiny LoRA base")
 

@@ -8,14 +8,18 @@ import json
 import numpy as np
 import pytest
 import torch
-from conftest import FIXTURE_CHECKPOINT, FIXTURE_DIR, make_prompt_batch, make_tiny_model, requires_fixture
+from conftest import (
+    FIXTURE_CHECKPOINT,
+    FIXTURE_DIR,
+    check_fixture,
+    make_prompt_batch,
+    make_tiny_model,
+    requires_fixture,
+)
 from safetensors import safe_open
 
-from spatialvla.modeling_spatialvla import (
-    SpatialVLAForConditionalGeneration,
-    build_attention_masks,
-    positions_from_mask,
-)
+from spatialvla.masks_spatialvla import build_attention_masks, positions_from_mask
+from spatialvla.modeling_spatialvla import SpatialVLAForConditionalGeneration
 
 CALLS = [0, 1, 2]
 MODES = ["prefix", "causal"]
@@ -30,8 +34,7 @@ LOSS_RTOL = 1e-4
 
 @pytest.fixture(scope="module")
 def loaded():
-    if not (FIXTURE_CHECKPOINT / "model.safetensors").exists():
-        pytest.skip(f"fixture {FIXTURE_DIR} not found (set SPATIALVLA_SHARED)")
+    check_fixture()
     model, info = SpatialVLAForConditionalGeneration.from_pretrained(
         FIXTURE_CHECKPOINT, dtype=torch.float32, output_loading_info=True
     )
@@ -170,7 +173,7 @@ def test_sensor_depth_skips_zoedepth_and_works_without_it(model, npz):
     """With depth=, the depth model is not run (a checkpoint may omit it)."""
     z = npz["a"]
     inp = _infer_inputs(z, 0)
-    zoe, model.vision_zoe_model = model.vision_zoe_model, None
+    zoe, model.model.vision_zoe_model = model.vision_zoe_model, None
     try:
         with torch.no_grad():
             feats = model.get_image_features(
@@ -179,7 +182,7 @@ def test_sensor_depth_skips_zoedepth_and_works_without_it(model, npz):
         with pytest.raises(ValueError, match="depth"):
             model.get_image_features(inp["pixel_values"], inp["intrinsic"])
     finally:
-        model.vision_zoe_model = zoe
+        model.model.vision_zoe_model = zoe
     assert (feats - _t(z["call0/vision/image_features"])).abs().max().item() <= 1e-4
 
 
@@ -282,9 +285,11 @@ def test_infer_logits_parity(model, npz, zoe_depth, mode, k):
     inp = _infer_inputs(npz["a"], k)
     with attention_mode(model, mode), torch.no_grad():
         out = model(**inp, depth=zoe_depth[k], logits_to_keep=0)
-    expected = _t(_expected(npz, mode, k, "infer/logits"))
-    assert out.logits.shape == expected.shape
-    assert (out.logits - expected).abs().max().item() <= LOGIT_ATOL
+    # the fixture stores the authors' logits at some image positions and every text position
+    pos = _t(_expected(npz, mode, k, "infer/logits_positions"))
+    expected = _t(_expected(npz, mode, k, "infer/logits_rows"))
+    assert out.logits.shape == (1, inp["input_ids"].shape[1], expected.shape[-1])
+    assert (out.logits[:, pos] - expected).abs().max().item() <= LOGIT_ATOL
 
 
 @requires_fixture
@@ -296,8 +301,9 @@ def test_train_logits_and_loss_parity(model, npz, zoe_depth, mode, k):
     with attention_mode(model, mode), torch.no_grad():
         full = model(**inp, logits_to_keep=0)
         sup = model(**inp)
-    expected = _t(_expected(npz, mode, k, "train/logits"))
-    assert (full.logits - expected).abs().max().item() <= LOGIT_ATOL
+    pos = _t(_expected(npz, mode, k, "train/logits_positions"))
+    expected = _t(_expected(npz, mode, k, "train/logits_rows"))
+    assert (full.logits[:, pos] - expected).abs().max().item() <= LOGIT_ATOL
     loss = float(_expected(npz, mode, k, "train/loss"))
     assert abs(full.loss.item() - loss) <= LOSS_RTOL * abs(loss)
     # supervised-only logits: the same numbers, only at the supervised (shifted) positions
@@ -462,7 +468,7 @@ def test_labels_path_computes_logits_only_at_supervised_positions(tiny):
     tt = torch.cat([torch.zeros_like(batch["input_ids"]), torch.ones_like(suffix)], dim=1)
     labels = torch.where(tt.bool(), ids, torch.full_like(ids, -100))
     rows = []
-    hook = tiny.language_model.lm_head.register_forward_hook(lambda m, i, o: rows.append(i[0].shape))
+    hook = tiny.lm_head.register_forward_hook(lambda m, i, o: rows.append(i[0].shape))
     try:
         out = tiny(
             input_ids=ids,
@@ -684,3 +690,27 @@ def test_image_features_and_zoedepth_are_batch_invariant():
             feats, depth = alone.pooler_output, alone.depth
             torch.testing.assert_close(depth, depth_batch[i : i + 1], atol=1e-6, rtol=0)
             torch.testing.assert_close(feats, feats_batch[i : i + 1], atol=1e-6, rtol=0)
+
+
+def test_seeded_new_model_draws_the_single_class_models_weights(tmp_path):
+    """A training run's random init is part of its seed: after the base-model / head split, a seeded new model
+    (the shipped recipe's architecture) still has, tensor for tensor, the weights the single-class model drew
+    (hashes recorded from that code in tests/fixtures/seeded_init_metaworld.json), under the released names."""
+    import hashlib
+    import json
+    from pathlib import Path
+
+    from safetensors.torch import load_file
+    from transformers import set_seed
+
+    from spatialvla import SpatialVLAConfig, SpatialVLAForConditionalGeneration
+
+    root = Path(__file__).resolve().parents[1]
+    recorded = json.loads((root / "tests" / "fixtures" / "seeded_init_metaworld.json").read_text())["tensors"]
+    set_seed(0)
+    model = SpatialVLAForConditionalGeneration(SpatialVLAConfig.from_pretrained(root / "examples" / "metaworld_policy"))
+    model.save_pretrained(tmp_path)
+    saved = load_file(tmp_path / "model.safetensors")
+    assert sorted(saved) == sorted(recorded)
+    drawn = {k: hashlib.sha256(v.contiguous().numpy().tobytes()).hexdigest()[:16] for k, v in saved.items()}
+    assert [k for k in recorded if drawn[k] != recorded[k]] == []

@@ -19,20 +19,18 @@ from hypothesis import strategies as st
 from PIL import Image
 
 from spatialvla.action_tokenizer import SpatialActionTokenizer
-from spatialvla.processing_spatialvla import SpatialVLAProcessor, _place_rows, resize_depth, resize_depths
+from spatialvla.inputs_spatialvla import place_rows, resize_depth, resize_depths
+from spatialvla.processing_spatialvla import SpatialVLAProcessor
 from spatialvla.tiny_tokenizer import build_tiny_processor
 
-SHARED = Path(os.environ.get("SPATIALVLA_SHARED", Path(__file__).resolve().parents[1].parent / "shared"))
-FIXTURE = SHARED / "fixtures" / "official_a"
+FIXTURE = Path(__file__).resolve().parent / "fixtures" / "official_a"
 BRIDGE, FRACTAL = "bridge_orig/1.0.0", "fractal20220817_data/0.1.0"
 
 
 # ---------------------------------------------------------------------------------------------- fixtures
 @pytest.fixture(scope="module")
-def fx():
+def fx(fixture_dir):
     """(processor loaded from the released-layout checkpoint, spec, expected.json, expected.npz)."""
-    if not (FIXTURE / "checkpoint" / "processor_config.json").is_file():
-        pytest.skip(f"official_a fixture not found at {FIXTURE} (set SPATIALVLA_SHARED to the shared folder)")
     proc = SpatialVLAProcessor.from_pretrained(FIXTURE / "checkpoint")
     spec = json.loads((FIXTURE / "inputs" / "spec.json").read_text())
     expected = json.loads((FIXTURE / "expected.json").read_text())
@@ -235,6 +233,87 @@ def test_unnormalisation_formula(tiny):
     assert a["actions"][0, 0, 6] == a["actions_norm"][0, 0, 6] == 1.0
 
 
+# ---------------------------------------------------------------------------------------------- normalisation
+NORM_STATS = {"action": {"q01": [-1.0, 0.0, 0.0, -2.0, 0.0, 0.0, 0.0], "q99": [1.0, 2.0, 4.0, 2.0, 1.0, 1.0, 1.0],
+                         "mask": [True] * 6 + [False]}}  # fmt: skip
+RAW = [[0.5, 1.0, 3.0, -1.0, 0.25, 2.0, 0.7], [-3.0, 2.0, 0.0, 2.0, 0.5, 0.5, 0.2]]
+# by hand: 2 (a - q01) / (q99 - q01) - 1, clipped; the gripper (unmasked) binarised at 0.5
+NORM = [[0.5, 0.0, 0.5, -0.5, -0.5, 1.0, 1.0], [-1.0, 1.0, -1.0, 1.0, 0.0, 0.0, 0.0]]
+# the inverse of NORM: 0.5 (a_n + 1) (q99 - q01) + q01 (the clipped values come back at the range ends)
+BACK = [[0.5, 1.0, 3.0, -1.0, 0.25, 1.0, 1.0], [-1.0, 2.0, 0.0, 2.0, 0.5, 0.5, 0.0]]
+
+
+@pytest.fixture(scope="module")
+def norm_proc():
+    return build_tiny_processor(
+        SpatialActionTokenizer.uniform(), {"r": NORM_STATS, "id": _stats([-1.0] * 7, [1.0] * 7)}
+    )
+
+
+def test_normalize_and_unnormalize_side_by_side(norm_proc):
+    norm = norm_proc.normalize_actions(np.array(RAW), "r")
+    assert norm.dtype == np.float32
+    np.testing.assert_array_equal(norm, np.array(NORM, np.float32))
+    back = norm_proc.unnormalize_actions(np.array(NORM), "r")
+    assert back.dtype == np.float64
+    np.testing.assert_allclose(back, BACK, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(norm_proc.unnormalize(np.array(NORM), "r"), back)  # the older name
+
+
+def test_normalisation_takes_torch_and_gives_torch(norm_proc):
+    norm = norm_proc.normalize_actions(torch.tensor(RAW), "r")
+    assert isinstance(norm, torch.Tensor) and norm.dtype == torch.float32
+    assert torch.equal(norm, torch.tensor(NORM, dtype=torch.float32))
+    back = norm_proc.unnormalize_actions(torch.tensor(NORM, dtype=torch.float64), "r")
+    assert isinstance(back, torch.Tensor) and back.dtype == torch.float64
+    torch.testing.assert_close(back, torch.tensor(BACK, dtype=torch.float64), rtol=0, atol=1e-12)
+
+
+def test_normalisation_names_non_finite_actions(norm_proc):
+    bad = np.array(RAW)
+    bad[1, 4] = np.nan
+    for actions in (bad, torch.tensor(bad)):
+        with pytest.raises(
+            ValueError, match=r"actions holds 1 NaN/inf value\(s\); the first is at frame 1, dimension 4"
+        ):
+            norm_proc.normalize_actions(actions, "r")
+
+
+def test_normalisation_per_sample_keys(norm_proc):
+    raw = np.array([RAW[0], RAW[0], RAW[1]])
+    norm = norm_proc.normalize_actions(raw, ["r", "id", "r"])
+    np.testing.assert_array_equal(norm[[0, 2]], np.array(NORM, np.float32))
+    # q01 = -1, q99 = 1: the identity on the masked dims, clipped to [-1, 1]
+    np.testing.assert_array_equal(norm[1], np.array([0.5, 1.0, 1.0, -1.0, 0.25, 1.0, 1.0], np.float32))
+    back = norm_proc.unnormalize_actions(torch.tensor(np.array([NORM[0], NORM[0]])), ["id", "r"])
+    torch.testing.assert_close(back[0], torch.tensor(NORM[0], dtype=torch.float64))
+    torch.testing.assert_close(back[1], torch.tensor(BACK[0], dtype=torch.float64), rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="unknown unnorm_key 'nope'; valid keys"):
+        norm_proc.normalize_actions(raw, ["r", "nope", "r"])
+    with pytest.raises(ValueError, match="several statistics are available"):
+        norm_proc.unnormalize_actions(np.array(NORM))
+
+
+def test_training_normalisation_is_the_processor_s(norm_proc):
+    from spatialvla.train.stats import normalize_actions
+
+    raw = np.random.default_rng(0).normal(0, 1.5, (50, 4, 7))
+    np.testing.assert_array_equal(
+        normalize_actions(raw, NORM_STATS["action"]), norm_proc.normalize_actions(raw, "r")
+    )
+
+
+def test_decode_actions_unnormalises_with_unnormalize_actions(norm_proc):
+    rng = np.random.default_rng(1)
+    norm = rng.uniform(-1, 1, (3, norm_proc.action_chunk_size, 7))
+    ids = norm_proc.encode_actions(norm)
+    out = norm_proc.decode_actions(ids, unnorm_key=["r", "id", "r"])
+    np.testing.assert_array_equal(
+        out["actions"], norm_proc.unnormalize_actions(out["actions_norm"], ["r", "id", "r"])
+    )
+    np.testing.assert_allclose(out["actions"][1, :, :6], out["actions_norm"][1, :, :6], rtol=0, atol=1e-15)
+
+
 # ---------------------------------------------------------------------------------------------- training
 def test_action_mask_labels(tiny):
     rng = np.random.default_rng(1)
@@ -407,6 +486,59 @@ def test_add_statistics_persists(tiny, tmp_path):
         tiny.intrinsic_config.pop("c/1")
 
 
+def test_auto_map_survives_save_and_load(tiny, tmp_path):
+    own = {"AutoProcessor": "processing_spatialvla.SpatialVLAProcessor"}
+    assert tiny.to_dict()["auto_map"] == own  # built from its parts: the entry save_pretrained writes
+    tiny.save_pretrained(tmp_path)
+    back = SpatialVLAProcessor.from_pretrained(tmp_path)
+    assert back.auto_map == own and back.to_dict() == tiny.to_dict()
+    cfg = json.loads((tmp_path / "processor_config.json").read_text())
+    cfg["auto_map"]["AutoTokenizer"] = "tokenization_x.XTokenizer"  # an entry of another auto class is kept
+    (tmp_path / "processor_config.json").write_text(json.dumps(cfg))
+    kept = SpatialVLAProcessor.from_pretrained(tmp_path)
+    assert kept.to_dict()["auto_map"] == {**own, "AutoTokenizer": "tokenization_x.XTokenizer"}
+
+
+def test_rescale_options_are_honoured_with_a_warning(tiny):
+    image = [np.random.default_rng(3).integers(0, 256, (40, 50, 3), np.uint8)]
+    plain = tiny(images=image, text=["put"])["pixel_values"]
+    assert 0.0 <= float(plain.min()) and float(plain.max()) <= 1.0
+    with pytest.warns(UserWarning, match=r"rescale_factor=-1\.0 .*outside \[0, 1\]"):
+        flipped = tiny(images=image, text=["put"], rescale_factor=-1.0)["pixel_values"]
+    torch.testing.assert_close(flipped, -255.0 * plain, rtol=1e-5, atol=1e-4)
+    with pytest.warns(UserWarning, match=r"do_rescale=False .*\[0, 255\]"):
+        raw = tiny(images=image, text=["put"], images_kwargs={"do_rescale": False})["pixel_values"]
+    torch.testing.assert_close(raw, 255.0 * plain, rtol=1e-5, atol=1e-3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        same = tiny(images=image, text=["put"], rescale_factor=1 / 255, do_rescale=True)["pixel_values"]
+    assert torch.equal(same, plain)
+
+
+def test_image_processor_with_another_rescale_warns(tiny):
+    ip = type(tiny.image_processor)(**{**tiny.image_processor.to_dict(), "rescale_factor": -1.0})
+    with pytest.warns(UserWarning, match=r"the image processor has: rescale_factor=-1\.0"):
+        proc = SpatialVLAProcessor(
+            image_processor=ip, tokenizer=tiny.tokenizer, statistics=tiny.statistics,
+            bin_policy=tiny.bin_policy, intrinsic_config=tiny.intrinsic_config, action_config=tiny.action_config,
+        )  # fmt: skip
+    pixels = proc(images=[np.full((8, 8, 3), 51, np.uint8)], text=["put"])["pixel_values"]
+    torch.testing.assert_close(pixels, torch.full_like(pixels, -51.0))
+
+
+def test_nested_one_image_per_sample_equals_flat(tiny):
+    images = [np.random.default_rng(i).integers(0, 256, (30, 40, 3), np.uint8) for i in range(2)]
+    flat = tiny(images=images, text=["put", "pick the cube"])
+    nested = tiny(images=[[im] for im in images], text=["put", "pick the cube"])
+    assert set(flat) == set(nested) and all(torch.equal(flat[k], nested[k]) for k in flat)
+
+
+def test_unknown_image_option_names_the_valid_ones(tiny):
+    match = r"images_kwargs \['resampel'\] are not options .*valid: .*'resample'"
+    with pytest.raises(TypeError, match=match):
+        tiny(images=[np.zeros((8, 8, 3), np.uint8)], text=["put"], images_kwargs={"resampel": 0})
+
+
 @pytest.mark.slow
 def test_auto_processor_remote_code_without_package(fx, tmp_path):
     proc, _, _, _ = fx
@@ -458,7 +590,7 @@ def test_rejects_tokenizer_without_action_tokens(tiny):
 def test_place_rows_matches_naive_padding(lens, suffix_len, left):
     rows = [list(range(100 * i + 1, 100 * i + 1 + n)) for i, n in enumerate(lens)]
     suffix = np.arange(len(lens) * suffix_len, dtype=np.int64).reshape(len(lens), suffix_len) + 1000
-    out, prompt_mask, suffix_mask = _place_rows(rows, suffix if suffix_len else None, -1, left)
+    out, prompt_mask, suffix_mask = place_rows(rows, suffix if suffix_len else None, -1, left)
     width = max(lens) + suffix_len
     for i, row in enumerate(rows):
         seq = row + suffix[i].tolist()

@@ -44,12 +44,13 @@ K_120x160 = np.array([[150.0, 0.0, 80.0], [0.0, 150.0, 60.0], [0.0, 0.0, 1.0]], 
 # ---------------------------------------------------------------------------------------------- fixtures
 def _build_tiny_checkpoint(folder: Path) -> Path:
     """A tiny random checkpoint (no depth model) with two statistics keys; only ``demo_robot`` has a camera."""
-    from spatialvla import SpatialActionTokenizer, SpatialVLAConfig, SpatialVLAForConditionalGeneration
+    from spatialvla import SpatialVLAConfig, SpatialVLAForConditionalGeneration
     from spatialvla.examples import random_model_demo as demo
     from spatialvla.hub import save_hub_folder
     from spatialvla.tiny_tokenizer import build_tiny_processor
+    from spatialvla.train.grids import gaussian_grids
 
-    grids = SpatialActionTokenizer.from_gaussians(demo.DEMO_GAUSSIANS, num_bins=demo.DEMO_NUM_BINS)
+    grids = gaussian_grids(demo.DEMO_GAUSSIANS, num_bins=demo.DEMO_NUM_BINS)
     other = {"action": {"q01": [-2.0] * 7, "q99": [4.0] * 7, "mask": [True] * 6 + [False]}}
     stats = {**demo.DEMO_STATISTICS, "robot_b": other}
     processor = build_tiny_processor(grids, stats, words=demo.DEMO_WORDS, intrinsic_config=demo.DEMO_CAMERA)
@@ -61,7 +62,7 @@ def _build_tiny_checkpoint(folder: Path) -> Path:
     torch.manual_seed(0)
     model = SpatialVLAForConditionalGeneration(config).eval()
     with torch.no_grad():  # spread the random logits so different inputs give different chunks
-        model.language_model.lm_head.weight.normal_(0.0, 0.5)
+        model.lm_head.weight.normal_(0.0, 0.5)
     return save_hub_folder(model, processor, folder, title="tiny serve test")
 
 
@@ -507,6 +508,32 @@ def test_remote_policy_chunk_queue_ensemble_and_prefetch(server):
     assert pre.requests == 6  # steps 0 (blocking), 2, 4, 6, 8, 10 (prefetched)
 
 
+def test_engine_maps_processor_errors_to_the_request_that_caused_them(checkpoint, reference):
+    """Value checks are the processor's: its error reaches only the refused request, as a RequestError
+    with its message; the others share one model call."""
+    from spatialvla.serve.engine import PolicyEngine
+    from spatialvla.serve.protocol import RequestError
+
+    engine = PolicyEngine.from_checkpoint(checkpoint)
+    good = [_obs(i, with_k=True, key="demo_robot") for i in range(3)]
+    bad = {**good[1], "observation/intrinsic": np.full((3, 3), np.nan, np.float32)}
+    bad_skew = {**good[1], "observation/intrinsic": K_120x160 + np.float32([[0, 0, 0], [5, 0, 0], [0, 0, 0]])}
+    requests = [
+        engine.parse_request(o) for o in (good[0], bad, good[1], bad_skew, good[2])
+    ]  # parsed: wire-level
+    outcomes = engine.infer_batch(requests)
+    for j in (1, 3):
+        assert isinstance(outcomes[j].error, RequestError) and outcomes[j].actions is None
+    assert "non-finite" in str(outcomes[1].error) and "K[1, 0] must be 0" in str(outcomes[3].error)
+    for j, obs in ((0, good[0]), (2, good[1]), (4, good[2])):
+        assert outcomes[j].error is None and outcomes[j].batch_size == 3
+        np.testing.assert_array_equal(outcomes[j].actions, reference(obs))
+    with pytest.raises(
+        RequestError, match=r"unknown unnorm_key 'robot_c'; valid keys"
+    ):  # the processor's words
+        engine.parse_request({**good[0], "unnorm_key": "robot_c"})
+
+
 def test_cli_refuses_bad_arguments(tmp_path):
     from spatialvla.serve.server import build_parser, server_from_args
 
@@ -523,6 +550,8 @@ def test_metaworld_through_the_server_equals_in_process(tmp_path):
     pytest.importorskip("metaworld", reason="the [sim] extra is not installed")
     from spatialvla.serve.engine import PolicyEngine
     from spatialvla.serve.server import PolicyServer
+    from spatialvla.serve.sim_client import build_parser as remote_parser
+    from spatialvla.serve.sim_client import evaluate as remote_evaluate
     from spatialvla.sim.evaluate import build_parser, evaluate
 
     argv = ["--policy", str(SHIPPED), "--tasks", "window-open", "--episodes", "2", "--num-envs", "2",
@@ -530,8 +559,8 @@ def test_metaworld_through_the_server_equals_in_process(tmp_path):
     local = evaluate(build_parser().parse_args(argv + ["--out", str(tmp_path / "local")]))
     engine = PolicyEngine.from_checkpoint(SHIPPED)
     with PolicyServer(engine, port=0, max_batch=4, max_wait_ms=50).start_in_thread() as running:
-        remote = evaluate(
-            build_parser().parse_args(argv + ["--out", str(tmp_path / "ws"), "--server", running.url])
+        remote = remote_evaluate(
+            remote_parser().parse_args(argv + ["--out", str(tmp_path / "ws"), "--server", running.url])
         )
         sizes = running.server.batch_sizes
     a, b = local["tasks"]["window-open"], remote["tasks"]["window-open"]

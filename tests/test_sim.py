@@ -344,3 +344,12 @@ def test_faster_robot_moves_further_per_step_and_its_expert_still_solves_reach(t
         _eval_args(tmp_path, episodes=3, num_envs=3, image_size=48, videos=0, action_scale_m=0.015)
     )
     assert report["tasks"]["reach"]["success_rate"] == 1.0 and report["action_scale_m"] == 0.015
+
+
+def test_eval_without_a_server_points_to_the_remote_command():
+    """``spatialvla-eval`` runs the policy in this process (sim never imports serve); ``--server`` names the
+    command that takes the chunks from a policy server."""
+    from spatialvla.sim.evaluate import main
+
+    with pytest.raises(SystemExit, match="spatialvla-eval-remote --server"):
+        main(["--policy", "expert", "--tasks", "reach", "--out", "unused", "--server", "ws://127.0.0.1:1"])

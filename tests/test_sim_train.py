@@ -66,7 +66,7 @@ def mw_checkpoint(mw_dataset, tmp_path_factory):
 
 
 def test_collected_dataset_layout(mw_dataset):
-    from spatialvla.train.lerobot_dataset import LeRobotDataset
+    from spatialvla.lerobot_io import LeRobotDataset
 
     root, summary = mw_dataset
     ds = LeRobotDataset(root)

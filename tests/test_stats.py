@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from spatialvla.train.lerobot_dataset import LeRobotDataset, write_synthetic_dataset
+from spatialvla.lerobot_io import LeRobotDataset, write_synthetic_dataset
 from spatialvla.train.stats import compute_statistics, fit_grid_gaussians, main, normalize_actions
 
 
@@ -55,14 +55,15 @@ def test_normalize_formula_mask_and_gripper():
 
 
 def test_fit_grid_gaussians_uses_tokenizer(root):
-    from spatialvla.action_tokenizer import SpatialActionTokenizer, xyz_to_polar
+    from spatialvla.action_tokenizer import xyz_to_polar
+    from spatialvla.train.grids import fit_gaussians
 
     ds = LeRobotDataset(root)
     st = compute_statistics(ds)
     gs = fit_grid_gaussians(ds.column("action"), st)
     assert set(gs) == {"x", "y", "z", "theta", "phi", "r", "roll", "pitch", "yaw"}
     norm = normalize_actions(ds.column("action"), st["action"])
-    ref = SpatialActionTokenizer.fit_gaussians(norm)
+    ref = fit_gaussians(norm)
     for k, v in ref.items():
         assert gs[k] == pytest.approx(v), k
     theta, _, r = xyz_to_polar(norm[:, :3].astype(np.float64))

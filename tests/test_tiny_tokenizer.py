@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import pytest
@@ -18,8 +17,7 @@ from spatialvla.tiny_tokenizer import (
     normalise_words,
 )
 
-SHARED = Path(os.environ.get("SPATIALVLA_SHARED", Path(__file__).resolve().parents[1].parent / "shared"))
-FIXTURE = SHARED / "fixtures" / "official_a"
+FIXTURE = Path(__file__).resolve().parent / "fixtures" / "official_a"
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +27,7 @@ def tok():
 
 def _fixture_or_skip() -> Path:
     if not (FIXTURE / "checkpoint" / "tokenizer.json").is_file():
-        pytest.skip(f"fixture not found at {FIXTURE} (set SPATIALVLA_SHARED)")
+        pytest.fail(f"{FIXTURE / 'checkpoint' / 'tokenizer.json'} is missing (tests/fixtures/README.md)")
     return FIXTURE
 
 

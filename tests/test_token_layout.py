@@ -12,14 +12,10 @@ import pytest
 import torch
 from conftest import FIXTURE_CHECKPOINT, make_prompt_batch, make_tiny_model, requires_fixture
 
-from spatialvla.action_tokenizer import (
-    ActionTokenLayout,
-    LinearActionTokenizer,
-    SpatialActionTokenizer,
-    build_action_tokenizer,
-)
+from spatialvla.action_tokenizer import LinearActionTokenizer, SpatialActionTokenizer, build_action_tokenizer
 from spatialvla.configuration_spatialvla import SpatialVLAConfig
 from spatialvla.modeling_spatialvla import SpatialVLAForConditionalGeneration
+from spatialvla.token_layout import ActionTokenizer, ActionTokenLayout, check_token_layout
 
 TINY_BINS = {
     "translation": {"theta_bins": 4, "phi_bins": 8, "r_bins": 2},
@@ -80,6 +76,63 @@ def test_allowed_mask_target_bounds_and_id_check():
         layout.check_ids(np.array([[10, 12, 15, 12, 14, 9]]))
     with pytest.raises(ValueError, match="exceeds the vocabulary of 16 ids"):
         layout.allowed_mask(16)
+
+
+def test_check_token_layout_lists_every_problem_and_names_both_sides():
+    layout = ActionTokenLayout.from_slot_sizes((3, 2, 2), 10)  # ids [10, 17)
+    check_token_layout(layout, "mine", expected=ActionTokenLayout.from_slot_sizes((3, 2, 2), 10),
+                       vocab_size=17, action_tokens=(10, 7), num_action_tokens=7)  # fmt: skip
+    other = ActionTokenLayout.from_slot_sizes((2, 3, 2), 10)
+    with pytest.raises(ValueError) as err:
+        check_token_layout(layout, "the processor", expected=other, expected_name="the config", vocab_size=16,
+                           vocab_name="the model's vocabulary", action_tokens=(11, 7), num_action_tokens=8,
+                           hint="load both from one folder")  # fmt: skip
+    message = str(err.value)
+    assert message.startswith(
+        "action-token layouts disagree: the processor has translation [10, 13) | rotation [13, 15) | gripper "
+        "[15, 17), the config has translation [10, 12) | rotation [12, 15) | gripper [15, 17); "
+    )
+    assert "exceeds the model's vocabulary of 16 ids" in message
+    assert "must lie in the action tokens [11, 18)" in message
+    assert "the processor has 8 action tokens, the config has spatial_token_num=7" in message
+    assert message.endswith("; load both from one folder")
+    with pytest.raises(ValueError, match="action-token layouts disagree: a has .*, b has"):
+        layout.check_matches(other, "a", "b")
+    layout.check_matches(None, "a", "b")  # nothing to compare
+
+
+@pytest.mark.parametrize("tokenizer", [SpatialActionTokenizer.uniform(TINY_BINS), LinearActionTokenizer(16)])
+def test_both_tokenizers_implement_the_protocol(tokenizer):
+    assert isinstance(tokenizer, ActionTokenizer)
+    k = tokenizer.tokens_per_step
+    assert len(tokenizer.slot_names) == len(tokenizer.slot_ranges) == k
+    assert max(hi for _, hi in tokenizer.slot_ranges) == tokenizer.vocab_size
+    actions = np.random.default_rng(0).uniform(-1, 1, (2, 5, 7))
+    offsets = tokenizer.encode(actions)
+    assert offsets.shape == (2, 5, k) and offsets.dtype == np.int64
+    assert tokenizer.decode(offsets).shape == (2, 5, 7)
+    assert torch.equal(tokenizer.encode(torch.from_numpy(actions)), torch.from_numpy(offsets))
+    layout = tokenizer.token_layout(100)
+    assert layout.tokens_per_step == k and layout.offset_ranges(100) == tuple(tokenizer.slot_ranges)
+    assert build_action_tokenizer(tokenizer.bin_policy, tokenizer.action_config) == tokenizer
+    assert type(tokenizer).from_dict(json.loads(json.dumps(tokenizer.to_dict()))) == tokenizer
+
+
+def test_the_protocol_refuses_an_incomplete_tokenizer():
+    class NoDecode:
+        tokens_per_step, slot_names, vocab_size, slot_ranges = 1, ("a",), 4, ((0, 4),)
+        bin_policy, action_config = {}, {}
+
+        def encode(self, actions_norm):
+            return actions_norm
+
+        def token_layout(self, action_token_begin_idx):
+            return ActionTokenLayout(("a",), ((action_token_begin_idx, action_token_begin_idx + 4),))
+
+        def to_dict(self):
+            return {}
+
+    assert not isinstance(NoDecode(), ActionTokenizer)
 
 
 def test_build_action_tokenizer_from_saved_state():
@@ -200,25 +253,29 @@ def test_folder_processor_that_disagrees_with_the_config_raises_naming_both(tmp_
         SpatialVLAForConditionalGeneration.from_pretrained(tmp_path)
 
 
-def test_attach_processor_checks_and_fills_the_config():
+def test_adopting_the_processor_layout_checks_and_fills_the_config():
+    from spatialvla.checkpoint_spatialvla import adopt_processor_layout
+
     processor = _grid_processor()
     model = make_tiny_model(seed=0)
     model.config.set_action_token_layout(None)
-    model.attach_processor(processor)
+    adopt_processor_layout(model.config, processor)
     assert model.config.get_action_token_layout() == processor.action_token_layout
     batch = make_prompt_batch(model.config, [5, 2], seed=3)
-    out = model.predict_action(**batch, unnorm_key=["robot_a", "robot_b"])  # per-sample keys
+    out = model.predict_action(
+        **batch, processor=processor, unnorm_key=["robot_a", "robot_b"]
+    )  # per-sample keys
     assert out.actions.shape == (2, 4, 7)
     for i, key in enumerate(("robot_a", "robot_b")):
         ref = processor.decode_actions(out.action_token_ids[i], unnorm_key=key)
         assert torch.equal(out.actions[i], ref["actions"][0])
         assert torch.equal(out.actions_norm[i], ref["actions_norm"][0])
     with pytest.raises(ValueError, match="several statistics are available"):
-        model.predict_action(**batch)
+        model.predict_action(**batch, processor=processor)
     wrong = make_tiny_model(seed=0, action_slot_sizes=(66, 62, 2))
     with pytest.raises(ValueError, match=r"the processor \(bin_policy\) has .* the model \(config.action_token_"
                        r"layout\) has translation \[1239, 1305\)"):  # fmt: skip
-        wrong.attach_processor(processor)
+        adopt_processor_layout(wrong.config, processor)
     with pytest.raises(ValueError, match="disagree"):
         wrong.predict_action(**batch, processor=processor, unnorm_key="robot_a")
 
@@ -254,16 +311,15 @@ def test_linear_tokenizer_trains_saves_loads_and_decodes_constrained(tmp_path):
     runs), saved, loaded with the Auto classes (remote code) and decoded under its 7-slot constraint."""
     from transformers import AutoModel, AutoProcessor, TrainingArguments
 
-    from spatialvla.train.common import (
-        DataArguments,
+    from spatialvla.lerobot_io import write_synthetic_dataset
+    from spatialvla.train.arguments import DataArguments
+    from spatialvla.train.builders import (
         build_action_grids,
         build_frame_datasets,
-        make_trainer,
         pooled_actions_norm,
         tiny_model_and_processor,
-        train_and_save,
     )
-    from spatialvla.train.lerobot_dataset import write_synthetic_dataset
+    from spatialvla.train.trainer import make_trainer, train_and_save
 
     root = write_synthetic_dataset(tmp_path / "syn", lengths=(6, 6), height=32, width=32, seed=0)
     data_args = DataArguments(

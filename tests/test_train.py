@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 import torch
 
-from spatialvla.train.lerobot_dataset import write_synthetic_dataset
+from spatialvla.lerobot_io import write_synthetic_dataset
 
 WORKER = Path(__file__).with_name("train_worker.py")
 EPISODES = (8, 8)
@@ -106,7 +106,8 @@ def _frames(root: Path, key: str):
 
 def _syn_frames_and_grids(data):
     """({"syn": frames}, Gaussian grids fitted on them) for building tiny models in-process."""
-    from spatialvla.train.common import TINY_NUM_BINS, fit_grids, pooled_actions_norm
+    from spatialvla.train.builders import fit_grids, pooled_actions_norm
+    from spatialvla.train.presets import TINY_NUM_BINS
 
     frames = {"syn": _frames(data["syn"], "syn")}
     return frames, fit_grids(pooled_actions_norm(frames), TINY_NUM_BINS, 0.5)
@@ -386,7 +387,7 @@ def test_lora_trainable_parameters(lora_run):
         assert "lora_" in n or "spatial_embed_tokens" in n, n
         assert "vision_zoe" not in n and "lm_head" not in n, n
     groups = {g: any(g in n and "lora_" in n for n in names) for g in (
-        "vision_tower", "multi_modal_projector", "language_model.model", "position_embedding_3d"
+        "vision_tower", "multi_modal_projector", "language_model.", "position_embedding_3d"
     )}  # fmt: skip
     assert all(groups.values()), groups
     assert any("spatial_embed_tokens" in n for n in names)
@@ -443,8 +444,8 @@ def test_adapt_grids_changes_both_tables_in_the_run(lora_run):
     proc = SpatialVLAProcessor.from_pretrained(lora_run["merged"])
     assert proc.bin_policy != base_proc.bin_policy
     begin, n = proc.action_token_begin_idx, proc.action_tokenizer.vocab_size
-    old_head = base.language_model.lm_head.weight[begin : begin + n]
-    new_head = merged.language_model.lm_head.weight[begin : begin + n]
+    old_head = base.lm_head.weight[begin : begin + n]
+    new_head = merged.lm_head.weight[begin : begin + n]
     expected = base_proc.action_tokenizer.adapt_embeddings(proc.action_tokenizer, old_head)
     assert not torch.allclose(old_head, new_head)
     torch.testing.assert_close(new_head, expected)  # the head is not trained by LoRA: exactly re-gridded
@@ -460,7 +461,7 @@ def _grid_centres(bin_policy: dict, group: str, names: tuple[str, str, str]) -> 
 
 
 def test_adapt_grids_keeps_linear_field_exact(pretrained, data):
-    from spatialvla.train.common import load_model_and_processor, pooled_actions_norm
+    from spatialvla.train.builders import load_model_and_processor, pooled_actions_norm
     from spatialvla.train.finetune import adapt_action_grids
 
     model, processor = load_model_and_processor(_last_checkpoint(pretrained["out"]))
@@ -479,7 +480,7 @@ def test_adapt_grids_keeps_linear_field_exact(pretrained, data):
             fields[group] = (a, b)
             values = torch.as_tensor(_grid_centres(old_bp, group, names) @ a + b, dtype=torch.float32)
             model.spatial_embed_tokens.weight[rows] = values
-            model.language_model.lm_head.weight[begin + rows.start : begin + rows.stop] = 2 * values
+            model.lm_head.weight[begin + rows.start : begin + rows.stop] = 2 * values
     grip_before = model.spatial_embed_tokens.weight[nt + nr :].clone()
 
     frames = {"new": _frames(data["new"], "new")}
@@ -495,7 +496,7 @@ def test_adapt_grids_keeps_linear_field_exact(pretrained, data):
         assert inside.sum() > 0, group
         want = new_c[inside] @ a + b
         got_in = model.spatial_embed_tokens.weight[rows].detach().numpy()[inside]
-        got_out = model.language_model.lm_head.weight[begin + rows.start : begin + rows.stop].detach().numpy()
+        got_out = model.lm_head.weight[begin + rows.start : begin + rows.stop].detach().numpy()
         np.testing.assert_allclose(got_in, want, atol=2e-4, rtol=1e-4)
         np.testing.assert_allclose(got_out[inside], 2 * want, atol=4e-4, rtol=1e-4)
         checked += int(inside.sum())
@@ -507,7 +508,7 @@ def test_lora_targets_never_the_depth_model_nor_the_head(data):
     """With the ZoeDepth part present: LoRA wraps the four trainable parts' Linears, not ZoeDepth / lm_head."""
     from peft.tuners.lora import LoraLayer
 
-    from spatialvla.train.common import tiny_model_and_processor
+    from spatialvla.train.builders import tiny_model_and_processor
     from spatialvla.train.finetune import FinetuneArguments, apply_lora, count_parameters
 
     frames, grids = _syn_frames_and_grids(data)
@@ -518,7 +519,7 @@ def test_lora_targets_never_the_depth_model_nor_the_head(data):
     peft_model = apply_lora(model, FinetuneArguments(model="unused"))
     wrapped = [n for n, m in peft_model.named_modules() if isinstance(m, LoraLayer)]
     assert wrapped and not any("vision_zoe" in n or "lm_head" in n for n in wrapped)
-    for part in ("vision_tower", "multi_modal_projector", "language_model.model", "position_embedding_3d"):
+    for part in ("vision_tower", "multi_modal_projector", "language_model.", "position_embedding_3d"):
         assert any(part in n for n in wrapped), part
     counts = count_parameters(peft_model)
     trainable = [n for n, p in peft_model.named_parameters() if p.requires_grad]
@@ -543,7 +544,7 @@ def test_full_finetune_checkpoint_is_self_contained(pretrained, data, tmp_path):
     _worker("finetune", args)
     params = json.loads((out / "parameters.json").read_text())
     assert not any("embed_tokens" in n and "spatial" not in n for n in params["trainable_names"])
-    assert any(n.startswith("language_model.lm_head") for n in params["trainable_names"])
+    assert any(n.startswith("lm_head") for n in params["trainable_names"])
     ckpt = _last_checkpoint(out)
     assert ckpt.name == "checkpoint-4"
     model = AutoModel.from_pretrained(ckpt, trust_remote_code=True)
@@ -556,7 +557,7 @@ def test_preset_ego3d_patch_reso_override_reaches_the_model_and_round_trips(data
     """``ego3d_patch_reso`` (the ``--ego3d_patch_reso`` of a ``--preset`` run) sizes the Ego3D head, survives
     save / load, and a value that does not divide the patch size is refused naming the valid ones."""
     from spatialvla.modeling_spatialvla import SpatialVLAForConditionalGeneration
-    from spatialvla.train.common import tiny_model_and_processor
+    from spatialvla.train.builders import tiny_model_and_processor
 
     frames, grids = _syn_frames_and_grids(data)
     default, _ = tiny_model_and_processor(frames, grids)

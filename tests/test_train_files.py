@@ -11,9 +11,9 @@ from transformers import HfArgumentParser, TrainingArguments
 
 from spatialvla.action_tokenizer import LinearActionTokenizer, SpatialActionTokenizer
 from spatialvla.cli import grids_main
+from spatialvla.lerobot_io import write_synthetic_dataset
 from spatialvla.train import pretrain
-from spatialvla.train.common import DataArguments, ModelArguments
-from spatialvla.train.lerobot_dataset import write_synthetic_dataset
+from spatialvla.train.arguments import DataArguments, ModelArguments
 from spatialvla.train.presets import TINY_NUM_BINS
 from spatialvla.train.stats import main as stats_main
 
@@ -134,7 +134,7 @@ def test_help_begins_with_our_grouped_options():
 
 
 def test_logging_default_and_explicit_value():
-    from spatialvla.train.common import DEFAULT_LOGGING_STEPS, parse_training_cli
+    from spatialvla.train.arguments import DEFAULT_LOGGING_STEPS, parse_training_cli
 
     types = (ModelArguments, DataArguments, TrainingArguments)
     *_, args = parse_training_cli(types, ["--output_dir", "x", "--dataset", "d"], "p")

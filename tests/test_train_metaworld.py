@@ -1,5 +1,5 @@
-"""The shipped policy's reproduction script: training seeds, checkpoint averaging and validation-seed
-selection."""
+"""The shipped policy's reproduction recipe (``python -m recipes.metaworld``): training seeds, checkpoint
+averaging and validation-seed selection, the run record, the card's text."""
 
 from __future__ import annotations
 
@@ -12,33 +12,35 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
-from spatialvla.examples.train_metaworld import (
-    SELECT_TARGET,
-    TrainRecipe,
-    average_checkpoints,
-    build_parser,
-    candidate_label,
-    card_path,
-    collected_noise_m,
-    curve_candidates,
-    final_reports,
-    main,
-    measured_budget,
-    plot_learning_curve,
+from recipes.metaworld.cli import build_parser, main
+from recipes.metaworld.collect import collected_noise_m
+from recipes.metaworld.evaluate import final_reports
+from recipes.metaworld.export import card_fields, card_path, results_record
+from recipes.metaworld.records import (
+    DEFAULT_EXPORT,
     recipe_options,
     record_recipe,
     recorded_command,
     reproduction_command,
+)
+from recipes.metaworld.report import (
+    measured_budget,
+    plot_learning_curve,
     results_table,
-    seed_prefix,
-    select_candidate,
     selection_text,
     summary_text,
-    train_argv,
-    train_dirs,
     training_text,
-    wait_timing_invocation,
+    write_final_summary,
 )
+from recipes.metaworld.select import (
+    SELECT_TARGET,
+    candidate_label,
+    curve_candidates,
+    seed_prefix,
+    select_candidate,
+)
+from recipes.metaworld.train import TrainRecipe, train_argv, train_dirs, wait_timing_invocation
+from spatialvla.train.checkpoints import average_checkpoints
 
 
 def _point(step: int, success: dict[str, float], kind: str = "checkpoint") -> dict:
@@ -55,7 +57,7 @@ def test_selection_counts_tasks_at_target_before_the_mean():
     three_at_bar = _point(6000, {"a": 0.8, "b": 0.9, "c": 0.8, "d": 0.0})  # mean 0.625
     two_high = _point(12000, {"a": 1.0, "b": 1.0, "c": 0.7, "d": 0.7})  # mean 0.85, higher
     assert select_candidate([two_high, three_at_bar]) is three_at_bar
-    assert SELECT_TARGET == 0.8  # the issue's bar; the 0.8 entries above count as at the bar
+    assert SELECT_TARGET == 0.8  # the per-task bar; the 0.8 entries above count as at the bar
 
 
 def test_selection_ties_go_to_the_mean_then_the_later_step_then_a_plain_checkpoint():
@@ -206,11 +208,11 @@ def test_budget_counts_seeds_trained_side_by_side_once_and_reads_the_collected_n
 
 def test_a_resumed_runs_budget_sums_every_timed_invocation_a_killed_one_included(tmp_path):
     """The Trainer's ``train_runtime`` covers its last invocation only; a resumed run's card used to
-    report that alone (the session-16 rerun's card said 1,575 s for 12,000 steps)."""
+    report that alone (a resumed 12,000-step run's card once said 1,575 s)."""
     record_recipe(tmp_path, {}, threads=2)
     sleeper = [sys.executable, "-c", "import time; time.sleep(1.0)"]
     killed = subprocess.Popen(sleeper)
-    killed.kill()  # a session end: the invocation's last heartbeat stays in recipe.json
+    killed.kill()  # a killed invocation: its last heartbeat stays in recipe.json
     assert wait_timing_invocation({0: killed}, tmp_path, heartbeat_s=0.1) == [0]
     record_recipe(tmp_path, {}, threads=2)  # the resume
     failing = subprocess.Popen([sys.executable, "-c", "import time, sys; time.sleep(0.3); sys.exit(3)"])
@@ -259,7 +261,7 @@ def _report(successes: dict[str, list[bool]]) -> dict:
     return {"tasks": tasks}
 
 
-def test_card_text_reports_the_depth_checks_against_the_same_first_episodes():
+def test_the_final_summary_reports_the_depth_checks_against_the_same_first_episodes():
     main = _report({"reach": [True, True, False, True], "push": [False, True, True, False]})
     final = {
         "main": main,
@@ -278,6 +280,44 @@ def test_card_text_reports_the_depth_checks_against_the_same_first_episodes():
     assert "blank depth (2 ep.)" in header and "blank image + depth (2 ep.)" in header
     assert header.count("|") == rule.count("|") == rows[0].count("|")
     assert "Depth check" not in summary_text({"main": main})
+
+
+def test_the_final_summary_file_holds_the_table_and_the_sentences(tmp_path):
+    main = _report({"reach": [True, False], "push": [True, True]})
+    path = write_final_summary(tmp_path, {"main": main, "blank": _report({"reach": [False], "push": [True]})})
+    text = path.read_text()
+    assert path == tmp_path / "final" / "summary.md"
+    assert text.startswith("| task | success, chunk (2 ep.)") and "reach 1/1 -> 0/1, push 1/1 -> 1/1" in text
+    assert write_final_summary(tmp_path / "other", {}) is None  # nothing evaluated yet: no file
+
+
+def test_the_exported_cards_fields_carry_the_runs_command_numbers_limitations_and_note(tmp_path):
+    from spatialvla.sim.tasks import task_instruction
+
+    meta = tmp_path / "data" / "meta"
+    meta.mkdir(parents=True)
+    (meta / "collect.json").write_text(json.dumps({"seconds": 60.0, "frames": 10, "action_noise_m": 0.003}))
+    run = {"execution": "chunk", "blank_image": False, "seed": 0}
+    final = {
+        "main": {**_report({"reach": [True, True, False], "push": [False, False, True]}), **run},
+        "blank": {**_report({"reach": [False], "push": [False]}), **run, "blank_image": True},
+    }
+    fields = card_fields(tmp_path, final, {"collect_s": 60.0, "frames": 10}, "CMD --x", "Training: t.",
+                         limitations=["Push misses the puck."], note="Release note.")  # fmt: skip
+    assert fields["results"] == results_record(final)
+    assert fields["results"]["main"]["tasks"]["reach"] == {
+        "success_rate": 2 / 3, "ci95": [0.0, 1.0], "episodes": 3, "successes": 2, "mean_steps_to_success": 50.0,
+    }  # fmt: skip
+    assert fields["results"]["blank"]["blank_image"] is True and "episode_success" not in str(
+        fields["results"]
+    )
+    assert fields["instruction"] == task_instruction("reach")
+    data = fields["training_data"]
+    assert "CMD --x" in data and "Training: t." in data and "3 mm/step" in data
+    assert "Checkpoint: the last one (no validation curve was run)." in data
+    assert "Push misses the puck." in fields["limitations"]
+    assert fields["provenance"] == "Release note."
+    assert "provenance" not in card_fields(tmp_path, final, {}, "CMD", "T.")
 
 
 def test_the_card_takes_only_the_final_reports_of_the_exported_policy(tmp_path, capsys):
@@ -300,7 +340,7 @@ def _options(*argv: str) -> dict:
 
 def test_the_reproduction_command_names_the_recipe_options_and_parses_back_to_them():
     assert reproduction_command(_options("--workdir", "elsewhere", "--eval-jobs", "1")) == (
-        "python -m spatialvla.examples.train_metaworld --workdir runs/metaworld"
+        "python -m recipes.metaworld --workdir runs/metaworld"
     )
     options = _options(
         "--seeds", "1", "2", "--ego3d-reso", "8", "--action-noise-m", "0.005", "--no-crop-augment", "--stages", "train"
@@ -360,7 +400,7 @@ def test_depth_dropout_reaches_pretrain_the_card_and_the_reproduction_command(tm
 def test_depth_dropout_tasks_reach_pretrain_as_instructions_and_the_card(tmp_path):
     """``--depth-dropout-tasks reach``: pretrain gets the dataset's instruction for reach (what the
     frames carry), the card and the reproduction command name the task; without a rate it is an error."""
-    from spatialvla.sim.metaworld_env import task_instruction
+    from spatialvla.sim.tasks import task_instruction
 
     argv = train_argv(
         tmp_path / "d", tmp_path / "o", 500, 0, TrainRecipe(depth_dropout=0.3, depth_dropout_tasks=("reach",))
@@ -390,8 +430,6 @@ def test_depth_dropout_tasks_reach_pretrain_as_instructions_and_the_card(tmp_pat
 
 def test_the_cards_usage_path_is_repository_relative_inside_the_repository(tmp_path):
     """The shipped card's snippet must name ``examples/metaworld_policy``, not the exporting machine's path."""
-    from spatialvla.examples.train_metaworld import DEFAULT_EXPORT
-
     assert card_path(DEFAULT_EXPORT) == "examples/metaworld_policy"
     assert card_path(tmp_path / "export") == str(tmp_path / "export")  # outside: the path as given
 
@@ -402,3 +440,60 @@ def test_a_missing_card_note_is_refused_before_any_stage_runs(tmp_path):
             ["--workdir", str(tmp_path / "w"), "--card-note", str(tmp_path / "nope.md"), "--stages", "export"]
         )
     assert not (tmp_path / "w").exists()  # refused at parse time: no work folder made
+
+
+@pytest.mark.parametrize(
+    "recipe, entry_point, option",
+    [
+        ("recipes.metaworld", "spatialvla.examples.train_metaworld", "--depth-dropout-tasks"),
+        ("recipes.ablation", "spatialvla.examples.ablation_study", "--adaptations"),
+    ],
+)
+def test_each_recipe_runs_as_a_module_of_the_clone_and_through_its_examples_entry_point(
+    tmp_path, recipe, entry_point, option
+):
+    """``python -m recipes.X`` from the clone's root, and the examples entry point from anywhere, give the
+    same command line."""
+    root = Path(__file__).resolve().parents[1]
+    helps = [
+        subprocess.run(
+            [sys.executable, "-m", module, "--help"], cwd=cwd, capture_output=True, text=True, check=True
+        ).stdout
+        for module, cwd in ((recipe, root), (entry_point, tmp_path))
+    ]
+    assert helps[0] == helps[1]
+    assert helps[0].startswith(f"usage: python -m {recipe} ") and option in helps[0]
+
+
+def test_checkpoint_folders_are_listed_by_step_and_other_names_are_refused(tmp_path):
+    from spatialvla.train.checkpoints import checkpoint_step, list_checkpoints
+
+    for name in ("checkpoint-1000", "checkpoint-200", "checkpoint-300-tmp", "runs"):
+        (tmp_path / name).mkdir()
+    (tmp_path / "checkpoint-50").write_text("a file, not a folder")
+    assert [p.name for p in list_checkpoints(tmp_path)] == ["checkpoint-200", "checkpoint-1000"]
+    assert list_checkpoints(tmp_path / "missing") == []
+    assert checkpoint_step(tmp_path / "checkpoint-1000") == 1000
+    with pytest.raises(ValueError, match="checkpoint-300-tmp is not a checkpoint-N folder"):
+        checkpoint_step(tmp_path / "checkpoint-300-tmp")
+
+
+def test_card_limitations_are_one_per_line_and_a_missing_file_is_refused_at_parse_time(tmp_path):
+    from recipes.metaworld.cli import read_limitations
+
+    path = tmp_path / "limits.md"
+    path.write_text("- Push misses the puck.\n\nReach passes near the goal.\n")
+    assert read_limitations(str(path)) == ["Push misses the puck.", "Reach passes near the goal."]
+    assert read_limitations(None) == []
+    with pytest.raises(SystemExit):
+        main(
+            [
+                "--workdir",
+                str(tmp_path / "w"),
+                "--card-limitations",
+                str(tmp_path / "nope"),
+                "--stages",
+                "export",
+            ]
+        )
+    assert not (tmp_path / "w").exists()

@@ -240,11 +240,11 @@ def test_zoedepth_presets_come_from_one_helper():
 
 @pytest.fixture(scope="module")
 def processor():
-    from spatialvla import SpatialActionTokenizer
     from spatialvla.examples import random_model_demo as demo
     from spatialvla.tiny_tokenizer import build_tiny_processor
+    from spatialvla.train.grids import gaussian_grids
 
-    grids = SpatialActionTokenizer.from_gaussians(demo.DEMO_GAUSSIANS, num_bins=demo.DEMO_NUM_BINS)
+    grids = gaussian_grids(demo.DEMO_GAUSSIANS, num_bins=demo.DEMO_NUM_BINS)
     return build_tiny_processor(grids, demo.DEMO_STATISTICS, words=demo.DEMO_WORDS)
 
 

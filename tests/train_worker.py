@@ -79,7 +79,9 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--digest_dir", default=None)
     opts = ap.parse_args(own)
 
-    from spatialvla.train.common import DataArguments, ModelArguments, end_processes, resolve_resume
+    from spatialvla.train.arguments import DataArguments, ModelArguments
+    from spatialvla.train.checkpoints import resolve_resume
+    from spatialvla.train.trainer import end_processes
 
     if opts.mode == "pretrain":
         from spatialvla.train import pretrain as script_mod

@@ -66,8 +66,9 @@ from transformers import (
 
 from ..action_tokenizer import SpatialActionTokenizer
 from ..configuration_spatialvla import SpatialVLAConfig
+from ..conventions import ACTION_TOKEN_FORMAT, IMAGE_TOKEN
 from ..modeling_spatialvla import SpatialVLAForConditionalGeneration
-from ..processing_spatialvla import ACTION_TOKEN_FORMAT, IMAGE_TOKEN, SpatialVLAProcessor
+from ..processing_spatialvla import SpatialVLAProcessor
 
 __all__ = ["spatialvla_from_paligemma", "load_base_tokenizer", "add_action_tokens", "new_row_values"]
 
@@ -214,7 +215,7 @@ def spatialvla_from_paligemma(
     decoder = {
         k: v for k, v in pg.model.language_model.state_dict().items() if not k.startswith("embed_tokens.")
     }
-    missing, unexpected = model.language_model.model.load_state_dict(decoder, strict=False)
+    missing, unexpected = model.model.language_model.load_state_dict(decoder, strict=False)
     if unexpected or set(missing) != {"embed_tokens.weight"}:
         raise RuntimeError(f"decoder weights do not match: missing {missing}, unexpected {unexpected}")
     gen = torch.Generator().manual_seed(seed)

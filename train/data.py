@@ -43,27 +43,35 @@ import numpy as np
 import torch
 from PIL import Image
 
-from ..ego3d import median_depth_plane, random_resized_crop_intrinsics, scale_intrinsics, validate_intrinsics
+from ..conventions import ACTION_DIM, ACTION_DIM_NAMES
+from ..ego3d import (
+    intrinsics_valid,
+    median_depth_plane,
+    random_resized_crop_intrinsics,
+    scale_intrinsics,
+    validate_intrinsics,
+)
+from ..lerobot_io import LeRobotDataset
+from ..lerobot_io.layout import NUMERIC_DTYPES
 from ..validation import check_statistics, describe, positive_int
-from .lerobot_dataset import LeRobotDataset
 from .stats import compute_statistics, normalize_actions
 
 _VISUAL = ("video", "image")
-_NUMERIC = ("float32", "float64", "int64", "int32", "int16", "uint8", "uint16", "bool")
+_NUMERIC = NUMERIC_DTYPES
 
 
 # ---------------------------------------------------------------------------------------------- intrinsics
 def crop_resize_intrinsics(
-    K: np.ndarray, box_xywh: tuple[int, int, int, int], out_hw: tuple[int, int]
+    K: np.ndarray, box: tuple[int, int, int, int], out_hw: tuple[int, int]
 ) -> np.ndarray:
-    """K (3,3) of an image cropped to ``box_xywh`` = (x0, y0, w, h) pixels and resized to ``out_hw``.
+    """K (3,3) of an image cropped to ``box`` = (top, left, height, width) pixels (``conventions.CROP_BOX_ORDER``)
+    and resized to ``out_hw``.
 
     Delegates to ``ego3d.random_resized_crop_intrinsics`` (continuous pixel convention: a crop shifts the
     principal point, a resize scales rows 0 and 1), which matches PIL's box resampling used here.
     """
-    x0, y0, w, h = box_xywh
     K = np.asarray(K, dtype=np.float32)
-    return np.asarray(random_resized_crop_intrinsics(K, (y0, x0, h, w), out_hw), dtype=np.float32)
+    return np.asarray(random_resized_crop_intrinsics(K, tuple(box), out_hw), dtype=np.float32)
 
 
 def fixed_intrinsic(spec: Any, image_hw: tuple[int, int], key: str | None = None) -> np.ndarray:
@@ -147,28 +155,29 @@ class AugmentConfig:
 def sample_crop_box(
     rng: np.random.Generator, image_hw: tuple[int, int], scale: float, ratio: float
 ) -> tuple[int, int, int, int]:
-    """Random crop (x0, y0, w, h) pixels with area ``scale * H * W`` and aspect ``ratio`` (x the image's)."""
+    """Random crop (top, left, height, width) pixels with area ``scale * H * W`` and aspect ``ratio`` (x the
+    image's)."""
     h_img, w_img = image_hw
     area = scale * h_img * w_img
     aspect = ratio * w_img / h_img
     w = min(w_img, max(1, int(round(math.sqrt(area * aspect)))))
     h = min(h_img, max(1, int(round(math.sqrt(area / aspect)))))
-    x0 = int(rng.integers(0, w_img - w + 1))
-    y0 = int(rng.integers(0, h_img - h + 1))
-    return x0, y0, w, h
+    left = int(rng.integers(0, w_img - w + 1))
+    top = int(rng.integers(0, h_img - h + 1))
+    return top, left, h, w
 
 
-def resized_crop(array: np.ndarray, box_xywh: tuple[int, int, int, int], nearest: bool = False) -> np.ndarray:
-    """Crop ``box_xywh`` of an (H,W,3) uint8 image (bilinear) or an (H,W) float32 map (nearest, so depth
-    edges are not blended) and resize back to (H, W)."""
-    x0, y0, w, h = box_xywh
+def resized_crop(array: np.ndarray, box: tuple[int, int, int, int], nearest: bool = False) -> np.ndarray:
+    """Crop ``box`` = (top, left, height, width) pixels of an (H,W,3) uint8 image (bilinear) or an (H,W) float32
+    map (nearest, so depth edges are not blended) and resize back to (H, W)."""
+    top, left, h, w = box
     h_img, w_img = array.shape[:2]
     if array.ndim == 2:
         img = Image.fromarray(np.ascontiguousarray(array, dtype=np.float32), mode="F")
     else:
         img = Image.fromarray(np.ascontiguousarray(array))
     resample = Image.Resampling.NEAREST if nearest else Image.Resampling.BILINEAR
-    out = img.resize((w_img, h_img), resample=resample, box=(x0, y0, x0 + w, y0 + h))
+    out = img.resize((w_img, h_img), resample=resample, box=(left, top, left + w, top + h))
     return np.array(out, dtype=array.dtype)
 
 
@@ -332,10 +341,10 @@ class SpatialVLAFrameDataset(torch.utils.data.Dataset):
         ds._check_key(image_key, kinds=_VISUAL, what="image_key")
         ds._check_key(action_key, kinds=_NUMERIC, what="action_key")
         shape = list(features[action_key]["shape"])
-        if shape != [7]:
+        if shape != [ACTION_DIM]:
             raise ValueError(
-                f"action_key {action_key!r} has shape {shape}; SpatialVLA needs 7-D actions "
-                "(x, y, z, roll, pitch, yaw, gripper)"
+                f"action_key {action_key!r} has shape {shape}; SpatialVLA needs {ACTION_DIM}-D actions "
+                f"({', '.join(ACTION_DIM_NAMES)})"
             )
         if depth_key is not None:
             ds._check_key(depth_key, kinds=_NUMERIC, what="depth_key")
@@ -356,13 +365,7 @@ class SpatialVLAFrameDataset(torch.utils.data.Dataset):
     def _check_intrinsic_column(self, key: str, image_hw: tuple[int, int]) -> None:
         """Every frame's K valid (vectorised); the error names the first bad frame's file, episode, frame."""
         K = np.asarray(self.ds.column(key), dtype=np.float64).reshape(-1, 3, 3)
-        ok = (
-            np.isfinite(K).all(axis=(1, 2))
-            & (K[:, 0, 0] > 0)
-            & (K[:, 1, 1] > 0)
-            & (np.abs(K[:, 1, 0]) <= 1e-6 * np.maximum(np.abs(K[:, 1, 1]), 1.0))
-            & (np.abs(K[:, 2] - [0.0, 0.0, 1.0]).max(axis=1) <= 1e-6)
-        )
+        ok = intrinsics_valid(K)  # the one pinhole rule (ego3d)
         if not ok.all():
             first = int(np.argmax(~ok))
             try:

@@ -38,10 +38,10 @@ from typing import Any
 
 import numpy as np
 
+from ..conventions import ACTION_DIM_NAMES
 from ..ego3d import validate_intrinsics
+from ..lerobot_io import LeRobotWriter, depth_to_mm, write_synthetic_dataset
 from ..validation import check_finite
-from .lerobot_dataset import LeRobotWriter, depth_to_mm, write_synthetic_dataset
-from .stats import ACTION_DIM_NAMES
 
 __all__ = ["convert_npz_folder", "dataset_info", "load_npz_episode", "main"]
 
@@ -141,7 +141,7 @@ def _features(first: dict[str, Any]) -> dict[str, dict]:
         "action": {
             "dtype": "float32",
             "shape": [7],
-            "names": ["x", "y", "z", "roll", "pitch", "yaw", "gripper"],
+            "names": list(ACTION_DIM_NAMES),
         },
     }
     if "depth_mm" in first:

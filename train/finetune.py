@@ -7,7 +7,7 @@ LoRA (peft, r=32, alpha=32 by default) goes on every ``nn.Linear`` of the SigLIP
 the Gemma2 decoder and the Ego3D MLP, never on the frozen depth model nor the output head; the
 action-token table ``spatial_embed_tokens`` is trained in full (``modules_to_save``). ``--adapt_grids``
 re-fits the grids on the new data (``min_sigma`` 0 by default) and re-initialises the input *and* output
-action-token rows by trilinear interpolation from the old grids (DESIGN.md section 5); the new statistics are added
+action-token rows by trilinear interpolation from the old grids (docs/DESIGN.md section 5); the new statistics are added
 to the processor under the dataset key.
 
 A LoRA output folder is self-describing: ``adapter_config.json`` names the base checkpoint by its absolute
@@ -26,26 +26,24 @@ from pathlib import Path
 
 from transformers import TrainingArguments, set_seed
 
-from .common import (
-    DataArguments,
+from .arguments import DataArguments, parse_training_cli
+from .builders import (
     build_frame_datasets,
     build_train_dataset,
     fit_grids,
     load_grids_file,
     load_model_and_processor,
-    make_trainer,
-    parse_training_cli,
     pooled_actions_norm,
     register_datasets,
     set_processor_grids,
-    train_and_save,
 )
+from .trainer import make_trainer, train_and_save
 
 # Regex over module names: every Linear of these parts (peft matches it against the full name).
 LORA_TARGET_REGEX = (
-    r"^(vision_tower\..*\.(q_proj|k_proj|v_proj|out_proj|fc1|fc2)"
+    r"^model\.(vision_tower\..*\.(q_proj|k_proj|v_proj|out_proj|fc1|fc2)"
     r"|multi_modal_projector\.linear"
-    r"|language_model\.model\..*\.(q_proj|k_proj|v_proj|o_proj|gate_proj|up_proj|down_proj)"
+    r"|language_model\..*\.(q_proj|k_proj|v_proj|o_proj|gate_proj|up_proj|down_proj)"
     r"|position_embedding_3d\.position_embedding_head\.(0|3))$"
 )
 
@@ -62,7 +60,9 @@ class FinetuneArguments:
     )
     lora_alpha: int = field(default=32, metadata={"help": "LoRA scaling alpha (update scale alpha / r)"})
     lora_dropout: float = field(default=0.0, metadata={"help": "dropout on the LoRA branch"})
-    adapt_grids: bool = field(default=False, metadata={"help": "spatial embedding adaptation (DESIGN.md section 5)"})
+    adapt_grids: bool = field(
+        default=False, metadata={"help": "spatial embedding adaptation (docs/DESIGN.md section 5)"}
+    )
     min_sigma: float = field(default=0.0, metadata={"help": "sigma floor of the re-fitted grids"})
     grids: str | None = field(
         default=None,

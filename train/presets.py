@@ -9,7 +9,7 @@ tokens per step. Only widths, depths and the image / patch size change.
   96 / 128, 4 + 4 layers, 512 translation cells).
 
 Both keep the released Ego3D sub-patch resolution (``ego3d_patch_reso`` 2: 2 x 2 block-mean depths per
-patch); ``pretrain --ego3d_patch_reso`` overrides it for a new model (docs/METAWORLD_RUNS.md: the
+patch); ``pretrain --ego3d_patch_reso`` overrides it for a new model (docs/RESULTS.md: the
 r = 8 run, where finer blocks did not lift reach).
 """
 
@@ -30,7 +30,7 @@ class ModelPreset:
     vision_layers: int
     text_hidden_size: int
     text_layers: int
-    #: grid sizes (``SpatialActionTokenizer.from_gaussians(num_bins=...)``)
+    #: grid sizes (``train.grids.gaussian_grids(num_bins=...)``)
     num_bins: dict = field(default_factory=dict)
     #: Ego3D sub-patch resolution r: each patch is back-projected at r x r block-mean depths
     #: (``patch_size / r`` pixels per block; the released model's r is 2)

@@ -3,7 +3,7 @@
     python -m spatialvla.train.pretrain --tiny --dataset bridge=/data/bridge_lerobot \
         --output_dir runs/tiny --max_steps 300 --per_device_train_batch_size 8 --learning_rate 1e-3
 
-Recipe (DESIGN.md section 9 / paper): frozen text embeddings and depth model, grids from Gaussians fitted on the
+Recipe (docs/DESIGN.md section 9 / paper): frozen text embeddings and depth model, grids from Gaussians fitted on the
 normalised data with ``min_sigma`` 0.5, the dataset mixture, AdamW, linear schedule. Every checkpoint
 folder holds the model *and* the processor (statistics, bin policy, intrinsics), loads through
 ``AutoModel`` / ``AutoProcessor`` with ``trust_remote_code=True`` and resumes with
@@ -21,22 +21,19 @@ from collections.abc import Sequence
 
 from transformers import TrainingArguments, set_seed
 
-from .common import (
-    DataArguments,
-    ModelArguments,
+from .arguments import DataArguments, ModelArguments, parse_training_cli
+from .builders import (
     build_frame_datasets,
     build_train_dataset,
     load_grids_file,
     load_model_and_processor,
-    make_trainer,
-    parse_training_cli,
     pooled_actions_norm,
     register_datasets,
     run_action_tokenizer,
     tiny_model_and_processor,
-    train_and_save,
 )
 from .presets import get_preset
+from .trainer import make_trainer, train_and_save
 
 
 def build(model_args: ModelArguments, data_args: DataArguments, training_args: TrainingArguments):
@@ -101,7 +98,8 @@ def build(model_args: ModelArguments, data_args: DataArguments, training_args: T
         register_datasets(processor, frames)
     elif model_args.model:
         model, processor = load_model_and_processor(model_args.model)
-        if model_args.refit_grids or model_args.grids:  # new grids: re-grid the trained rows too (DESIGN.md section 5)
+        # new grids: re-grid the trained rows too (docs/DESIGN.md section 5)
+        if model_args.refit_grids or model_args.grids:
             from .finetune import adapt_action_grids
 
             new = load_grids_file(model_args.grids) if model_args.grids else None

@@ -5,7 +5,7 @@ CLI::
     spatialvla-stats DATASET --out DIR [--key NAME] [--action-key action] [--proprio-key KEY]
 
 writes ``DIR/statistics.json`` ({key: statistics}), ``DIR/gaussians.json`` (x,y,z,theta,phi,r,roll,pitch,
-yaw -> {mu, sigma}, fitted on the normalised actions by ``SpatialActionTokenizer.fit_gaussians``) and
+yaw -> {mu, sigma}, fitted on the normalised actions by ``spatialvla.train.grids.fit_gaussians``) and
 ``DIR/action_distributions.png`` (histograms of the normalised actions with the fitted Gaussians).
 """
 
@@ -20,17 +20,12 @@ from typing import Any
 
 import numpy as np
 
-from ..validation import check_finite, check_statistics
-from .lerobot_dataset import LeRobotDataset, array_stats
+from ..conventions import ACTION_DIM_NAMES, default_action_mask
+from ..lerobot_io import LeRobotDataset, array_stats
+from ..normalization import normalize_actions  # the one implementation (the processor uses it too)
 
-ACTION_DIM_NAMES = ("x", "y", "z", "roll", "pitch", "yaw", "gripper")
 STAT_NAMES = ("mean", "std", "min", "max", "q01", "q99")
 _NUMERIC = ("float32", "float64", "int64", "int32", "int16", "uint8", "uint16", "bool")
-
-
-def default_action_mask(action_dim: int) -> list[bool]:
-    """Normalisation mask: every dim but the last (the gripper) is normalised."""
-    return [True] * (action_dim - 1) + [False]
 
 
 def array_statistics(values: np.ndarray) -> dict[str, list[float]]:
@@ -71,41 +66,17 @@ def compute_statistics(
     return out
 
 
-def normalize_actions(actions: np.ndarray, action_stats: Mapping[str, Any]) -> np.ndarray:
-    """DESIGN.md section 4 normalisation of raw actions (..., D) -> float32 (..., D).
-
-    Masked dims: a_n = 2 (a - q01) / (q99 - q01) - 1 clipped to [-1, 1] (a zero range maps to 0).
-    Unmasked dims (gripper): not normalised, binarised (>= 0.5 -> 1 else 0).
-    """
-    a = np.asarray(actions, dtype=np.float64)
-    if a.ndim == 0 or a.shape[-1] == 0:
-        raise ValueError(f"actions must be (..., D) with D >= 1, got shape {a.shape}")
-    if not isinstance(action_stats, Mapping) or not {"q01", "q99"} <= set(action_stats):
-        raise ValueError("action_stats must be the 'action' entry of the statistics: {'q01', 'q99', 'mask'}")
-    check_statistics("(given)", {"action": action_stats}, action_dim=a.shape[-1])
-    check_finite("actions", a, axis_names=("frame", "dimension") if a.ndim == 2 else None)
-    q01 = np.asarray(action_stats["q01"], dtype=np.float64)
-    q99 = np.asarray(action_stats["q99"], dtype=np.float64)
-    mask = np.asarray(action_stats.get("mask", default_action_mask(a.shape[-1])), dtype=bool)
-    span = q99 - q01
-    safe = np.where(span > 0, span, 1.0)
-    norm = np.where(span > 0, 2.0 * (a - q01) / safe - 1.0, 0.0)
-    norm = np.clip(norm, -1.0, 1.0)
-    grip = (a >= 0.5).astype(np.float64)
-    return np.where(mask, norm, grip).astype(np.float32)
-
-
 def fit_grid_gaussians(actions_raw: np.ndarray, stats: Mapping[str, Any]) -> dict[str, dict[str, float]]:
     """Normalise raw actions (N, 7) with ``stats`` (released format or its "action" entry) and fit the
-    grid Gaussians with ``SpatialActionTokenizer.fit_gaussians`` (polar conversion happens there)."""
-    from ..action_tokenizer import SpatialActionTokenizer
+    grid Gaussians with :func:`~spatialvla.train.grids.fit_gaussians` (polar conversion happens there)."""
+    from .grids import fit_gaussians  # imports torch (the action tokenizer): only when fitting
 
     action_stats = stats["action"] if "action" in stats else stats
     actions_raw = np.asarray(actions_raw)
     if actions_raw.shape[-1] != 7:
         raise ValueError(f"grid Gaussians need 7-D actions (xyz, rpy, gripper), got {actions_raw.shape}")
     actions_norm = normalize_actions(actions_raw.reshape(-1, 7), action_stats)
-    gs = SpatialActionTokenizer.fit_gaussians(actions_norm)
+    gs = fit_gaussians(actions_norm)
     return {k: {"mu": float(v["mu"]), "sigma": float(v["sigma"])} for k, v in gs.items()}
 
 

@@ -11,6 +11,10 @@ A resumed run retraces the uninterrupted one bit for bit, augmentation included:
 sets the training dataset's augmentation epoch at every epoch start. (On resume in one process the
 Trainer iterates a batch-skipping dataloader whose ``set_epoch`` reaches the sampler but not the dataset,
 so without it the rest of the interrupted epoch would be augmented with epoch 0's draws.)
+
+``make_trainer`` builds it the way every training script does (our collator, the processor saved into
+every checkpoint) and ``train_and_save`` runs it, resuming per ``--resume_from_checkpoint``
+(``train/checkpoints.py``), and writes the final model + processor folder.
 """
 
 from __future__ import annotations
@@ -19,23 +23,29 @@ import math
 from pathlib import Path
 
 import torch
-from transformers import Trainer, TrainerCallback
+from transformers import PreTrainedModel, Trainer, TrainerCallback, TrainingArguments
 from transformers.trainer_utils import get_last_checkpoint
+
+from ..conventions import IGNORE_INDEX
+from .arguments import finalize_training_args
+from .checkpoints import resolve_resume
+from .collator import SpatialVLACollator
 
 __all__ = [
     "DatasetEpochCallback",
     "NonFiniteLossError",
+    "RunArgumentsCallback",
     "SpatialVLATrainer",
     "action_token_metrics",
     "check_epoch_reaches_workers",
+    "end_processes",
+    "make_trainer",
+    "train_and_save",
 ]
 
 
 class NonFiniteLossError(FloatingPointError):
     """The training loss was NaN or inf: training stopped before that optimizer step."""
-
-
-IGNORE_INDEX = -100
 
 
 def action_token_metrics(logits_sup: torch.Tensor, labels: torch.Tensor, processor) -> torch.Tensor:
@@ -143,6 +153,23 @@ class SpatialVLATrainer(Trainer):
             return MixtureSampler(dataset, rank=0, world_size=1)
         return super()._get_train_sampler(dataset)
 
+    def _load_from_checkpoint(self, resume_from_checkpoint: str, model=None) -> None:
+        """Resume the weights of a full checkpoint through ``from_pretrained``, every tensor checked.
+
+        A checkpoint folder carries the released weight names (docs/DESIGN.md section 8), which
+        ``from_pretrained`` renames to the module tree; the Trainer's own resume reads the file with a
+        plain non-strict ``load_state_dict``, which would load none of them and train on from the new
+        run's initial weights without an error. A LoRA checkpoint (adapter files only) resumes as the
+        Trainer does."""
+        target = self.model if model is None else model
+        folder = Path(resume_from_checkpoint)
+        full = (folder / "model.safetensors").is_file() or (folder / "model.safetensors.index.json").is_file()
+        if not full or not isinstance(target, PreTrainedModel):
+            return super()._load_from_checkpoint(resume_from_checkpoint, model)
+        dtype = next(target.parameters()).dtype
+        saved = type(target).from_pretrained(folder, config=target.config, dtype=dtype)
+        target.load_state_dict(saved.state_dict(), strict=True)  # a missing or extra tensor raises
+
     def training_step(self, model, inputs, num_items_in_batch=None):
         """``Trainer.training_step``, then stop on a NaN / inf loss (before the optimizer step)."""
         loss = super().training_step(model, inputs, num_items_in_batch)
@@ -185,3 +212,49 @@ class SpatialVLATrainer(Trainer):
                 logs[f"{prefix}action_l1"] = total[2] / total[3]
             self._metric_sums[phase] = None
         super().log(logs, start_time)
+
+
+class RunArgumentsCallback(TrainerCallback):
+    """Resuming restores the checkpoint's logging / eval / save intervals into the Trainer's state; this
+    re-applies the command line's, so a resumed run logs and saves as it is told."""
+
+    def on_train_begin(self, args, state, control, **kwargs):
+        state.compute_steps(args, state.max_steps)
+
+
+def make_trainer(
+    model, processor, train_dataset, training_args: TrainingArguments, **kwargs
+) -> SpatialVLATrainer:
+    """``SpatialVLATrainer`` with our collator; the processor is saved into every checkpoint."""
+    record = bool(kwargs.pop("record_sample_index", False))
+    return SpatialVLATrainer(
+        model=model,
+        args=finalize_training_args(training_args),
+        data_collator=SpatialVLACollator(processor, keep_index=True),
+        train_dataset=train_dataset,
+        processing_class=processor,
+        record_sample_index=record,
+        callbacks=[RunArgumentsCallback(), *kwargs.pop("callbacks", [])],
+        **kwargs,
+    )
+
+
+def train_and_save(trainer, processor, training_args: TrainingArguments) -> None:
+    """Train (resuming per ``--resume_from_checkpoint``), then write the final model + processor folder."""
+    result = trainer.train(resume_from_checkpoint=resolve_resume(training_args))
+    trainer.save_model(training_args.output_dir)
+    trainer.save_metrics("train", result.metrics)  # train_results.json: runtime, samples/s, final loss
+    if trainer.is_world_process_zero():
+        processor.save_pretrained(training_args.output_dir)
+    end_processes(trainer)
+
+
+def end_processes(trainer) -> None:
+    """Wait for every rank, then tear the process group down (accelerate's ``end_training``).
+
+    A gloo group left to interpreter exit can abort a rank that has finished its work ("terminate called
+    without an active exception", SIGABRT), which the launcher reports as a failed run. A single-process
+    run has no group and this only finishes the (absent) trackers.
+    """
+    trainer.accelerator.wait_for_everyone()
+    trainer.accelerator.end_training()

@@ -1,10 +1,12 @@
 """Action tokenizers for SpatialVLA: adaptive Gaussian action grids and a linear baseline.
 
-This is a ``trust_remote_code`` Hub file: it imports only the standard library, numpy, scipy and
-torch, so it can be copied into a checkpoint folder next to the model files.
+This is a ``trust_remote_code`` Hub file: it imports only the standard library, numpy, torch and (relatively)
+``conventions`` and ``token_layout``, so it can be copied into a checkpoint folder next to the model files.
+It holds what inference needs (a checkpoint's edges are loaded, never recomputed); fitting grids to data
+lives in ``spatialvla.train.grids``.
 
-Conventions (SPEC section 4)
-----------------------------
+Conventions (docs/DESIGN.md section 4)
+--------------------------------------
 * ``actions_norm`` are normalised actions ``(..., 7)`` = ``(x, y, z, roll, pitch, yaw, gripper)``.
   Every component is **clipped to [-1, 1]** before tokenisation (so values beyond the range land in
   the border bins); NaN/inf raise ``ValueError`` naming the offending rows.
@@ -20,10 +22,8 @@ Conventions (SPEC section 4)
   to [-1, 1]); gripper close -> 0, open -> 1. An index outside its slot's range raises
   ``ValueError`` (``on_invalid="raise"``) or is clamped into that slot's range (``"clip"``, the
   authors' lenient rule: e.g. any id below the rotation block decodes as the first rotation cell).
-* Edges: ``ppf(linspace(cdf(lo), cdf(hi), M+1))`` of N(mu, max(sigma, min_sigma)), clipped to
-  [lo, hi] (bit-equal to the authors). A Gaussian with sigma below ``1e-6 * (hi - lo)`` (e.g. a
-  zero-variance dimension of a robot with fixed orientation) has no usable shape: that variable
-  gets uniform edges and a ``RuntimeWarning``; so does a Gaussian with no usable mass in the range.
+* Edges: strictly increasing per variable, from the checkpoint's ``bin_policy`` (how Gaussian and
+  quantile edges are fitted: ``spatialvla.train.grids``).
 * Spatial embedding adaptation (:meth:`SpatialActionTokenizer.adapt_embeddings`): separable
   trilinear interpolation over the old cell centroids (normalised to [0, 1] per axis, range ends as
   replicate-padded extra nodes), in token-layout order, for input embeddings and lm_head rows alike.
@@ -33,14 +33,15 @@ from __future__ import annotations
 
 import json
 import math
-import warnings
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from collections.abc import Mapping
 from functools import partial
 from typing import Any
 
 import numpy as np
 import torch
+
+from .conventions import GRIPPER_INDEX, GRIPPER_OPEN_THRESHOLD, ROTATION_NAMES, TRANSLATION_NAMES
+from .token_layout import GRID_SLOT_NAMES, LINEAR_SLOT_NAMES, ActionTokenLayout, check_slot_offsets
 
 __all__ = [
     "DEFAULT_NUM_BINS",
@@ -48,12 +49,14 @@ __all__ = [
     "GRID_SLOT_NAMES",
     "LINEAR_SLOT_NAMES",
     "VARIABLE_RANGES",
-    "ActionTokenLayout",
     "LinearActionTokenizer",
     "SpatialActionTokenizer",
     "build_action_tokenizer",
-    "gaussian_edges",
+    "clipped_actions",
+    "is_strictly_increasing",
+    "parse_num_bins",
     "polar_to_xyz",
+    "uniform_edges",
     "xyz_to_polar",
 ]
 
@@ -71,11 +74,9 @@ VARIABLE_RANGES: dict[str, tuple[float, float]] = {
     "yaw": (-1.0, 1.0),
 }
 SPHERICAL_NAMES = ("theta", "phi", "r")
-CARTESIAN_NAMES = ("x", "y", "z")
-ROTATION_NAMES = ("roll", "pitch", "yaw")
-GS_KEYS = ("x", "y", "z", "theta", "phi", "r", "roll", "pitch", "yaw")
+CARTESIAN_NAMES = TRANSLATION_NAMES
 
-#: the released resolution (SPEC section 4): 16*32*8 + 16*16*16 + 2 = 8194 tokens
+#: the released resolution (DESIGN.md section 4): 16*32*8 + 16*16*16 + 2 = 8194 tokens
 DEFAULT_NUM_BINS: dict[str, Any] = {
     "translation": {"theta_bins": 16, "phi_bins": 32, "r_bins": 8},
     "rotation": {"roll_bins": 16, "pitch_bins": 16, "yaw_bins": 16},
@@ -86,13 +87,6 @@ DEFAULT_NUM_BINS: dict[str, Any] = {
 #: how the edges of :class:`SpatialActionTokenizer` grids were made (``action_config["distribution"]``)
 GRID_DISTRIBUTIONS = ("gaussian", "uniform", "quantile")
 
-#: slot names of the adaptive grids (3 tokens per step) and of the linear baseline (7 tokens per step)
-GRID_SLOT_NAMES = ("translation", "rotation", "gripper")
-LINEAR_SLOT_NAMES = ("x", "y", "z", "roll", "pitch", "yaw", "gripper")
-
-#: a Gaussian whose effective sigma is below this fraction of the range width is degenerate
-DEGENERATE_SIGMA_FRACTION = 1e-6
-
 
 # ----------------------------------------------------------------------------------------------
 # small helpers
@@ -101,7 +95,7 @@ def _translation_names(use_spherical: bool) -> tuple[str, str, str]:
     return SPHERICAL_NAMES if use_spherical else CARTESIAN_NAMES
 
 
-def _parse_num_bins(num_bins: Mapping | None, use_spherical: bool) -> dict[str, int]:
+def parse_num_bins(num_bins: Mapping | None, use_spherical: bool) -> dict[str, int]:
     """``action_config["num_bins"]``-format dict -> ``{variable name: bins}`` (6 entries).
 
     Translation keys are taken in order (theta, phi, r) or (x, y, z); for ``use_spherical=False``
@@ -131,69 +125,14 @@ def _parse_num_bins(num_bins: Mapping | None, use_spherical: bool) -> dict[str, 
     return out
 
 
-def _uniform_edges(lo: float, hi: float, num_bins: int) -> np.ndarray:
+def uniform_edges(lo: float, hi: float, num_bins: int) -> np.ndarray:
+    """``num_bins + 1`` equally spaced float64 edges from ``lo`` to ``hi``."""
     return np.linspace(lo, hi, num_bins + 1)
 
 
-def _is_strictly_increasing(edges: np.ndarray) -> bool:
+def is_strictly_increasing(edges: np.ndarray) -> bool:
+    """True when every edge is finite and larger than the one before."""
     return bool(np.all(np.isfinite(edges)) and np.all(np.diff(edges) > 0))
-
-
-def gaussian_edges(mu: float, sigma: float, lo: float, hi: float, num_bins: int) -> np.ndarray:
-    """Equal-probability edges of N(mu, sigma) truncated to [lo, hi]; float64 ``(num_bins+1,)``.
-
-    ``edges = ppf(linspace(cdf(lo), cdf(hi), M+1))`` clipped to [lo, hi] (SPEC section 4, bit-equal to
-    the authors' scipy evaluation). Where that formula is ill-conditioned (mass in the far upper tail)
-    the mathematically identical survival-function form ``isf(linspace(sf(lo), sf(hi), M+1))`` is
-    used; if the Gaussian is degenerate (sigma below ``DEGENERATE_SIGMA_FRACTION * (hi - lo)``) or has
-    no usable mass in the range, uniform edges are returned with a ``RuntimeWarning``.
-    """
-    width = hi - lo
-    if not (np.isfinite(mu) and np.isfinite(sigma)):
-        raise ValueError(f"Gaussian parameters must be finite, got mu={mu}, sigma={sigma}")
-    if sigma < DEGENERATE_SIGMA_FRACTION * width:
-        warnings.warn(
-            f"degenerate Gaussian (mu={mu:.6g}, sigma={sigma:.3g}) on [{lo:.6g}, {hi:.6g}]: "
-            "using uniform edges for this variable",
-            RuntimeWarning,
-            stacklevel=3,
-        )
-        return _uniform_edges(lo, hi, num_bins)
-    try:  # scipy is needed to fit grids, not to load them: remote-code checkpoints must not require it
-        from scipy.stats import norm
-    except ImportError as err:
-        raise ImportError("Gaussian grids need scipy: pip install scipy") from err
-    dist = norm(loc=mu, scale=sigma)
-    edges = np.clip(dist.ppf(np.linspace(dist.cdf(lo), dist.cdf(hi), num_bins + 1)), lo, hi)
-    if _is_strictly_increasing(edges):
-        return edges
-    edges = np.clip(dist.isf(np.linspace(dist.sf(lo), dist.sf(hi), num_bins + 1)), lo, hi)
-    edges[0], edges[-1] = lo, hi
-    if _is_strictly_increasing(edges):
-        return edges
-    warnings.warn(
-        f"Gaussian (mu={mu:.6g}, sigma={sigma:.3g}) has no usable mass on [{lo:.6g}, {hi:.6g}] "
-        f"for {num_bins} bins: using uniform edges for this variable",
-        RuntimeWarning,
-        stacklevel=3,
-    )
-    return _uniform_edges(lo, hi, num_bins)
-
-
-def _quantile_edges(values: np.ndarray, lo: float, hi: float, num_bins: int, name: str) -> np.ndarray:
-    """Edges at the empirical k/M quantiles of ``values (N,)`` with the range ends as outer edges."""
-    inner = np.quantile(values, np.arange(1, num_bins) / num_bins) if num_bins > 1 else np.empty(0)
-    edges = np.concatenate([[lo], inner, [hi]])
-    if not _is_strictly_increasing(edges):
-        warnings.warn(
-            f"{name}: empirical quantiles are tied (degenerate data); blending 1e-3 of uniform edges "
-            "in to keep the edges strictly increasing",
-            RuntimeWarning,
-            stacklevel=3,
-        )
-        edges = (1.0 - 1e-3) * edges + 1e-3 * _uniform_edges(lo, hi, num_bins)
-        edges[0], edges[-1] = lo, hi
-    return edges
 
 
 class _EdgeLookup:
@@ -342,71 +281,6 @@ def _as_float64_actions(actions_norm: Any) -> np.ndarray:
     return actions.astype(np.float64, copy=False)
 
 
-def _check_index_dtype(indices: Any) -> None:
-    if _is_torch(indices):
-        if indices.dtype.is_floating_point or indices.dtype.is_complex or indices.dtype == torch.bool:
-            raise TypeError(f"indices must be an integer tensor, got {indices.dtype}")
-    elif not np.issubdtype(indices.dtype, np.integer):
-        raise TypeError(f"indices must be integers, got dtype {indices.dtype}")
-
-
-def _slot_bounds(slot_ranges: tuple[tuple[int, int], ...], like: Any) -> tuple[Any, Any]:
-    lows = [lo for lo, _ in slot_ranges]
-    highs = [hi - 1 for _, hi in slot_ranges]
-    if _is_torch(like):
-        return (
-            torch.tensor(lows, dtype=torch.int64, device=like.device),
-            torch.tensor(highs, dtype=torch.int64, device=like.device),
-        )
-    return np.asarray(lows, dtype=np.int64), np.asarray(highs, dtype=np.int64)
-
-
-def _validate_indices(indices: Any, slot_ranges: tuple[tuple[int, int], ...], on_invalid: str) -> Any:
-    """Check ``indices (..., S)`` against the per-slot ranges; returns int64 indices (clipped if asked).
-
-    ``on_invalid="raise"``: ``ValueError`` naming the positions; ``"clip"``: clamp every index into its
-    own slot's range (the authors' lenient rule, e.g. a rotation id below the rotation block becomes
-    the first rotation token, a gripper id above it becomes "open").
-    """
-    if on_invalid not in ("raise", "clip"):
-        raise ValueError(f"on_invalid must be 'raise' or 'clip', got {on_invalid!r}")
-    n_slots = len(slot_ranges)
-    if indices.shape[-1:] != (n_slots,):
-        raise ValueError(f"indices must have shape (..., {n_slots}), got {tuple(indices.shape)}")
-    _check_index_dtype(indices)
-    low, high = _slot_bounds(slot_ranges, indices)
-    flat = indices.reshape(-1, n_slots)
-    if _is_torch(indices):
-        indices = indices.to(torch.int64)
-        if on_invalid == "clip":
-            return torch.maximum(torch.minimum(indices, high), low)
-        if flat.shape[0] == 0:
-            return indices
-        col_min, col_max = torch.aminmax(flat, dim=0)  # one cheap reduction, then a single sync
-        if bool(((col_min >= low) & (col_max <= high)).all()):
-            return indices
-        invalid = (indices < low) | (indices > high)
-        raise ValueError(_invalid_message(invalid.cpu().numpy(), slot_ranges))
-    indices = indices.astype(np.int64, copy=False)
-    if on_invalid == "clip":
-        return np.clip(indices, low, high)
-    if flat.shape[0] == 0 or all(
-        flat[:, j].min() >= low[j] and flat[:, j].max() <= high[j] for j in range(n_slots)
-    ):  # per-column strided reductions: much faster than an axis-0 reduction over (N, 3)
-        return indices
-    invalid = (indices < low) | (indices > high)
-    raise ValueError(_invalid_message(invalid, slot_ranges))
-
-
-def _invalid_message(invalid: np.ndarray, slot_ranges: tuple[tuple[int, int], ...]) -> str:
-    where = [tuple(int(i) for i in row) for row in np.argwhere(invalid)[:20]]
-    more = f" (+{int(invalid.sum()) - 20} more)" if invalid.sum() > 20 else ""
-    return (
-        f"{int(invalid.sum())} index/indices outside their slot's range at positions {where}{more}; "
-        f"slot ranges (half-open) are {list(slot_ranges)}; pass on_invalid='clip' to clamp them"
-    )
-
-
 def _torch_table(
     cache: dict, name: str, table: np.ndarray, device: torch.device, dtype: torch.dtype
 ) -> torch.Tensor:
@@ -450,57 +324,14 @@ def _flat_index(indices: list[Any], dims: tuple[int, int, int], offset: int) -> 
 
 
 # ----------------------------------------------------------------------------------------------
-# spatial embedding adaptation
-# ----------------------------------------------------------------------------------------------
-def _normalised_centres(edges: np.ndarray, lo: float, hi: float) -> np.ndarray:
-    """Bin midpoints of ``edges (M+1,)`` mapped to [0, 1] by the variable range; ``(M,)``."""
-    return ((edges[1:] + edges[:-1]) / 2.0 - lo) / (hi - lo)
-
-
-def _interp_matrix(old_centres: np.ndarray, new_centres: np.ndarray) -> np.ndarray:
-    """1-D linear interpolation weights ``(M_new, M_old)`` (rows sum to 1).
-
-    Old values sit at ``old_centres`` (increasing, in [0, 1]); the range ends 0 and 1 are extra nodes
-    holding a copy of the nearest old value (replicate padding), so a query outside the old centres
-    gets the border value. Query points are ``new_centres`` in [0, 1].
-    """
-    n_old = len(old_centres)
-    nodes = np.concatenate([[0.0], old_centres, [1.0]])
-    owner = np.concatenate([[0], np.arange(n_old), [n_old - 1]])  # padded node -> old row
-    query = np.clip(new_centres, 0.0, 1.0)
-    right = np.clip(np.searchsorted(nodes, query, side="right"), 1, len(nodes) - 1)
-    left = right - 1
-    span = nodes[right] - nodes[left]
-    t = np.where(span > 0, (query - nodes[left]) / np.where(span > 0, span, 1.0), 0.0)
-    weights = np.zeros((len(new_centres), n_old), dtype=np.float64)
-    rows = np.arange(len(new_centres))
-    np.add.at(weights, (rows, owner[left]), 1.0 - t)
-    np.add.at(weights, (rows, owner[right]), t)
-    return weights
-
-
-def _apply_separable(
-    block: torch.Tensor, mats: list[torch.Tensor], dims_old: tuple[int, ...], out: torch.Tensor
-) -> torch.Tensor:
-    """Apply the 3 axis matrices ``(A', A), (B', B), (C', C)`` to ``block (A*B*C, E)`` laid out as
-    (A, B, C) row-major, writing ``(A'*B'*C', E)`` into ``out``. Three (batched) matmuls, no
-    permuting copies."""
-    a, b, c = dims_old
-    e = block.shape[-1]
-    grid = mats[0] @ block.reshape(a, b * c * e)  # (A', B*C*E)
-    grid = mats[1] @ grid.reshape(-1, b, c * e)  # (A', B', C*E)
-    torch.matmul(mats[2], grid.reshape(-1, c, e), out=out.view(-1, mats[2].shape[0], e))  # (A'*B', C', E)
-    return out
-
-
-# ----------------------------------------------------------------------------------------------
 # the spatial tokenizer
 # ----------------------------------------------------------------------------------------------
 class SpatialActionTokenizer:
     """Adaptive action grids: 3 tokens per step (translation cell, rotation cell, gripper).
 
-    Build with :meth:`from_gaussians`, :meth:`from_bin_policy`, :meth:`uniform`,
-    :meth:`from_quantiles` or :meth:`from_dict`; the constructor takes the edges directly.
+    Build with :meth:`from_bin_policy` (a checkpoint's edges), :meth:`uniform` or :meth:`from_dict`; the
+    constructor takes the edges directly. Fitting grids to data (Gaussian or quantile edges, scipy) is
+    training-time work: ``spatialvla.train.grids`` (``gaussian_grids``, ``quantile_grids``, ``fit_gaussians``).
 
     Args:
         edges: ``{variable: float64 (M+1,) strictly increasing edges}`` for the 3 translation
@@ -512,6 +343,8 @@ class SpatialActionTokenizer:
 
     tokens_per_step = 3
     slot_names = GRID_SLOT_NAMES
+    #: the value range [lo, hi] of every grid variable (normalised action space)
+    variable_ranges = VARIABLE_RANGES
 
     def __init__(self, edges: Mapping[str, Any], use_spherical: bool = True, distribution: str = "gaussian"):
         if distribution not in GRID_DISTRIBUTIONS:
@@ -525,7 +358,7 @@ class SpatialActionTokenizer:
             if name not in edges:
                 raise ValueError(f"missing edges for {name!r}; got {sorted(edges)}")
             e = np.asarray(edges[name], dtype=np.float64).reshape(-1)
-            if len(e) < 2 or not _is_strictly_increasing(e):
+            if len(e) < 2 or not is_strictly_increasing(e):
                 raise ValueError(f"edges for {name!r} must be >= 2 finite, strictly increasing values")
             self.edges[name] = e
         self.bins = {name: len(self.edges[name]) - 1 for name in self.variable_names}
@@ -537,28 +370,6 @@ class SpatialActionTokenizer:
         self._torch_cache: dict = {}
 
     # ------------------------------------------------------------------ constructors
-    @classmethod
-    def from_gaussians(
-        cls,
-        gaussians: Mapping[str, Mapping[str, float]],
-        num_bins: Mapping | None = None,
-        min_sigma: float = 0.0,
-        use_spherical: bool = True,
-    ) -> SpatialActionTokenizer:
-        """Equal-probability grids from a gs-format dict ``{name: {"mu", "sigma"}}``.
-
-        Effective sigma is ``max(sigma, min_sigma)`` (0.5 in the authors' pre-training, 0 in
-        fine-tuning). A degenerate variable (sigma ~ 0) gets uniform edges and a ``RuntimeWarning``.
-        """
-        bins = _parse_num_bins(num_bins, use_spherical)
-        edges = {}
-        for name, m in bins.items():
-            lo, hi = VARIABLE_RANGES[name]
-            g = gaussians[name]
-            sigma = max(float(g["sigma"]), float(min_sigma))
-            edges[name] = gaussian_edges(float(g["mu"]), sigma, lo, hi, m)
-        return cls(edges, use_spherical=use_spherical)
-
     @classmethod
     def from_bin_policy(
         cls,
@@ -577,7 +388,7 @@ class SpatialActionTokenizer:
         edges.update({n: rot[f"{n}_bins"] for n in ROTATION_NAMES})
         tok = cls(edges, use_spherical=use_spherical, distribution=distribution)
         if num_bins is not None:
-            expected = _parse_num_bins(num_bins, use_spherical)
+            expected = parse_num_bins(num_bins, use_spherical)
             if expected != tok.bins:
                 raise ValueError(f"bin_policy has bins {tok.bins} but num_bins says {expected}")
         return tok
@@ -585,63 +396,9 @@ class SpatialActionTokenizer:
     @classmethod
     def uniform(cls, num_bins: Mapping | None = None, use_spherical: bool = True) -> SpatialActionTokenizer:
         """Uniform edges on every variable's range."""
-        bins = _parse_num_bins(num_bins, use_spherical)
-        edges = {n: _uniform_edges(*VARIABLE_RANGES[n], m) for n, m in bins.items()}
+        bins = parse_num_bins(num_bins, use_spherical)
+        edges = {n: uniform_edges(*VARIABLE_RANGES[n], m) for n, m in bins.items()}
         return cls(edges, use_spherical=use_spherical, distribution="uniform")
-
-    @classmethod
-    def from_quantiles(
-        cls, actions_norm: Any, num_bins: Mapping | None = None, use_spherical: bool = True
-    ) -> SpatialActionTokenizer:
-        """Edges at the empirical quantiles of ``actions_norm (N, 7)`` (equal data mass per bin).
-
-        Data are clipped to [-1, 1] and polar-converted first; outer edges are the range ends.
-        """
-        bins = _parse_num_bins(num_bins, use_spherical)
-        values = cls._grid_variables(_clipped_actions(actions_norm).reshape(-1, 7), use_spherical)
-        edges = {n: _quantile_edges(values[n], *VARIABLE_RANGES[n], m, n) for n, m in bins.items()}
-        return cls(edges, use_spherical=use_spherical, distribution="quantile")
-
-    @staticmethod
-    def fit_gaussians(actions_norm: Any) -> dict[str, dict[str, float]]:
-        """Fit N(mu, sigma) (mean, population std) per variable on ``actions_norm (N, 7)``.
-
-        Returns the gs format: keys x, y, z, theta, phi, r, roll, pitch, yaw, each ``{mu, sigma}``.
-        Data are clipped to [-1, 1] first. Zero-variance variables keep ``sigma=0.0`` and raise a
-        ``RuntimeWarning``; :meth:`from_gaussians` then uses uniform edges for them.
-        """
-        actions = _clipped_actions(actions_norm).reshape(-1, 7)
-        if actions.shape[0] < 1:
-            raise ValueError("fit_gaussians needs at least one action")
-        values = SpatialActionTokenizer._grid_variables(actions, True)
-        values.update({n: actions[:, i] for i, n in enumerate(CARTESIAN_NAMES)})
-        out = {}
-        degenerate = []
-        for name in GS_KEYS:
-            v = values[name]
-            mu, sigma = float(np.mean(v)), float(np.std(v))
-            if sigma < DEGENERATE_SIGMA_FRACTION * (VARIABLE_RANGES[name][1] - VARIABLE_RANGES[name][0]):
-                degenerate.append(name)
-            out[name] = {"mu": mu, "sigma": sigma}
-        if degenerate:
-            warnings.warn(
-                f"fit_gaussians: zero-variance (degenerate) variables {degenerate}; their grids will "
-                "be uniform",
-                RuntimeWarning,
-                stacklevel=2,
-            )
-        return out
-
-    @staticmethod
-    def _grid_variables(actions: np.ndarray, use_spherical: bool) -> dict[str, np.ndarray]:
-        """Clipped float64 ``(..., 7)`` -> ``{variable: (...)}`` for the 6 grid variables."""
-        if use_spherical:
-            theta, phi, r = xyz_to_polar(actions[..., :3])
-            out = {"theta": theta, "phi": phi, "r": r}
-        else:
-            out = {n: actions[..., i] for i, n in enumerate(CARTESIAN_NAMES)}
-        out.update({n: actions[..., 3 + i] for i, n in enumerate(ROTATION_NAMES)})
-        return out
 
     # ------------------------------------------------------------------ properties
     @property
@@ -814,7 +571,7 @@ class SpatialActionTokenizer:
             idx_trans, idx_rot = self._lookup_trans.numpy(trans_values), self._lookup_rot.numpy(cols[3:6])
         out[:, 0] = _flat_index(list(idx_trans), self._dims_trans, 0)
         out[:, 1] = _flat_index(list(idx_rot), self._dims_rot, self.num_translation)
-        out[:, 2] = cols[6] >= 0.5
+        out[:, 2] = cols[GRIPPER_INDEX] >= GRIPPER_OPEN_THRESHOLD
         out[:, 2] += self.num_translation + self.num_rotation
 
     # ------------------------------------------------------------------ decode
@@ -828,7 +585,7 @@ class SpatialActionTokenizer:
         """
         if not _is_torch(indices):
             indices = np.asarray(indices)
-        indices = _validate_indices(indices, self.slot_ranges, on_invalid)
+        indices = check_slot_offsets(indices, self.slot_ranges, on_invalid)
         lead_shape = tuple(indices.shape[:-1])
         flat = indices.reshape(-1)
         n = flat.shape[0] // 3
@@ -849,59 +606,16 @@ class SpatialActionTokenizer:
             ]
         return out.reshape(*lead_shape, 7)
 
-    # ------------------------------------------------------------------ adaptation
-    def _interp_matrices(self, new: SpatialActionTokenizer, names: tuple[str, ...]) -> list[np.ndarray]:
-        mats = []
-        for n_old, n_new in zip(names, names):
-            lo, hi = VARIABLE_RANGES[n_old]
-            mats.append(
-                _interp_matrix(
-                    _normalised_centres(self.edges[n_old], lo, hi),
-                    _normalised_centres(new.edges[n_new], lo, hi),
-                )
-            )
-        return mats
-
     def adapt_embeddings(self, new_tokenizer: SpatialActionTokenizer, embeddings: Any) -> Any:
-        """Re-grid action-token rows ``(V_old, E)`` from this tokenizer's grids to ``new_tokenizer``'s.
+        """Re-grid action-token rows ``(V_old, E)`` from these grids to ``new_tokenizer``'s (spatial embedding
+        adaptation, docs/DESIGN.md section 5); see ``grid_adaptation.adapt_grid_embeddings``."""
+        from .grid_adaptation import adapt_grid_embeddings
 
-        Spatial embedding adaptation (SPEC section 5): for the translation and rotation 3-D grids the
-        new row of cell i is the trilinear interpolation, at the new cell's centroid, of the old rows
-        placed at the old centroids (coordinates normalised to [0, 1] per axis by the variable range,
-        replicate padding with the range ends as extra nodes), in token-layout index order; gripper rows
-        are copied. Works for the input embedding table and the lm_head rows alike. Float32 math;
-        returns ``(V_new, E)`` in the input's type, dtype and device.
-        """
-        if not isinstance(new_tokenizer, SpatialActionTokenizer):
-            raise TypeError("new_tokenizer must be a SpatialActionTokenizer")
-        if new_tokenizer.use_spherical != self.use_spherical:
-            raise ValueError("both tokenizers must use the same translation coordinates")
-        is_torch = _is_torch(embeddings)
-        table = embeddings if is_torch else torch.from_numpy(np.asarray(embeddings))
-        if table.ndim != 2 or table.shape[0] != self.vocab_size:
-            raise ValueError(
-                f"embeddings must be (vocab_size={self.vocab_size}, E), got {tuple(table.shape)}"
-            )
-        in_dtype = table.dtype
-        work = table.detach().to(torch.float32)
-        nt, nr = self.num_translation, self.num_rotation
-        nt_new, nr_new = new_tokenizer.num_translation, new_tokenizer.num_rotation
-        out = torch.empty((new_tokenizer.vocab_size, work.shape[1]), dtype=torch.float32, device=work.device)
-        for names, dims, rows, rows_new in (
-            (self.translation_names, self._dims_trans, slice(0, nt), slice(0, nt_new)),
-            (ROTATION_NAMES, self._dims_rot, slice(nt, nt + nr), slice(nt_new, nt_new + nr_new)),
-        ):
-            mats = [
-                torch.as_tensor(m, dtype=torch.float32, device=work.device)
-                for m in self._interp_matrices(new_tokenizer, names)
-            ]
-            _apply_separable(work[rows], mats, dims, out=out[rows_new])
-        out[nt_new + nr_new :] = work[nt + nr :]  # gripper rows copied
-        out = out.to(in_dtype)
-        return out if is_torch else out.numpy()
+        return adapt_grid_embeddings(self, new_tokenizer, embeddings)
 
 
-def _clipped_actions(actions_norm: Any) -> np.ndarray:
+def clipped_actions(actions_norm: Any) -> np.ndarray:
+    """Normalised actions ``(..., 7)`` (numpy or torch) -> float64 numpy clipped to [-1, 1]; NaN/inf raise."""
     if _is_torch(actions_norm):
         actions_norm = actions_norm.detach().cpu().numpy()
     actions = _as_float64_actions(actions_norm)
@@ -993,15 +707,15 @@ class LinearActionTokenizer:
         """int ``(..., 7)`` -> ``(..., 7)`` bin midpoints (gripper binarised), float64 by default."""
         if not _is_torch(indices):
             indices = np.asarray(indices)
-        indices = _validate_indices(indices, self.slot_ranges, on_invalid)
+        indices = check_slot_offsets(indices, self.slot_ranges, on_invalid)
         if _is_torch(indices):
             dtype = dtype or torch.float64
             centres = _torch_table(self._torch_cache, "centres", self._centres, indices.device, dtype)
             out = centres[indices]
-            grip = (out[..., 6:] >= 0.5).to(dtype)
-            return torch.cat([out[..., :6], grip], -1)
+            grip = (out[..., GRIPPER_INDEX:] >= GRIPPER_OPEN_THRESHOLD).to(dtype)
+            return torch.cat([out[..., :GRIPPER_INDEX], grip], -1)
         out = self._centres[indices]
-        out[..., 6] = (out[..., 6] >= 0.5).astype(np.float64)
+        out[..., GRIPPER_INDEX] = (out[..., GRIPPER_INDEX] >= GRIPPER_OPEN_THRESHOLD).astype(np.float64)
         return out if dtype is None else out.astype(dtype)
 
 
@@ -1029,194 +743,3 @@ def build_action_tokenizer(
     return SpatialActionTokenizer.from_bin_policy(
         bin_policy, num_bins=num_bins, use_spherical=use_spherical, distribution=distribution
     )
-
-
-# ----------------------------------------------------------------------------------------------
-# the action-token layout: the one description of which ids each position of a step may emit
-# ----------------------------------------------------------------------------------------------
-def _as_range(pair: Any, where: str) -> tuple[int, int]:
-    """``(lo, hi)`` -> a validated half-open int range ``0 <= lo < hi``."""
-    try:
-        lo, hi = (int(v) for v in pair)
-    except (TypeError, ValueError) as err:
-        raise ValueError(f"{where} must be a (lo, hi) pair of ints, got {pair!r}") from err
-    if not 0 <= lo < hi:
-        raise ValueError(f"{where} must satisfy 0 <= lo < hi, got ({lo}, {hi})")
-    return lo, hi
-
-
-@dataclass(frozen=True, eq=False)
-class ActionTokenLayout:
-    """Which absolute token ids each position of an action step may emit.
-
-    A step is ``k = tokens_per_step`` tokens; token ``j`` of a chunk belongs to slot ``j % k`` and must lie
-    in that slot's half-open id range ``slot_ranges[j % k] = (lo, hi)``. Two slots' ranges are either
-    identical (the linear baseline: 7 slots share the same 256 ids) or disjoint (the adaptive grids:
-    translation / rotation / gripper). The action tokenizer owns it (``tokenizer.token_layout(begin)``),
-    the processor exposes it (``processor.action_token_layout``), the config stores it
-    (``config.action_token_layout``, a dict) and the model, trainer and Hub export read it from there.
-
-    Args:
-        slot_names: ``(k,)`` unique names, e.g. ``("translation", "rotation", "gripper")``.
-        slot_ranges: ``(k,)`` absolute ``(lo, hi)`` id ranges.
-    """
-
-    slot_names: tuple[str, ...]
-    slot_ranges: tuple[tuple[int, int], ...]
-
-    def __post_init__(self) -> None:
-        names = tuple(str(n) for n in self.slot_names)
-        ranges = tuple(_as_range(r, f"slot_ranges[{i}]") for i, r in enumerate(self.slot_ranges))
-        if not ranges:
-            raise ValueError("an action-token layout needs at least one slot")
-        if len(names) != len(ranges):
-            raise ValueError(f"got {len(names)} slot_names {list(names)} for {len(ranges)} slot_ranges")
-        if len(set(names)) != len(names) or not all(names):
-            raise ValueError(f"slot_names must be unique and non-empty, got {list(names)}")
-        for i, a in enumerate(ranges):
-            for j, b in enumerate(ranges[:i]):
-                if a != b and a[0] < b[1] and b[0] < a[1]:
-                    raise ValueError(
-                        f"slots {names[j]!r} {b} and {names[i]!r} {a} overlap partially; two slots must "
-                        "share the same ids or none"
-                    )
-        object.__setattr__(self, "slot_names", names)
-        object.__setattr__(self, "slot_ranges", ranges)
-
-    def __eq__(self, other: object) -> bool:
-        """Equal content (also across copies of this module, e.g. a checkpoint's remote-code files)."""
-        if not all(hasattr(other, a) for a in ("slot_names", "slot_ranges")):
-            return NotImplemented
-        return (self.slot_names, self.slot_ranges) == (tuple(other.slot_names), tuple(other.slot_ranges))
-
-    def __hash__(self) -> int:
-        return hash((self.slot_names, self.slot_ranges))
-
-    # ------------------------------------------------------------------ constructors
-    @classmethod
-    def from_offsets(
-        cls, offset_ranges: Sequence[Sequence[int]], action_token_begin_idx: int, slot_names: Sequence[str]
-    ) -> ActionTokenLayout:
-        """From tokenizer offsets (``tokenizer.slot_ranges``) and the absolute id of offset 0."""
-        b = int(action_token_begin_idx)
-        return cls(tuple(slot_names), tuple((int(lo) + b, int(hi) + b) for lo, hi in offset_ranges))
-
-    @classmethod
-    def from_slot_sizes(
-        cls,
-        slot_sizes: Sequence[int],
-        action_token_begin_idx: int,
-        slot_names: Sequence[str] = GRID_SLOT_NAMES,
-    ) -> ActionTokenLayout:
-        """Contiguous slots of the given sizes starting at ``action_token_begin_idx`` (legacy
-        ``config.action_slot_sizes``)."""
-        stops = np.cumsum([int(s) for s in slot_sizes]).tolist()
-        starts = [0, *stops[:-1]]
-        return cls.from_offsets(list(zip(starts, stops)), action_token_begin_idx, slot_names)
-
-    @classmethod
-    def released_split(cls, num_action_tokens: int, action_token_begin_idx: int) -> ActionTokenLayout:
-        """The released convention when nothing says otherwise: gripper 2 tokens, the rest split evenly
-        between translation and rotation (8194 -> 4096 / 4096 / 2)."""
-        n_t = (int(num_action_tokens) - 2) // 2
-        return cls.from_slot_sizes((n_t, int(num_action_tokens) - 2 - n_t, 2), action_token_begin_idx)
-
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any] | ActionTokenLayout) -> ActionTokenLayout:
-        """Inverse of :meth:`to_dict`; an instance is returned unchanged, and a layout object of another
-        copy of this module (a checkpoint's remote-code files) is converted."""
-        if isinstance(data, ActionTokenLayout):
-            return data
-        if hasattr(data, "slot_names") and hasattr(data, "slot_ranges"):
-            return cls(tuple(data.slot_names), tuple(tuple(r) for r in data.slot_ranges))
-        if not isinstance(data, Mapping) or not {"slot_names", "slot_ranges"} <= set(data):
-            raise ValueError(
-                f"an action-token layout dict needs 'slot_names' and 'slot_ranges'; got {data!r}"
-            )
-        return cls(tuple(data["slot_names"]), tuple(tuple(r) for r in data["slot_ranges"]))
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON form stored in ``config.json`` (``action_token_layout``)."""
-        return {"slot_names": list(self.slot_names), "slot_ranges": [list(r) for r in self.slot_ranges]}
-
-    # ------------------------------------------------------------------ properties
-    @property
-    def tokens_per_step(self) -> int:
-        return len(self.slot_ranges)
-
-    @property
-    def slot_sizes(self) -> tuple[int, ...]:
-        return tuple(hi - lo for lo, hi in self.slot_ranges)
-
-    @property
-    def id_span(self) -> tuple[int, int]:
-        """``(min lo, max hi)``: the smallest id range holding every slot."""
-        return min(lo for lo, _ in self.slot_ranges), max(hi for _, hi in self.slot_ranges)
-
-    def describe(self) -> str:
-        """``"translation [1239, 1303) | rotation [1303, 1367) | gripper [1367, 1369)"``."""
-        return " | ".join(f"{n} [{lo}, {hi})" for n, (lo, hi) in zip(self.slot_names, self.slot_ranges))
-
-    def offset_ranges(self, action_token_begin_idx: int) -> tuple[tuple[int, int], ...]:
-        """Slot ranges relative to ``action_token_begin_idx`` (tokenizer offsets)."""
-        b = int(action_token_begin_idx)
-        return tuple((lo - b, hi - b) for lo, hi in self.slot_ranges)
-
-    # ------------------------------------------------------------------ checks
-    def check_matches(
-        self, other: ActionTokenLayout | None, self_name: str, other_name: str, hint: str = ""
-    ) -> None:
-        """Raise ``ValueError`` naming both sides when ``other`` is a different layout (None: no check)."""
-        if other is not None and other != self:
-            raise ValueError(
-                f"action-token layouts disagree: {self_name} has {self.describe()}, {other_name} has "
-                f"{other.describe()}" + (f"; {hint}" if hint else "")
-            )
-
-    def check_within(self, vocab_size: int, what: str = "the vocabulary") -> None:
-        """Raise ``ValueError`` when a slot range exceeds ``[0, vocab_size)``."""
-        hi = self.id_span[1]
-        if hi > int(vocab_size):
-            raise ValueError(f"action-token layout {self.describe()} exceeds {what} of {int(vocab_size)} ids")
-
-    def check_ids(self, token_ids: np.ndarray) -> None:
-        """Raise ``ValueError`` naming every ``(batch, step, slot)`` of ``token_ids (B, T*k)`` (absolute
-        ids) outside its slot's range (first 10 listed)."""
-        ids = np.asarray(token_ids, dtype=np.int64)
-        k = self.tokens_per_step
-        steps = ids.reshape(ids.shape[0], -1, k)
-        bounds = np.asarray(self.slot_ranges, dtype=np.int64)  # (k, 2)
-        bad = (steps < bounds[:, 0]) | (steps >= bounds[:, 1])
-        if not bad.any():
-            return
-        where = np.argwhere(bad)
-        items = [
-            f"(batch {b}, step {t}, {self.slot_names[s]}: id {steps[b, t, s]} not in "
-            f"[{bounds[s, 0]}, {bounds[s, 1]}))"
-            for b, t, s in where[:10].tolist()
-        ]
-        more = f" and {len(where) - 10} more" if len(where) > 10 else ""
-        raise ValueError(
-            f"{len(where)} action token ids outside their slot: {', '.join(items)}{more}; "
-            "use on_invalid='clip' for the original implementation's lenient clipping"
-        )
-
-    # ------------------------------------------------------------------ tensors
-    def allowed_mask(self, vocab_size: int, device: Any = None) -> torch.Tensor:
-        """``(k, vocab_size)`` bool: row ``s`` is True on the ids slot ``s`` may emit."""
-        self.check_within(vocab_size)
-        ids = torch.arange(int(vocab_size), device=device)
-        bounds = torch.tensor(self.slot_ranges, dtype=torch.int64, device=device)  # (k, 2)
-        return (ids[None] >= bounds[:, :1]) & (ids[None] < bounds[:, 1:])
-
-    def target_bounds(self, token_ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Per id of ``token_ids (N,)``: ``(lo, hi)`` of the slot range holding it, ``(-1, -1)`` for ids in
-        no slot (two slots holding an id share the range, so the range is unique). Two ``(N,)`` int64."""
-        unique = sorted(set(self.slot_ranges))  # disjoint and sorted
-        starts = torch.tensor([lo for lo, _ in unique], dtype=torch.int64, device=token_ids.device)
-        stops = torch.tensor([hi for _, hi in unique], dtype=torch.int64, device=token_ids.device)
-        ids = token_ids.to(torch.int64)
-        which = (torch.bucketize(ids, starts, right=True) - 1).clamp_min(0)  # last range starting <= id
-        inside = (ids >= starts[which]) & (ids < stops[which])
-        minus_one = torch.full_like(ids, -1)
-        return torch.where(inside, starts[which], minus_one), torch.where(inside, stops[which], minus_one)

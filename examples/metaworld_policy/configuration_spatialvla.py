@@ -2,19 +2,19 @@
 
 A composite config: ``text_config`` (Gemma2), ``vision_config`` (SigLIP vision tower) and
 ``vision_zoe_config`` (ZoeDepth, optional), plus the Ego3D and action-token fields of the released
-checkpoints (SPEC section 8). A released ``config.json`` (written by transformers 4.47) loads unchanged:
+checkpoints (DESIGN.md section 8). A released ``config.json`` (written by transformers 4.47) loads unchanged:
 
 * the legacy top-level ``_vocab_size`` key maps to ``vocab_size``;
 * keys the 4.47 file omitted because they equalled the 4.47 class defaults are filled with those
   4.47 defaults (``_GEMMA2_447_DEFAULTS`` etc.), never with whatever a newer transformers defaults to;
 * the 4.47-style ZoeDepth dict with a nested BEiT ``backbone_config`` is accepted as is;
-* the action-token layout (:class:`~action_tokenizer.ActionTokenLayout`) is the ``action_token_layout``
+* the action-token layout (:class:`~token_layout.ActionTokenLayout`) is the ``action_token_layout``
   dict; a file written before it existed has ``action_slot_sizes`` (3 contiguous slots) instead, which is
   converted; a released file has neither (the model then takes the layout from the processor's bin policy,
   else the released split with one warning).
 
-This is a ``trust_remote_code`` Hub file: it imports transformers and (relatively) ``action_tokenizer`` and
-``validation``.
+This is a ``trust_remote_code`` Hub file: it imports transformers and (relatively) ``conventions``,
+``token_layout`` and ``validation``.
 """
 
 from __future__ import annotations
@@ -23,9 +23,11 @@ import copy
 import warnings
 from typing import Any, ClassVar
 
+from huggingface_hub.dataclasses import strict
 from transformers import Gemma2Config, PretrainedConfig, SiglipVisionConfig, ZoeDepthConfig
 
-from .action_tokenizer import ActionTokenLayout
+from .conventions import IGNORE_INDEX
+from .token_layout import ActionTokenLayout, check_token_layout
 from .validation import folder_listing, local_folder, positive_int
 
 ATTENTION_MODES = ("causal", "prefix")
@@ -125,7 +127,7 @@ ZOEDEPTH_PRESETS: dict[str, dict[str, Any]] = {
 def zoedepth_config_dict(preset: str = "released") -> dict[str, Any]:
     """The ``vision_zoe_config`` dict of a ZoeDepth preset (``"released"`` or ``"tiny"``, see
     :data:`ZOEDEPTH_PRESETS`): a BEiT backbone at 384 x 384 (patch 16) and the two-head (nyu + kitti) metric
-    head, which needs 4 patch-transformer layers of width 128 (SPEC 12). Bottleneck width = fusion width."""
+    head, which needs 4 patch-transformer layers of width 128 (DESIGN.md section 12). Bottleneck width = fusion width."""
     if preset not in ZOEDEPTH_PRESETS:
         raise ValueError(f"unknown ZoeDepth preset {preset!r}; presets: {sorted(ZOEDEPTH_PRESETS)}")
     p = ZOEDEPTH_PRESETS[preset]
@@ -207,13 +209,13 @@ def siglip_config_dict(
 
 
 def _released_text_config() -> dict[str, Any]:
-    """Gemma2-2B of PaliGemma2-3B-pt-224 with the 265,347-token SpatialVLA vocabulary (SPEC 2)."""
+    """Gemma2-2B of PaliGemma2-3B-pt-224 with the 265,347-token SpatialVLA vocabulary (DESIGN.md section 2)."""
     return gemma2_config_dict(265347, 2304, 26, 8, 4, 9216, head_dim=256, query_pre_attn_scalar=256,
                               sliding_window=4096)  # fmt: skip
 
 
 def _released_vision_config() -> dict[str, Any]:
-    """SigLIP So400m/14 at 224 px (SPEC 2)."""
+    """SigLIP So400m/14 at 224 px (DESIGN.md section 2)."""
     return siglip_config_dict(1152, 27, 16, 4304, projection_dim=2304)
 
 
@@ -223,10 +225,11 @@ def _explicit_tie(text_config: Any) -> bool:
     return bool(text_config.get("tie_word_embeddings", False)) if isinstance(text_config, dict) else False
 
 
+@strict
 class SpatialVLAConfig(PretrainedConfig):
     r"""Configuration of [`SpatialVLAForConditionalGeneration`].
 
-    Every argument is optional: ``SpatialVLAConfig()`` is the released 4B architecture (SPEC 2; the sub-configs
+    Every argument is optional: ``SpatialVLAConfig()`` is the released 4B architecture (DESIGN.md section 2; the sub-configs
     of :func:`gemma2_config_dict` / :func:`siglip_config_dict` / :func:`zoedepth_config_dict` at the released
     sizes) without an action-token layout, like a released ``config.json``.
 
@@ -275,7 +278,7 @@ class SpatialVLAConfig(PretrainedConfig):
     text_config: dict | Gemma2Config | None = None
     vision_config: dict | SiglipVisionConfig | None = None
     vision_zoe_config: dict | ZoeDepthConfig | None = None
-    ignore_index: int = -100
+    ignore_index: int = IGNORE_INDEX
     image_token_index: int = 257152
     vocab_size: int = 265347
     projection_dim: int = 2304
@@ -300,20 +303,14 @@ class SpatialVLAConfig(PretrainedConfig):
         legacy_vocab = kwargs.pop("_vocab_size", None)
         if legacy_vocab is not None:
             self.vocab_size = int(legacy_vocab)
-        if self.attention_mode not in ATTENTION_MODES:
-            raise ValueError(
-                f"attention_mode must be one of {list(ATTENTION_MODES)}, got {self.attention_mode!r}"
-            )
-        self._check_untied(self.tie_word_embeddings, "tie_word_embeddings")
+        self.validate_attention_mode()
+        self.validate_untied_head()
         text = self.text_config if self.text_config is not None else _released_text_config()
         self._check_untied(_explicit_tie(text), "text_config.tie_word_embeddings")
         self.text_config = _as_config(_resolve_legacy(text, _GEMMA2_447_DEFAULTS), Gemma2Config)
         vision = self.vision_config if self.vision_config is not None else _released_vision_config()
         self.vision_config = _as_config(_resolve_legacy(vision, _SIGLIP_447_DEFAULTS), SiglipVisionConfig)
-        if not self.use_ego3d and self.use_vision_zoe:
-            raise ValueError(
-                "use_ego3d=False needs use_vision_zoe=False: the ZoeDepth model only feeds the Ego3D encoding"
-            )
+        self.validate_depth_modules()
         zoe = self.vision_zoe_config
         if zoe is None and self.use_vision_zoe:
             zoe = zoedepth_config_dict("released")
@@ -326,6 +323,38 @@ class SpatialVLAConfig(PretrainedConfig):
         super().__post_init__(**kwargs)
         # the text config's flag is owned by this config: always untied (see _check_untied)
         self.text_config.tie_word_embeddings = False
+
+    # ------------------------------------------------------------------ `@strict` class validators
+    # ``__post_init__`` calls them where the value is first known (their ValueError reaches the caller as is);
+    # the ``@strict`` machinery runs them all again after ``__init__`` and before every ``save_pretrained``
+    # (a field set to a bad value later is caught there, wrapped in ``StrictDataclassClassValidationError``).
+    def validate_attention_mode(self) -> None:
+        """``attention_mode`` is one of :data:`ATTENTION_MODES`."""
+        if self.attention_mode not in ATTENTION_MODES:
+            raise ValueError(
+                f"attention_mode must be one of {list(ATTENTION_MODES)}, got {self.attention_mode!r}"
+            )
+
+    def validate_untied_head(self) -> None:
+        """``tie_word_embeddings`` stays False (see :meth:`_check_untied`)."""
+        self._check_untied(self.tie_word_embeddings, "tie_word_embeddings")
+
+    def validate_depth_modules(self) -> None:
+        """ZoeDepth only feeds the Ego3D encoding: ``use_ego3d=False`` needs ``use_vision_zoe=False``."""
+        if not self.use_ego3d and self.use_vision_zoe:
+            raise ValueError(
+                "use_ego3d=False needs use_vision_zoe=False: the ZoeDepth model only feeds the Ego3D encoding"
+            )
+
+    def validate_action_tokens(self) -> None:
+        """Positive sizes, and a stored action-token layout inside the action tokens (:func:`check_token_layout`)."""
+        for name in ("action_chunk_size", "ego3d_patch_reso", "n_freqs", "spatial_token_num"):
+            positive_int(name, getattr(self, name))
+        if self.action_token_layout is not None:
+            layout = ActionTokenLayout.from_dict(self.action_token_layout)
+            check_token_layout(
+                layout, "", action_tokens=(self.action_token_begin_idx, self.spatial_token_num)
+            )
 
     @staticmethod
     def _check_untied(value, name: str) -> None:
@@ -377,13 +406,7 @@ class SpatialVLAConfig(PretrainedConfig):
             self.action_token_layout = None
             return
         layout = ActionTokenLayout.from_dict(layout)
-        lo, hi = layout.id_span
-        begin, end = self.action_token_begin_idx, self.action_token_begin_idx + self.spatial_token_num
-        if lo < begin or hi > end:
-            raise ValueError(
-                f"action_token_layout {layout.describe()} must lie in the action tokens [{begin}, {end}) "
-                f"(action_token_begin_idx={begin}, spatial_token_num={self.spatial_token_num})"
-            )
+        check_token_layout(layout, "", action_tokens=(self.action_token_begin_idx, self.spatial_token_num))
         self.action_token_layout = layout.to_dict()
 
     def get_action_token_layout(self, fallback: str = "warn") -> ActionTokenLayout | None:
@@ -441,7 +464,7 @@ class SpatialVLAConfig(PretrainedConfig):
     # ------------------------------------------------------------------ presets
     @classmethod
     def released_4b(cls, **kwargs) -> SpatialVLAConfig:
-        """The released ``spatialvla-4b-224`` layout (SPEC section 2) with the released 3-slot split; config
+        """The released ``spatialvla-4b-224`` layout (DESIGN.md section 2) with the released 3-slot split; config
         only, no weights. ``SpatialVLAConfig()`` is the same architecture without an action-token layout (as a
         released ``config.json``)."""
         base = dict(action_slot_sizes=[4096, 4096, 2])
@@ -505,6 +528,31 @@ __all__ = [
     "ZOEDEPTH_PRESETS",
     "SpatialVLAConfig",
     "gemma2_config_dict",
+    "resolve_attention",
     "siglip_config_dict",
     "zoedepth_config_dict",
 ]
+
+
+def resolve_attention(config: SpatialVLAConfig) -> None:
+    """Eager attention unless asked otherwise (the released numerics; the top-level value is what the library
+    reports and checks); the language model always eager (Gemma2 softcaps attention logits and gets explicit
+    4D masks: an explicit ``"sdpa"`` for it warns). SigLIP / BEiT keep an explicit request (e.g.
+    ``attn_implementation={"vision_config": "sdpa"}`` for speed), else eager (bit-exact fixture parity)."""
+    if config._attn_implementation is None:
+        config._attn_implementation = {"": "eager"}
+    text_cfg = config.text_config
+    if text_cfg._attn_implementation == "sdpa":  # only an explicit request arrives here as "sdpa"
+        warnings.warn(
+            "attn_implementation='sdpa' was requested for the language model, but Gemma2 softcaps its "
+            "attention logits (and SpatialVLA passes explicit 4D masks): the language model uses 'eager'; "
+            "the vision tower (and ZoeDepth) keep the requested implementation",
+            UserWarning,
+            stacklevel=4,
+        )
+    if text_cfg._attn_implementation in (None, "sdpa"):
+        text_cfg._attn_implementation = "eager"
+    for sub in (config.vision_config, config.vision_zoe_config):
+        if sub is not None and sub._attn_implementation is None:
+            sub._attn_implementation = "eager"
+    text_cfg.tie_word_embeddings = False

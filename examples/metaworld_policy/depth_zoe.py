@@ -2,12 +2,13 @@
 ``ZoeDepthForDepthEstimation`` with the NYU/KITTI head chosen per image, and the 4.47 -> 5.x weight names.
 
 The model holds the library's ``ZoeDepthForDepthEstimation`` as ``vision_zoe_model`` (built from
-``config.vision_zoe_config``; 4.47 checkpoints load through :data:`ZOEDEPTH_KEY_MAPPING`, registered by
-``modeling_spatialvla`` with ``register_checkpoint_conversion_mapping``) and calls :func:`estimate_depth`.
-That is the one loading path: there is no separate depth wrapper.
+``config.vision_zoe_config``; the 4.47 BEiT weight names of a released checkpoint are renamed by the
+library's own ``BeitBackbone`` conversion mapping, :data:`ZOEDEPTH_KEY_MAPPING` is the same renaming for a
+standalone ``from_pretrained(key_mapping=...)``) and calls :func:`estimate_depth`. That is the one loading
+path: there is no separate depth wrapper.
 
 Units and shapes: images ``(B, 3, H, W)`` RGB in [0, 1]; depth ``(B, 1, H, W)`` float32 metres at the
-input size; the raw prediction ``(B, 384, 384)`` metres. Released processing (SPEC section 3): reflect-pad
+input size; the raw prediction ``(B, 384, 384)`` metres. Released processing (DESIGN.md section 3): reflect-pad
 31 px, bicubic (align_corners) to 384 x 384, normalise mean = std = 0.5, predict, bicubic back to
 ``(H + 62) x (W + 62)``, crop 31 px per side. The library sums the domain (NYU / KITTI) logits over the
 batch, which lets one image's depth depend on the others; :func:`estimate_depth` gives every image its
@@ -32,7 +33,7 @@ __all__ = [
     "zoedepth_preprocess",
 ]
 
-# Released ZoeDepth pre/post-processing (SPEC section 3).
+# Released ZoeDepth pre/post-processing (DESIGN.md section 3).
 ZOE_PAD_PX = 31
 ZOE_INPUT_HW = (384, 384)
 ZOE_MEAN = 0.5

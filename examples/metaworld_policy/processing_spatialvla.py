@@ -1,6 +1,9 @@
 """SpatialVLA processor: prompt, images, intrinsics, depth, statistics and action tokens.
 
-A ``trust_remote_code`` Hub file: it imports the rest of the package only relatively.
+A ``trust_remote_code`` Hub file: it imports the rest of the package only relatively. The conversion and
+checks of images, depth, intrinsics and the text batch live in ``inputs_spatialvla``; action normalisation and
+its inverse in ``normalization`` (exposed side by side here: :meth:`SpatialVLAProcessor.normalize_actions`,
+:meth:`SpatialVLAProcessor.unnormalize_actions`).
 
 Prompt, suffix and token ids: the "Token layout" section of docs/ARCHITECTURE.md (``<image>`` x N, ``<bos>``,
 instruction, ``"\\n"``, in training ``k*T`` action tokens + ``<eos>``). Batches are left padded by default.
@@ -18,8 +21,8 @@ Loading a released checkpoint folder unchanged (``SpatialVLAProcessor.from_pretr
   WordLevel tokenizer such as the fixture's becomes a BPE with other ids), so ``from_pretrained`` loads
   the tokenizer itself unless one is passed.
 * The image processor is loaded with the PIL backend (the released bicubic numerics) unless
-  ``backend="torchvision"`` is passed. ``save_pretrained`` copies this file and ``action_tokenizer.py``
-  and writes ``auto_map`` (``register_for_auto_class``), so ``AutoProcessor(..., trust_remote_code=True)``
+  ``backend="torchvision"`` is passed. ``save_pretrained`` copies this file and the Hub files it imports
+  relatively and writes ``auto_map`` (``register_for_auto_class``), so ``AutoProcessor(..., trust_remote_code=True)``
   works where ``spatialvla`` is not installed.
 
 Conventions (decisions):
@@ -30,7 +33,8 @@ Conventions (decisions):
   without it the camera of ``intrinsic_config[unnorm_key]`` is scaled by its recorded width/height (the
   released rule; a missing key falls back to ``"default"`` with a warning, ``None`` -> ``"default"``).
   Scaling is done in float32 exactly as released.
-* Depth: masked area resize (see :func:`resize_depths`), invalid (0 / NaN) pixels never leak into valid ones.
+* Depth: masked area resize (``inputs_spatialvla.resize_depths``), invalid (0 / NaN) pixels never leak into
+  valid ones; a region with no valid pixel stays invalid (0) for the model's back-projection to fill.
 * ``decode_actions``: a length that is not a multiple of ``k`` raises; ``on_invalid="clip"`` reproduces the
   released behaviour (truncate / zero-pad to ``k * action_chunk_size``, clip each id into its slot).
 * Slot information (tokens per step, the ids each slot may emit, slot names) comes only from
@@ -38,8 +42,6 @@ Conventions (decisions):
 """
 
 import copy
-import itertools
-import math
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -47,31 +49,42 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from PIL import Image
 from transformers import BatchFeature, PreTrainedTokenizerFast
 from transformers.processing_utils import ImagesKwargs, ProcessingKwargs, ProcessorMixin, TextKwargs
 from transformers.utils import ModelOutput
 
-from .action_tokenizer import ActionTokenLayout, build_action_tokenizer
-from .ego3d import scale_intrinsics, validate_intrinsics
-from .validation import ACTION_DIM_NAMES, check_finite, check_statistics, describe, local_folder, positive_int
-
-IMAGE_TOKEN = "<image>"
-ACTION_TOKEN_FORMAT = "<ACTION{:05d}>"
-IGNORE_INDEX = -100
-_HUB_KWARGS = ("cache_dir", "force_download", "local_files_only", "token", "revision", "subfolder", "proxies")
-#: deepest plausible depth (metres); more is almost always millimetres passed as metres
-MAX_DEPTH_M = 1000.0
-DEPTH_UNITS = {"m": 1.0, "mm": 1e-3}
-RETURN_TENSORS = ("pt", "np", None)
-#: PIL modes converted to RGB (alpha dropped, with a warning when some pixel is not opaque)
-_ALPHA_MODES = ("RGBA", "LA", "PA", "RGBa", "La")
-RGB_CONVERTIBLE_MODES = ("RGB", "RGBX", "L", "1", "P", "CMYK", "YCbCr", *_ALPHA_MODES)
-_ACCEPTED_IMAGES = (
-    "a PIL image (8-bit mode: RGB, RGBA, L, LA, P, CMYK, YCbCr or 1) or a uint8 array / tensor of shape "
-    "(H, W, 3), (H, W, 4) or (H, W)"
+from .action_tokenizer import build_action_tokenizer
+from .conventions import (
+    ACTION_DIM_NAMES,
+    ACTION_TOKEN_FORMAT,
+    ACTION_TOKEN_PATTERN,
+    DEFAULT_NORMALIZATION_MASK,
+    IGNORE_INDEX,
+    IMAGE_TOKEN,
 )
+from .inputs_spatialvla import (
+    as_list,
+    camera_intrinsics,
+    check_camera,
+    check_image_option_names,
+    check_image_processor,
+    check_option_values,
+    check_text_options,
+    depth_batch,
+    given_intrinsics,
+    image_processor_kwargs,
+    padded_length,
+    place_rows,
+    to_numpy,
+    to_pil,
+)
+from .normalization import normalize_actions as _normalize_actions
+from .normalization import unnormalize_actions as _unnormalize_actions
+from .token_layout import ActionTokenLayout
+from .validation import check_finite, check_statistics, describe, local_folder, positive_int
+
+_HUB_KWARGS = ("cache_dir", "force_download", "local_files_only", "token", "revision", "subfolder", "proxies")
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -92,8 +105,9 @@ class SpatialVLAProcessorKwargs(ProcessingKwargs, total=False):
     Per-sample inputs (never merged with defaults): ``unnorm_key`` (None, a key or B keys), ``intrinsic``
     ((3, 3), (B, 3, 3) or B 3x3 at each image's size), ``depth`` (B maps (H, W)), ``suffix_actions``
     ((B, T, 7) normalised), ``action_mask`` ((B, T) bool). Options: ``depth_unit`` ("m" default, "mm"),
-    ``text_kwargs`` (:class:`SpatialVLATextKwargs`), ``images_kwargs`` (the image processor's; those that
-    would break the model's pixel contract raise).
+    ``text_kwargs`` (:class:`SpatialVLATextKwargs`), ``images_kwargs`` (the image processor's own options,
+    passed through; a name it does not take raises, a rescale other than 1/255 warns, normalisation, another
+    size, a crop or pad raise: see ``inputs_spatialvla.image_processor_kwargs``).
     """
 
     text_kwargs: SpatialVLATextKwargs
@@ -108,13 +122,6 @@ class SpatialVLAProcessorKwargs(ProcessingKwargs, total=False):
 
 #: per-sample inputs among the keywords (validated by the processor itself, not merged with defaults)
 _SAMPLE_KWARGS = ("unnorm_key", "intrinsic", "depth", "suffix_actions", "action_mask")
-#: text keywords the processor honours; any other text keyword set to a value raises
-_HONOURED_TEXT_KWARGS = (
-    "padding", "max_length", "pad_to_multiple_of", "padding_side", "return_tensors", "return_attention_mask",
-    "return_token_type_ids", "truncation", "add_special_tokens", "lowercase", "verbose",
-)  # fmt: skip
-_PADDING = {True: "longest", None: "longest", "longest": "longest", False: "do_not_pad", "do_not_pad": "do_not_pad",
-            "max_length": "max_length"}  # fmt: skip
 
 
 @dataclass
@@ -136,13 +143,6 @@ class SpatialVLADecodedActions(ModelOutput):
 # ----------------------------------------------------------------------------------------------------
 # small pure helpers
 # ----------------------------------------------------------------------------------------------------
-def _to_numpy(x) -> np.ndarray:
-    """torch / numpy / nested lists -> numpy (no copy where possible)."""
-    if isinstance(x, torch.Tensor):
-        return x.detach().cpu().numpy()
-    return np.asarray(x)
-
-
 def _jsonable(x):
     """Nested numpy / torch values -> plain Python lists, floats, ints and bools (for the JSON config)."""
     if isinstance(x, dict):
@@ -150,201 +150,8 @@ def _jsonable(x):
     if isinstance(x, (list, tuple)):
         return [_jsonable(v) for v in x]
     if isinstance(x, (np.ndarray, torch.Tensor, np.generic)):
-        return _to_numpy(x).tolist()
+        return to_numpy(x).tolist()
     return x
-
-
-def _depth_planes(depth_m) -> np.ndarray:
-    """One depth map (H,W) or (1,H,W) -> (2,H,W) float32: [depth with invalid set to 0, validity]."""
-    d = _to_numpy(depth_m).astype(np.float32)
-    if d.ndim == 3 and d.shape[0] == 1:
-        d = d[0]
-    if d.ndim != 2 or d.size == 0:
-        raise ValueError(f"each depth map must be a non-empty (H, W) (or (1, H, W)), got shape {d.shape}")
-    valid = np.isfinite(d) & (d > 0)
-    return np.stack([np.where(valid, d, np.float32(0)), valid.astype(np.float32)])
-
-
-def resize_depths(depth_maps: Sequence, size: int = 224) -> torch.Tensor:
-    """Resize B depth maps (each (H_i,W_i), metres) to (B,1,size,size), keeping invalid pixels invalid.
-
-    Rule ("masked area"): each output pixel is the mean of the *valid* input pixels it covers
-    (``adaptive_avg_pool2d`` of ``depth * valid`` divided by that of ``valid``); it is 0 (invalid) when it
-    covers no valid pixel. Invalid = 0, negative or NaN/inf. Downsampling therefore averages like
-    ``mode="area"`` without letting holes pull depths towards 0; upsampling (an output pixel inside one
-    input pixel) copies the covering pixel's depth. Maps of equal size are pooled in one call.
-
-    Returns:
-        (B,1,size,size) float32 tensor, metres, 0 where invalid.
-    """
-    planes = [_depth_planes(d) for d in depth_maps]
-    out = torch.zeros(len(planes), 1, size, size)
-    groups: dict[tuple, list[int]] = {}
-    for i, p in enumerate(planes):
-        groups.setdefault(p.shape, []).append(i)
-    for idx in groups.values():
-        pooled = F.adaptive_avg_pool2d(torch.from_numpy(np.stack([planes[i] for i in idx])), size)
-        num, den = pooled[:, :1], pooled[:, 1:]
-        out[idx] = torch.where(den > 0, num / den.clamp_min(1e-12), torch.zeros_like(num))
-    return out
-
-
-def resize_depth(depth_m, size: int = 224) -> torch.Tensor:
-    """One depth map (H,W) in metres -> (1,size,size) float32 (rule in :func:`resize_depths`)."""
-    return resize_depths([depth_m], size)[0]
-
-
-def _as_list(x, name: str) -> list:
-    """A single item or a sequence of items -> non-empty list (``ValueError`` / ``TypeError`` naming ``name``)."""
-    if x is None:
-        raise ValueError(f"`{name}` is required")
-    if isinstance(x, (str, bytes, Image.Image)):
-        return [x]
-    if isinstance(x, (np.ndarray, torch.Tensor)):
-        if x.ndim in (2, 3):  # one image (H, W[, C]) / one depth map
-            return [x]
-        if x.ndim != 4 and name == "images":
-            raise ValueError(f"`images` as one array must be (H, W, C) or (B, H, W, C), got {describe(x)}")
-        return list(x)
-    if isinstance(x, dict):
-        raise TypeError(f"`{name}` must be one item or a list of items, got a dict")
-    try:
-        out = list(x)
-    except TypeError:
-        raise TypeError(f"`{name}` must be one item or a list of items, got {describe(x)}") from None
-    if not out:
-        raise ValueError(f"`{name}` is empty: pass at least one")
-    return out
-
-
-def _warn_transparent(alpha_min: int, where: str) -> None:
-    if alpha_min < 255:
-        warnings.warn(
-            f"{where} has transparent pixels (alpha down to {alpha_min}); the alpha channel is dropped "
-            "(RGBA -> RGB, no compositing onto a background)",
-            UserWarning,
-            stacklevel=4,
-        )
-
-
-def _array_dtype_hint(arr: np.ndarray) -> str:
-    """How to turn a non-uint8 image array into uint8, for the error message."""
-    if arr.dtype.kind == "f":
-        finite = np.isfinite(arr)
-        if not finite.all():
-            return f"it holds {int((~finite).sum())} NaN/inf value(s)"
-        lo, hi = float(arr.min()), float(arr.max())
-        if lo >= 0 and hi <= 1:
-            return f"values in [{lo:g}, {hi:g}]: pass (image * 255).round().astype(np.uint8)"
-        return f"values in [{lo:g}, {hi:g}]: scale them to 0..255 and cast with .astype(np.uint8)"
-    if arr.dtype.kind in "iu":
-        return f"values up to {int(arr.max())}: scale {arr.dtype} pixels to 0..255 (e.g. >> 8 for 16 bit)"
-    return "convert it to 8-bit RGB"
-
-
-def _to_pil(image, index: int = 0) -> Image.Image:
-    """One image -> RGB PIL image; the conversions and refusals are listed in docs/INPUTS.md.
-
-    PIL images of 8-bit modes are converted to RGB (alpha dropped with a warning if any pixel is not
-    opaque); 16-bit / 32-bit / float modes raise (PIL would clip them to white or black). Arrays must be
-    uint8 ``(H, W, 3)``, ``(H, W, 4)`` (alpha dropped as above) or ``(H, W)`` / ``(H, W, 1)`` (grey).
-    """
-    where = f"images[{index}]"
-    if isinstance(image, Image.Image):
-        w, h = image.size
-        if w == 0 or h == 0:
-            raise ValueError(f"{where} is an empty {w}x{h} image")
-        mode = image.mode
-        if mode == "RGB":
-            return image
-        if mode not in RGB_CONVERTIBLE_MODES:
-            hint = (
-                ": 16-bit, 32-bit and float pixels have no fixed range (PIL's convert would clip them to white "
-                "or black); scale them to 0..255 and build an 8-bit RGB image"
-                if mode.startswith(("I", "F"))
-                else ""
-            )
-            raise ValueError(
-                f"{where} has PIL mode {mode!r}{hint}; accepted modes: {list(RGB_CONVERTIBLE_MODES)}"
-            )
-        if mode == "P" and "transparency" in image.info:
-            image, mode = image.convert("RGBA"), "RGBA"
-        if mode in _ALPHA_MODES:
-            _warn_transparent(image.getchannel("A").getextrema()[0], where)
-        return image.convert("RGB")
-    if not isinstance(image, (np.ndarray, torch.Tensor)):
-        hint = " (a file path? open it with PIL.Image.open(path))" if isinstance(image, (str, bytes)) else ""
-        raise TypeError(f"{where} must be {_ACCEPTED_IMAGES}; got {describe(image)}{hint}")
-    arr = _to_numpy(image)
-    if arr.size == 0:
-        raise ValueError(f"{where} is empty (shape {arr.shape})")
-    if arr.dtype != np.uint8:
-        raise ValueError(f"{where} must be uint8 (0..255), got dtype {arr.dtype} ({_array_dtype_hint(arr)})")
-    if arr.ndim == 3 and arr.shape[-1] == 1:
-        arr = arr[..., 0]
-    if arr.ndim == 2:
-        return Image.fromarray(np.ascontiguousarray(arr)).convert("RGB")
-    if arr.ndim == 3 and arr.shape[-1] == 4:
-        _warn_transparent(int(arr[..., 3].min()), where)
-        arr = arr[..., :3]
-    if arr.ndim != 3 or arr.shape[-1] != 3:
-        channels_first = arr.ndim == 3 and arr.shape[0] in (1, 3, 4)
-        hint = ": channels first? pass image.transpose(1, 2, 0)" if channels_first else ""
-        raise ValueError(f"{where} must have shape (H, W, 3), (H, W, 4) or (H, W), got {arr.shape}{hint}")
-    return Image.fromarray(np.ascontiguousarray(arr), mode="RGB")
-
-
-def _depth_metres(depth_map, index: int, image_wh: tuple[int, int], unit: str) -> np.ndarray:
-    """One depth map as given -> (H, W) float32 metres, validated (see ``SpatialVLAProcessor.__call__``)."""
-    where = f"depth[{index}]"
-    if not isinstance(depth_map, (np.ndarray, torch.Tensor, list, tuple)):
-        raise TypeError(f"{where} must be an (H, W) array / tensor of depths, got {describe(depth_map)}")
-    d = _to_numpy(depth_map)
-    if d.dtype.kind not in "fiu":
-        raise TypeError(f"{where} must be numeric (float metres or integer millimetres), got {describe(d)}")
-    if d.ndim == 3 and d.shape[0] == 1:
-        d = d[0]
-    if d.ndim != 2 or d.size == 0:
-        raise ValueError(f"{where} must be a non-empty (H, W) or (1, H, W) map, got shape {d.shape}")
-    if d.dtype.kind in "iu" and unit == "m":
-        raise ValueError(
-            f"{where} is {d.dtype}: integer depth is millimetres (LeRobot datasets, RGB-D drivers); pass "
-            "depth_unit='mm' to convert it (0 = no reading), or float metres"
-        )
-    d = d.astype(np.float32, copy=False)
-    if DEPTH_UNITS[unit] != 1.0:
-        d = d * np.float32(DEPTH_UNITS[unit])
-    shallowest, deepest = float(d.min()), float(d.max())  # NaN propagates into both
-    if not shallowest >= 0:  # False for NaN and negative values
-        bad = ~(d >= 0)
-        r, c = np.unravel_index(int(np.argmax(bad)), d.shape)
-        raise ValueError(
-            f"{where} has {int(bad.sum())} NaN or negative pixel(s), the first at row {r}, col {c}: "
-            f"{d[r, c]}; depth must be finite and >= 0 (metres), with 0 marking a missing reading"
-        )
-    if not deepest <= MAX_DEPTH_M:
-        r, c = np.unravel_index(int(np.argmax(d)), d.shape)
-        hint = (
-            "inf is not a depth: mark missing readings with 0"
-            if deepest == float("inf")
-            else ("millimetres? pass depth_unit='mm'")
-        )
-        raise ValueError(f"{where} reaches {deepest} m at row {r}, col {c} (limit {MAX_DEPTH_M:g} m): {hint}")
-    h, w = d.shape
-    iw, ih = image_wh
-    if (h, w) != (ih, iw):
-        if abs(h * iw - w * ih) > 0.01 * h * iw:
-            raise ValueError(
-                f"{where} is {h}x{w} (HxW) but images[{index}] is {ih}x{iw}: depth must be registered to the "
-                "image (same field of view, same aspect ratio); align or crop it to the image first"
-            )
-        warnings.warn(
-            f"{where} is {h}x{w} (HxW), images[{index}] is {ih}x{iw}: same aspect ratio, so both are resized "
-            "to the model input",
-            UserWarning,
-            stacklevel=4,
-        )
-    return d
 
 
 def _per_sample_keys(unnorm_key, batch_size: int) -> list:
@@ -360,37 +167,6 @@ def _per_sample_keys(unnorm_key, batch_size: int) -> list:
         if k is not None and not isinstance(k, str):
             raise TypeError(f"unnorm_key[{i}] must be a str (or None), got {describe(k)}")
     return keys
-
-
-def _place_rows(
-    rows: list[list[int]], suffix: np.ndarray | None, pad_value: int, left: bool, width: int | None = None
-):
-    """Pack variable-length prompt rows (+ a fixed-length suffix) into a padded (B, L) matrix.
-
-    Args:
-        rows: B prompt id lists.
-        suffix: (B, S) ids appended after each prompt, or None.
-        pad_value: fill value.
-        left: pad on the left (True) or right.
-        width: L (>= the longest row + S); None = the longest row + S.
-
-    Returns:
-        (out (B,L) int64, prompt_mask (B,L) bool, suffix_mask (B,L) bool)
-    """
-    lens = np.fromiter((len(r) for r in rows), dtype=np.int64, count=len(rows))
-    s = 0 if suffix is None else suffix.shape[1]
-    total = lens + s
-    if width is None:
-        width = int(total.max()) if len(rows) else 0
-    pos = np.arange(width)[None, :]
-    start = (width - total)[:, None] if left else np.zeros_like(total)[:, None]
-    prompt_mask = (pos >= start) & (pos < start + lens[:, None])
-    suffix_mask = (pos >= start + lens[:, None]) & (pos < start + total[:, None])
-    out = np.full((len(rows), width), pad_value, dtype=np.int64)
-    out[prompt_mask] = np.fromiter(itertools.chain.from_iterable(rows), dtype=np.int64, count=int(lens.sum()))
-    if suffix is not None:
-        out[suffix_mask] = suffix.reshape(-1)
-    return out, prompt_mask, suffix_mask
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -450,7 +226,7 @@ class SpatialVLAProcessor(ProcessorMixin):
         self.bin_policy = _jsonable(copy.deepcopy(bin_policy)) if bin_policy is not None else None
         self.intrinsic_config = _jsonable(copy.deepcopy(intrinsic_config or {}))
         for key, cam in self.intrinsic_config.items():
-            self._check_camera(key, cam)
+            check_camera(key, cam)
         self.action_config = _jsonable(copy.deepcopy(action_config or {}))
         self.num_obs_steps = positive_int("num_obs_steps", num_obs_steps)
         self.obs_delta = positive_int("obs_delta", obs_delta)
@@ -458,7 +234,7 @@ class SpatialVLAProcessor(ProcessorMixin):
         self.min_sigma = float(min_sigma)
         if not (np.isfinite(self.min_sigma) and self.min_sigma >= 0):
             raise ValueError(f"min_sigma must be a finite number >= 0, got {min_sigma!r}")
-        self._check_image_processor(image_processor)
+        check_image_processor(image_processor)
         self.num_image_tokens = int(getattr(image_processor, "image_seq_length", None) or 256)
         self.image_size = self._image_size(image_processor)
         self.action_tokenizer = self._build_action_tokenizer()
@@ -466,23 +242,6 @@ class SpatialVLAProcessor(ProcessorMixin):
         self._reserved_tokens = self._reserved_token_pattern()
 
     # ---------------------------------------------------------------- construction helpers
-    @staticmethod
-    def _check_image_processor(image_processor) -> None:
-        """The model normalises pixels itself: the image processor must rescale by 1/255 and not normalise."""
-        if image_processor is None:
-            return
-        if getattr(image_processor, "do_normalize", False):
-            raise ValueError(
-                "the image processor has do_normalize=True, but SpatialVLA normalises pixel values inside the "
-                "model (mean = std = 0.5): set do_normalize=False (pixel_values must stay in [0, 1])"
-            )
-        factor = getattr(image_processor, "rescale_factor", 1 / 255)
-        if not getattr(image_processor, "do_rescale", True) or abs(float(factor) - 1 / 255) > 1e-9:
-            raise ValueError(
-                "the image processor must rescale uint8 pixels to [0, 1] (do_rescale=True, rescale_factor=1/255); "
-                f"got do_rescale={getattr(image_processor, 'do_rescale', None)}, rescale_factor={factor}"
-            )
-
     def _reserved_token_pattern(self):
         """Regex of the token strings an instruction must not contain (they would break the prompt layout)."""
         import re
@@ -494,7 +253,7 @@ class SpatialVLAProcessor(ProcessorMixin):
             *(getattr(self.tokenizer, n, None) for n in ("bos_token", "eos_token", "pad_token")),
         }
         alternatives = sorted(re.escape(str(n)) for n in names if n)
-        alternatives.append(r"<ACTION\d{5}>")
+        alternatives.append(ACTION_TOKEN_PATTERN)
         return re.compile("|".join(alternatives))
 
     @staticmethod
@@ -561,6 +320,26 @@ class SpatialVLAProcessor(ProcessorMixin):
         # the released pixels come from PIL's bicubic resize; torchvision's differs, so pin PIL unless asked
         kwargs.setdefault("backend", "pil")
         return super().from_pretrained(pretrained_model_name_or_path, **kwargs)
+
+    @classmethod
+    def from_dict(cls, processor_dict: dict[str, Any], **kwargs):
+        """``ProcessorMixin.from_dict`` that keeps the saved ``auto_map`` on the processor (as a config does),
+        so a loaded processor serialises as the one that was saved."""
+        out = super().from_dict(processor_dict, **kwargs)
+        processor = out[0] if isinstance(out, tuple) else out
+        if isinstance(processor_dict.get("auto_map"), dict):
+            processor.auto_map = copy.deepcopy(processor_dict["auto_map"])
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        """``ProcessorMixin.to_dict`` plus this class's ``auto_map`` entry (``register_for_auto_class``), the
+        one ``save_pretrained`` writes: a processor built from its parts and one loaded from a folder (whose
+        saved ``auto_map`` is kept) serialise alike."""
+        output = super().to_dict()
+        if self._auto_class is not None:
+            own = {self._auto_class: f"{type(self).__module__.split('.')[-1]}.{type(self).__name__}"}
+            output["auto_map"] = {**(output.get("auto_map") or {}), **own}
+        return output
 
     @staticmethod
     def _check_processor_folder(folder, need_tokenizer: bool = True) -> None:
@@ -635,33 +414,10 @@ class SpatialVLAProcessor(ProcessorMixin):
             raise TypeError(f"the statistics key must be a non-empty str, got {describe(key)}")
         check_statistics(key, stats)
         stats = _jsonable(copy.deepcopy(stats))
-        stats["action"].setdefault("mask", [True] * 6 + [False])
+        stats["action"].setdefault("mask", list(DEFAULT_NORMALIZATION_MASK))
         self.statistics[key] = stats
         if intrinsic is not None:
-            self.intrinsic_config[key] = self._check_camera(key, _jsonable(intrinsic))
-
-    @staticmethod
-    def _check_camera(key: str, cam: dict) -> dict:
-        """One ``intrinsic_config`` entry: ``{"intrinsic": valid 3x3 K, "height": H > 0, "width": W > 0}``."""
-        if not isinstance(cam, dict) or not {"intrinsic", "height", "width"} <= set(cam):
-            got = sorted(cam) if isinstance(cam, dict) else describe(cam)
-            raise ValueError(
-                f"intrinsic for {key!r} must be {{'intrinsic': 3x3, 'height': H, 'width': W}}, got {got}"
-            )
-        for side in ("height", "width"):
-            v = cam[side]
-            if (
-                isinstance(v, bool)
-                or not isinstance(v, (int, float, np.number))
-                or not (np.isfinite(v) and v > 0)
-            ):
-                raise ValueError(
-                    f"intrinsic for {key!r}: {side} must be a positive number of pixels, got {v!r}"
-                )
-        validate_intrinsics(
-            cam["intrinsic"], cam["height"], cam["width"], name=f"intrinsic_config[{key!r}]['intrinsic']"
-        )
-        return cam
+            self.intrinsic_config[key] = check_camera(key, _jsonable(intrinsic))
 
     def resolve_unnorm_keys(self, unnorm_key: str | Sequence[str] | None, batch_size: int) -> list[str]:
         """``batch_size`` statistics keys from one key, None (the only key) or one key per sample; raises
@@ -699,40 +455,14 @@ class SpatialVLAProcessor(ProcessorMixin):
 
     def intrinsic_for(self, unnorm_key: str | None = None) -> np.ndarray:
         """The (3,3) float32 intrinsics of a dataset key scaled to the model input size."""
-        cam = self._camera_for(unnorm_key)
-        k = np.asarray(cam["intrinsic"], dtype=np.float32)  # float32 product: the released values
-        return scale_intrinsics(k, (cam["height"], cam["width"]), (self.image_size, self.image_size))
+        return camera_intrinsics(self._camera_for(unnorm_key), self.image_size)
 
     def _intrinsics(self, intrinsic, sizes: np.ndarray, keys: list) -> np.ndarray:
-        """(B,3,3) float32 intrinsics at the model input size.
-
-        Args:
-            intrinsic: None (use each key's ``intrinsic_config`` camera), (3,3), (B,3,3) or a list of B
-                3x3 matrices given **at each image's original size**.
-            sizes: (B,2) original (width, height) of each image.
-            keys: B unnorm keys (used when ``intrinsic`` is None).
-        """
-        b = len(keys)
+        """(B,3,3) float32 intrinsics at the model input size: each key's ``intrinsic_config`` camera when
+        ``intrinsic`` is None, else ``intrinsic`` given at each image's size ``sizes`` (B,2) (width, height)."""
         if intrinsic is None:
             return np.stack([self.intrinsic_for(k) for k in keys]).astype(np.float32)
-        try:
-            k = np.asarray(
-                _to_numpy(intrinsic)
-                if not isinstance(intrinsic, list)
-                else [_to_numpy(m) for m in intrinsic],
-                dtype=np.float64,
-            )
-        except (TypeError, ValueError):
-            raise TypeError(
-                f"intrinsic must be a numeric (3, 3), ({b}, 3, 3) or list of {b} 3x3, got {describe(intrinsic)}"
-            ) from None
-        if k.shape == (3, 3):
-            k = np.broadcast_to(k, (b, 3, 3))
-        if k.shape != (b, 3, 3):
-            raise ValueError(f"intrinsic must be (3, 3) or ({b}, 3, 3), got {k.shape}")
-        validate_intrinsics(k, height=sizes[:, 1], width=sizes[:, 0], name="intrinsic")
-        size = (self.image_size, self.image_size)
-        return scale_intrinsics(k.astype(np.float32), (sizes[:, 1], sizes[:, 0]), size)
+        return given_intrinsics(intrinsic, sizes, self.image_size)
 
     # ---------------------------------------------------------------- encoding
     def build_prompt(self, instruction: str, lowercase: bool = True) -> str:
@@ -752,7 +482,7 @@ class SpatialVLAProcessor(ProcessorMixin):
         self._require_actions()
         if on_out_of_range not in ("clip", "raise"):
             raise ValueError(f"on_out_of_range must be 'clip' or 'raise', got {on_out_of_range!r}")
-        a = _to_numpy(actions_norm)
+        a = to_numpy(actions_norm)
         if a.dtype.kind not in "fiu":
             raise TypeError(f"{name} must be a numeric (..., T, 7) array, got {describe(a)}")
         a = a.astype(np.float64)
@@ -770,7 +500,7 @@ class SpatialVLAProcessor(ProcessorMixin):
                     f"spatialvla.train.stats.normalize_actions): {int(outside.sum())} value(s) outside, the first "
                     f"{a[idx]} at {where} ({ACTION_DIM_NAMES[idx[-1]]})"
                 )
-        offsets = _to_numpy(self.action_tokenizer.encode(a)).astype(np.int64)
+        offsets = to_numpy(self.action_tokenizer.encode(a)).astype(np.int64)
         return offsets.reshape(*a.shape[:-2], -1) + self.action_token_begin_idx
 
     def _suffix(self, suffix_actions, action_mask, batch_size: int):
@@ -778,11 +508,11 @@ class SpatialVLAProcessor(ProcessorMixin):
         ids = self.encode_actions(suffix_actions, on_out_of_range="raise", name="suffix_actions")
         if ids.ndim != 2 or ids.shape[0] != batch_size:
             raise ValueError(
-                f"suffix_actions must be (B={batch_size}, T, 7), got {_to_numpy(suffix_actions).shape}"
+                f"suffix_actions must be (B={batch_size}, T, 7), got {to_numpy(suffix_actions).shape}"
             )
         labels = ids.copy()
         if action_mask is not None:
-            m = _to_numpy(action_mask)
+            m = to_numpy(action_mask)
             if m.dtype != bool and not (m.dtype.kind in "iuf" and np.isin(m, (0, 1)).all()):
                 raise ValueError(f"action_mask must be booleans (True = a real step), got {describe(m)}")
             m = m.astype(bool)
@@ -795,55 +525,11 @@ class SpatialVLAProcessor(ProcessorMixin):
         return np.concatenate([ids, eos], 1), np.concatenate([labels, eos], 1)
 
     def _pixel_values(self, images: list[Image.Image], images_kwargs: dict | None = None) -> torch.Tensor:
-        """(B, 3, S, S) float32 in [0, 1] from the image processor (with the checked ``images_kwargs``)."""
-        kwargs = self._image_processor_kwargs(images_kwargs or {})
+        """(B, 3, S, S) float32 from the image processor (with the checked ``images_kwargs``): in [0, 1]
+        unless a rescale other than 1/255 is asked for (honoured, with a UserWarning)."""
+        kwargs = image_processor_kwargs(images_kwargs or {}, self.image_size, self.num_image_tokens)
         out = self.image_processor(images, return_tensors="pt", **kwargs)
         return out["pixel_values"].to(torch.float32)
-
-    def _image_processor_kwargs(self, images_kwargs: dict) -> dict:
-        """``images_kwargs`` for the image processor, minus ``return_tensors`` (the call's own); settings that
-        would break the model's contract (pixels in [0, 1] at S x S, intrinsics scaled by the resize only)
-        raise ``ValueError`` naming them."""
-        kw = {k: v for k, v in images_kwargs.items() if k != "return_tensors" and v is not None}
-        s = self.image_size
-        problems = []
-        if kw.get("do_normalize"):
-            problems.append("do_normalize=True (the model normalises with mean = std = 0.5 itself)")
-        if kw.get("do_rescale") is False or abs(float(kw.get("rescale_factor", 1 / 255)) - 1 / 255) > 1e-9:
-            problems.append("pixels must be rescaled by 1/255 (do_rescale=True, rescale_factor=1/255)")
-        if kw.get("do_resize") is False:
-            problems.append("do_resize=False (every image is resized to the model input)")
-        if "size" in kw and dict(kw["size"]) != {"height": s, "width": s}:
-            problems.append(f"size={kw['size']} (the model input is {{'height': {s}, 'width': {s}}})")
-        for key in ("do_center_crop", "do_pad", "crop_size", "pad_size"):
-            if kw.get(key):
-                problems.append(f"{key}={kw[key]!r} (a crop or pad would have to update the intrinsics)")
-        if "image_seq_length" in kw and int(kw["image_seq_length"]) != self.num_image_tokens:
-            problems.append(
-                f"image_seq_length={kw['image_seq_length']} (the model has {self.num_image_tokens})"
-            )
-        if problems:
-            raise ValueError("images_kwargs not supported by SpatialVLA: " + "; ".join(problems))
-        return kw
-
-    def _depth(self, depth, sizes: np.ndarray, depth_unit: str = "m") -> torch.Tensor:
-        """Per-image depth maps (metres, or millimetres with ``depth_unit="mm"``) -> (B,1,S,S) float32.
-
-        Each map is validated (``_depth_metres``: finite, >= 0, plausible, registered to its image) and then
-        resized with ``resize_depths``."""
-        if depth_unit not in DEPTH_UNITS:
-            raise ValueError(f"depth_unit must be one of {list(DEPTH_UNITS)}, got {depth_unit!r}")
-        if isinstance(depth, (np.ndarray, torch.Tensor)):
-            maps = list(depth) if depth.ndim >= 3 else [depth]
-        elif isinstance(depth, (list, tuple)):
-            maps = list(depth)
-        else:
-            raise TypeError(f"depth must be one (H, W) map or a list of B maps, got {describe(depth)}")
-        batch_size = len(sizes)
-        if len(maps) != batch_size:
-            raise ValueError(f"got {len(maps)} depth maps for {batch_size} images")
-        metres = [_depth_metres(d, i, tuple(sizes[i]), depth_unit) for i, d in enumerate(maps)]
-        return resize_depths(metres, self.image_size)
 
     def __call__(self, images=None, text: str | Sequence[str] | None = None, **kwargs: Any) -> BatchFeature:
         """Encode a batch of (image, instruction) pairs.
@@ -855,7 +541,8 @@ class SpatialVLAProcessor(ProcessorMixin):
         Args:
             images: B PIL images (8-bit modes; RGBA/L/P/... converted to RGB, alpha dropped with a warning
                 when not opaque; 16-bit and float modes raise) or uint8 arrays (H,W,3) / (H,W,4) / (H,W)
-                of any sizes (one image is a batch of 1).
+                of any sizes (one image is a batch of 1; the nested ``[[image], ...]`` form, one image per
+                sample, too: a sample without an image, or with several, raises).
             text: B instructions (str; lower-cased unless ``lowercase=False``; whitespace kept as given);
                 they may not contain ``<image>``, ``<bos>``, ``<eos>``, ``<pad>`` or action tokens.
             unnorm_key: dataset key (or B keys) selecting the camera when ``intrinsic`` is None.
@@ -878,8 +565,11 @@ class SpatialVLAProcessor(ProcessorMixin):
                 =True`` returns it without a suffix too (all 0).
             lowercase: True (default) lower-cases the instructions.
             depth_unit: "m" (default) or "mm" (integer depth requires "mm").
-            images_kwargs: image-processor options (e.g. ``resample``); those that change the pixel contract
-                (normalisation, rescale, size, crop, pad) raise.
+            images_kwargs: image-processor options (e.g. ``resample``), flat or grouped, passed through. A
+                name the image processor does not take raises ``TypeError`` listing the valid ones; a rescale
+                other than 1/255 (``do_rescale=False``, ``rescale_factor``) is honoured with a UserWarning (the
+                pixels leave [0, 1], which the model's forward refuses); normalisation, another size, a crop
+                or a pad (which would have to change the intrinsics) raise ``ValueError``.
 
         Returns:
             BatchFeature with ``input_ids`` (B,L) int64, ``attention_mask`` (B,L) int64, ``pixel_values``
@@ -893,12 +583,12 @@ class SpatialVLAProcessor(ProcessorMixin):
             SpatialVLAProcessorKwargs, tokenizer_init_kwargs=self.tokenizer.init_kwargs, **kwargs
         )
         text_kw = merged["text_kwargs"]
-        self._check_options(text_kw, merged)
+        check_text_options(text_kw, merged)
         return_tensors = text_kw.get("return_tensors")
         lowercase = text_kw.get("lowercase", True)
         depth_unit = merged.get("depth_unit", "m")
-        pil = [_to_pil(im, i) for i, im in enumerate(_as_list(images, "images"))]
-        texts = _as_list(text, "text")
+        pil = [to_pil(im, i) for i, im in enumerate(as_list(images, "images"))]
+        texts = as_list(text, "text")
         if len(texts) != len(pil):
             raise ValueError(f"got {len(pil)} images and {len(texts)} instructions")
         b = len(pil)
@@ -913,8 +603,8 @@ class SpatialVLAProcessor(ProcessorMixin):
         suffix, suffix_labels = (None, None)
         if sample.get("suffix_actions") is not None:
             suffix, suffix_labels = self._suffix(sample["suffix_actions"], sample.get("action_mask"), b)
-        width = self._padded_length(rows, 0 if suffix is None else suffix.shape[1], text_kw)
-        ids, prompt_mask, suffix_mask = _place_rows(
+        width = padded_length(rows, 0 if suffix is None else suffix.shape[1], text_kw)
+        ids, prompt_mask, suffix_mask = place_rows(
             rows, suffix, self.tokenizer.pad_token_id, text_kw.get("padding_side") == "left", width
         )
 
@@ -931,7 +621,7 @@ class SpatialVLAProcessor(ProcessorMixin):
             labels[suffix_mask] = suffix_labels.reshape(-1)
             data["labels"] = labels
         if sample.get("depth") is not None:
-            data["depth"] = self._depth(sample["depth"], sizes, depth_unit).numpy()
+            data["depth"] = depth_batch(sample["depth"], sizes, self.image_size, depth_unit).numpy()
         return BatchFeature(data=data, tensor_type=return_tensors)
 
     def _check_call_keywords(self, kwargs: dict) -> None:
@@ -950,85 +640,10 @@ class SpatialVLAProcessor(ProcessorMixin):
         for group in ("text_kwargs", "images_kwargs", "common_kwargs"):
             if group in kwargs and not isinstance(kwargs[group], dict):
                 raise TypeError(f"{group} must be a dict of keyword arguments, got {describe(kwargs[group])}")
+        check_image_option_names(kwargs.get("images_kwargs") or {}, _image_options(self.image_processor))
         views = [kwargs, *(kwargs.get(g) or {} for g in ("text_kwargs", "images_kwargs", "common_kwargs"))]
         for view in views:
-            self._check_option_values(view)
-
-    @staticmethod
-    def _check_option_values(options: dict) -> None:
-        """``padding_side``, ``return_tensors``, ``lowercase`` and ``depth_unit`` of one keyword group."""
-        if "padding_side" in options and options["padding_side"] not in ("left", "right"):
-            raise ValueError(f"padding_side must be 'left' or 'right', got {options['padding_side']!r}")
-        if "return_tensors" in options and options["return_tensors"] not in RETURN_TENSORS:
-            raise ValueError(
-                f"return_tensors must be one of {list(RETURN_TENSORS)}, got {options['return_tensors']!r}"
-            )
-        if "lowercase" in options and not isinstance(options["lowercase"], bool):
-            raise TypeError(f"lowercase must be True or False, got {describe(options['lowercase'])}")
-        if "depth_unit" in options and options["depth_unit"] not in DEPTH_UNITS:
-            raise ValueError(f"depth_unit must be one of {list(DEPTH_UNITS)}, got {options['depth_unit']!r}")
-
-    def _check_options(self, text_kw: dict, merged: dict) -> None:
-        """The merged options (after the tokenizer's settings) are ones this processor honours: text options
-        outside ``_HONOURED_TEXT_KWARGS`` and multimodal extras may only be off; ``truncation`` and
-        ``add_special_tokens`` would change the fixed prompt layout (docs/ARCHITECTURE.md, "Token layout")."""
-        self._check_option_values(text_kw)
-        self._check_option_values(merged)
-        off = (None, False, 0, "do_not_truncate")
-        ignored = sorted(k for k, v in text_kw.items() if k not in _HONOURED_TEXT_KWARGS and v not in off)
-        ignored += sorted(
-            k for k in ("return_mm_token_type_ids", "return_text_replacement_offsets") if merged.get(k)
-        )
-        if ignored:
-            raise ValueError(
-                f"text option(s) {ignored} are not supported by SpatialVLAProcessor (its prompt is "
-                "[<image> x N][<bos>][instruction][\\n][action suffix]); supported: "
-                f"{list(_HONOURED_TEXT_KWARGS)}"
-            )
-        if text_kw.get("truncation") not in off:
-            raise ValueError(
-                f"truncation={text_kw['truncation']!r} is not supported: truncating would cut the <image> tokens "
-                "or the action suffix; shorten the instruction instead"
-            )
-        if text_kw.get("add_special_tokens"):
-            raise ValueError("add_special_tokens=True is not supported: the prompt already holds its <bos>")
-        if text_kw.get("padding") not in _PADDING and not hasattr(text_kw.get("padding"), "value"):
-            raise ValueError(
-                f"padding must be True / 'longest', 'max_length' or False / 'do_not_pad', got {text_kw['padding']!r}"
-            )
-
-    @staticmethod
-    def _padded_length(rows: list[list[int]], suffix_len: int, text_kw: dict) -> int:
-        """Row length L of the batch from the padding options (``padding``, ``max_length``,
-        ``pad_to_multiple_of``); raises naming the sample when a row cannot fit."""
-        padding = text_kw.get("padding")
-        padding = _PADDING[getattr(padding, "value", padding)]
-        lengths = [len(r) + suffix_len for r in rows]
-        longest = max(lengths)
-        max_length = text_kw.get("max_length")
-        if max_length is not None and longest > max_length:
-            i = int(np.argmax(lengths))
-            raise ValueError(
-                f"sample {i} has {longest} tokens (prompt + suffix), more than max_length={max_length}; a SpatialVLA "
-                "prompt cannot be truncated (its <image> tokens and action suffix are fixed): raise max_length"
-            )
-        if padding == "max_length":
-            if max_length is None:
-                raise ValueError("padding='max_length' needs max_length")
-            width = int(max_length)
-        elif padding == "do_not_pad":
-            if len(set(lengths)) > 1:
-                raise ValueError(
-                    f"padding=False: the rows have different lengths {sorted(set(lengths))} and cannot form a "
-                    "batch; pad them (padding=True, the default)"
-                )
-            width = longest
-        else:
-            width = longest
-        multiple = text_kw.get("pad_to_multiple_of")
-        if multiple:
-            width = int(math.ceil(width / multiple) * multiple)
-        return width
+            check_option_values(view)
 
     def _check_instruction(self, text, index: int, lowercase: bool) -> str:
         """``text`` must be a str without the prompt's reserved tokens (``<image>``, ``<bos>``, actions, ...)."""
@@ -1061,13 +676,48 @@ class SpatialVLAProcessor(ProcessorMixin):
         out[:, : min(n, ids.shape[1])] = ids[:, :n]
         return out
 
-    def unnormalize(self, actions_norm: np.ndarray, unnorm_key: str | None = None) -> np.ndarray:
-        """(..., 7) normalised -> a = 0.5 (a_n + 1)(q99 - q01) + q01 where mask is True (float64)."""
-        stats = self.statistics[self._resolve_unnorm_key(unnorm_key)]["action"]
-        q01, q99 = np.asarray(stats["q01"], np.float64), np.asarray(stats["q99"], np.float64)
-        mask = np.asarray(stats.get("mask", [True] * 6 + [False]), dtype=bool)
-        a = np.asarray(actions_norm, np.float64)
-        return np.where(mask, 0.5 * (a + 1.0) * (q99 - q01) + q01, a)
+    # ---------------------------------------------------------------- normalisation (side by side)
+    def normalize_actions(self, actions, unnorm_key: str | Sequence[str] | None = None):
+        """Raw actions ``(..., 7)`` -> normalised ``(..., 7)`` float32 (docs/DESIGN.md section 4).
+
+        ``a_n = 2 (a - q01) / (q99 - q01) - 1`` clipped to [-1, 1] where the statistics' mask is True, the
+        gripper binarised (``>= 0.5`` open). ``unnorm_key``: a statistics key, None (the only key) or one key
+        per sample along the first axis. numpy in -> numpy out, torch in -> torch out on its device.
+        """
+        return self._per_key(_normalize_actions, actions, unnorm_key)
+
+    def unnormalize_actions(self, actions_norm, unnorm_key: str | Sequence[str] | None = None):
+        """Normalised ``(..., 7)`` -> raw actions ``(..., 7)`` float64, the inverse of :meth:`normalize_actions`:
+        ``a = 0.5 (a_n + 1) (q99 - q01) + q01`` where the mask is True, the gripper unchanged. Keys and types
+        as in :meth:`normalize_actions`."""
+        return self._per_key(_unnormalize_actions, actions_norm, unnorm_key)
+
+    def unnormalize(self, actions_norm, unnorm_key: str | Sequence[str] | None = None):
+        """Same as :meth:`unnormalize_actions`."""
+        return self.unnormalize_actions(actions_norm, unnorm_key)
+
+    def _per_key(self, fn, values, unnorm_key):
+        """``fn(values, action_stats)`` with one key's statistics, or per sample (first axis) for B keys (one
+        call per distinct key)."""
+        if unnorm_key is None or isinstance(unnorm_key, str):
+            return fn(values, self.statistics[self._resolve_unnorm_key(unnorm_key)]["action"], validate=False)
+        keys = np.asarray(self.resolve_unnorm_keys(unnorm_key, len(values)), dtype=object)
+        if len(set(keys)) == 1:
+            return fn(values, self.statistics[keys[0]]["action"], validate=False)
+        is_torch = isinstance(values, torch.Tensor)
+        out = None
+        for key in dict.fromkeys(keys):
+            rows = np.flatnonzero(keys == key)
+            rows = torch.as_tensor(rows, device=values.device) if is_torch else rows
+            part = fn(values[rows], self.statistics[key]["action"], validate=False)
+            if out is None:
+                out = (
+                    part.new_empty((len(values), *part.shape[1:]))
+                    if is_torch
+                    else np.empty((len(values), *part.shape[1:]), part.dtype)
+                )
+            out[rows] = part
+        return out
 
     def decode_actions(
         self, token_ids, unnorm_key: str | Sequence[str] | None = None, on_invalid: str = "raise"
@@ -1096,7 +746,7 @@ class SpatialVLAProcessor(ProcessorMixin):
         k = layout.tokens_per_step
         is_torch = isinstance(token_ids, torch.Tensor)
         device = token_ids.device if is_torch else None
-        ids = _to_numpy(token_ids)
+        ids = to_numpy(token_ids)
         if ids.dtype.kind not in "iu":
             raise TypeError(f"token_ids must be integer token ids, got {describe(ids)}")
         ids = ids.astype(np.int64)
@@ -1118,11 +768,8 @@ class SpatialVLAProcessor(ProcessorMixin):
             layout.check_ids(ids)
         ids = ids.reshape(b, -1, k)
         offsets = ids - self.action_token_begin_idx
-        norm = _to_numpy(self.action_tokenizer.decode(offsets, on_invalid=on_invalid)).astype(np.float64)
-        if len(set(keys)) == 1:
-            actions = self.unnormalize(norm, keys[0])
-        else:
-            actions = np.stack([self.unnormalize(norm[i], k) for i, k in enumerate(keys)])
+        norm = to_numpy(self.action_tokenizer.decode(offsets, on_invalid=on_invalid)).astype(np.float64)
+        actions = self.unnormalize_actions(norm, keys)
         if is_torch:
             return SpatialVLADecodedActions(
                 actions=torch.from_numpy(actions).to(device=device, dtype=torch.float32),
@@ -1132,14 +779,19 @@ class SpatialVLAProcessor(ProcessorMixin):
         return SpatialVLADecodedActions(actions=actions, actions_norm=norm, action_token_ids=ids)
 
 
+def _image_options(image_processor) -> list[str]:
+    """The option names the image processor takes: transformers' ``ImagesKwargs`` and its own ``valid_kwargs``."""
+    own = getattr(getattr(image_processor, "valid_kwargs", None), "__annotations__", {})
+    return list(dict.fromkeys([*ImagesKwargs.__annotations__, *own]))
+
+
 def _call_arguments(processor) -> list[str]:
     """Every keyword ``SpatialVLAProcessor.__call__`` accepts: ``images``, ``text``, the per-sample inputs and
     options of :class:`SpatialVLAProcessorKwargs`, the keyword groups, and the text / image options (also
     the image processor's own)."""
-    image_processor = getattr(processor, "image_processor", None)
-    image_options = getattr(getattr(image_processor, "valid_kwargs", None), "__annotations__", {})
     names = ["images", "text", *SpatialVLAProcessorKwargs.__annotations__, "common_kwargs"]
-    names += [*SpatialVLATextKwargs.__annotations__, *ImagesKwargs.__annotations__, *image_options]
+    image_options = _image_options(getattr(processor, "image_processor", None))
+    names += [*SpatialVLATextKwargs.__annotations__, *image_options]
     return list(dict.fromkeys(names))
 
 

@@ -1,0 +1,353 @@
+"""What a training run is built from its arguments: the frame datasets and their mixture, the action
+grids (fitted, uniform, quantile, linear or read from ``spatialvla-grids``), and the model + processor
+(a new small preset, or a checkpoint folder).
+
+Shapes: ``actions_norm`` is (N, 7), each dataset normalised with its own statistics; the grids tokenise
+those normalised actions (both in docs/DESIGN.md section 4).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import warnings
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ..action_tokenizer import LinearActionTokenizer, SpatialActionTokenizer
+from ..configuration_spatialvla import SpatialVLAConfig
+from ..lerobot_io import LeRobotDataset
+from ..modeling_spatialvla import SpatialVLAForConditionalGeneration
+from ..processing_spatialvla import SpatialVLAProcessor
+from ..tiny_tokenizer import build_tiny_processor
+from .arguments import DataArguments
+from .data import AugmentConfig, MixtureDataset, SpatialVLAFrameDataset, load_mixture_weights
+from .grids import fit_gaussians, gaussian_grids, quantile_grids
+from .presets import get_preset
+
+__all__ = [
+    "GRID_KINDS",
+    "build_action_grids",
+    "build_frame_datasets",
+    "build_train_dataset",
+    "dataset_camera",
+    "fit_grids",
+    "instruction_words",
+    "load_grids_file",
+    "load_model_and_processor",
+    "load_statistics_file",
+    "parse_dataset_spec",
+    "pooled_actions_norm",
+    "register_datasets",
+    "run_action_tokenizer",
+    "set_processor_grids",
+    "tiny_model_and_processor",
+]
+
+
+def parse_dataset_spec(spec: str) -> tuple[str, Path]:
+    """`KEY=ROOT` or `ROOT` -> (key, root); the key defaults to the folder name."""
+    key, sep, root = spec.partition("=")
+    if not sep:
+        key, root = Path(spec).name, spec
+    return key, Path(root)
+
+
+def build_frame_datasets(args: DataArguments, horizon: int, seed: int, train: bool = True):
+    """{key: SpatialVLAFrameDataset} for every ``--dataset`` (statistics computed per dataset)."""
+    if not args.dataset:
+        raise ValueError("give at least one --dataset ROOT (or KEY=ROOT)")
+    cameras = _read_json(args.intrinsics_json, "--intrinsics_json") if args.intrinsics_json else {}
+    keys = [parse_dataset_spec(spec)[0] for spec in args.dataset]
+    repeated = sorted({k for k in keys if keys.count(k) > 1})
+    if repeated:
+        raise ValueError(
+            f"--dataset keys {repeated} are given more than once (a key defaults to the folder name): name "
+            "each dataset KEY=ROOT with a distinct KEY"
+        )
+    if args.depth_dropout and not args.augment:
+        raise ValueError(
+            f"--depth_dropout {args.depth_dropout} is an augmentation: it needs --augment True (given False)"
+        )
+    if args.depth_dropout and args.depth_key is None:
+        raise ValueError(f"--depth_dropout {args.depth_dropout} needs a depth map: give --depth_key")
+    augment = AugmentConfig(
+        crop=args.augment_crop, depth_dropout=args.depth_dropout, depth_dropout_tasks=args.depth_dropout_tasks
+    )
+    statistics = load_statistics_file(args.statistics) if args.statistics else None
+    out = {}
+    for spec in args.dataset:
+        key, root = parse_dataset_spec(spec)
+        dataset = LeRobotDataset(root)
+        if args.intrinsic_feature is None and key not in cameras and "default" not in cameras:
+            _require_camera(key, dataset, args.default_camera)
+        if statistics is not None and key not in statistics:
+            raise ValueError(
+                f"--statistics {args.statistics} has no entry for dataset key {key!r} (it has {sorted(statistics)}); "
+                "name the dataset KEY=ROOT with one of those keys or run spatialvla-stats --key KEY"
+            )
+        out[key] = SpatialVLAFrameDataset(
+            dataset,
+            dataset_key=key,
+            image_key=args.image_key,
+            depth_key=args.depth_key,
+            intrinsic_feature=args.intrinsic_feature,
+            intrinsic=cameras.get(key, cameras.get("default")),
+            action_key=args.action_key,
+            statistics=None if statistics is None else statistics[key],
+            horizon=horizon,
+            train=train and args.augment,
+            augment=augment,
+            seed=seed,
+            preload_frames=args.preload_frames,
+        )
+    _check_dropout_tasks(augment.depth_dropout_tasks, out)
+    return out
+
+
+def _check_dropout_tasks(tasks: Sequence[str], datasets: Mapping[str, Any]) -> None:
+    """Every ``--depth_dropout_tasks`` instruction must be a task of some dataset (a typo would silently
+    train without dropout)."""
+    known = sorted({t for d in datasets.values() for t in d.ds.tasks if t})
+    unknown = [t for t in tasks if t not in known]
+    if unknown:
+        raise ValueError(
+            f"--depth_dropout_tasks {unknown} are not tasks of the given datasets; their tasks: {known}"
+        )
+
+
+def _require_camera(key: str, dataset: LeRobotDataset, allow_default: bool) -> None:
+    """Ego3D needs the camera: no K for ``key`` is an error naming the features that could hold it."""
+    if allow_default:
+        return
+    features = dataset.features
+    k_like = [n for n, f in features.items() if list(f.get("shape", [])) == [3, 3]]
+    hint = f"its (3, 3) features: {k_like}" if k_like else "it has no (3, 3) feature"
+    raise ValueError(
+        f"dataset {key!r} has no camera intrinsics for Ego3D: give --intrinsic_feature NAME ({hint}; all features: "
+        f"{sorted(features)}), or --intrinsics_json FILE with a {key!r} or 'default' entry, or --default_camera to "
+        "accept the processor's default camera (a guess)"
+    )
+
+
+def _read_json(path: str | os.PathLike, option: str) -> Any:
+    """A JSON file given on the command line; errors name the option and the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{option}: {path} does not exist")
+    try:
+        return json.loads(path.read_text())
+    except ValueError as err:
+        raise ValueError(f"{option} {path} is not valid JSON: {err}") from None
+
+
+def build_train_dataset(frames: dict[str, SpatialVLAFrameDataset], args: DataArguments, seed: int):
+    """The one dataset, or the weighted mixture (weights from ``--mixture``, else uniform).
+
+    One dataset with ``--samples_per_epoch`` is read as a one-dataset mixture (epochs of that many i.i.d.
+    draws), so the option acts instead of being ignored."""
+    if len(frames) == 1 and args.mixture is None and args.samples_per_epoch is None:
+        return next(iter(frames.values()))
+    if args.mixture:
+        weights = load_mixture_weights(_read_json(args.mixture, "--mixture"), args.mixture_name)
+        unweighted = sorted(set(frames) - set(weights))
+        if unweighted:
+            raise ValueError(
+                f"--mixture {args.mixture} gives no weight to the --dataset key(s) {unweighted} (it names "
+                f"{sorted(weights)}): add them to the mixture or drop those datasets"
+            )
+        extra = sorted(set(weights) - set(frames))
+        if extra:
+            warnings.warn(
+                f"--mixture {args.mixture}: {len(extra)} key(s) name no --dataset and are left out: {extra}",
+                UserWarning,
+                stacklevel=2,
+            )
+        weights = {k: w for k, w in weights.items() if k in frames}
+    else:
+        weights = dict.fromkeys(frames, 1.0)
+    return MixtureDataset(frames, weights, seed=seed, samples_per_epoch=args.samples_per_epoch)
+
+
+def pooled_actions_norm(frames: dict[str, SpatialVLAFrameDataset]) -> np.ndarray:
+    """(N, 7) normalised actions of all datasets (each with its own statistics)."""
+    return np.concatenate([d.actions_norm for d in frames.values()], axis=0)
+
+
+def fit_grids(actions_norm: np.ndarray, num_bins: dict | None, min_sigma: float) -> SpatialActionTokenizer:
+    """Adaptive grids from Gaussians fitted on the normalised (polar-converted inside) actions."""
+    gaussians = fit_gaussians(actions_norm)
+    return gaussian_grids(gaussians, num_bins=num_bins, min_sigma=min_sigma)
+
+
+GRID_KINDS = ("gaussian", "uniform", "quantile", "linear", "linear256")
+
+
+def build_action_grids(
+    grid: str, actions_norm: np.ndarray, num_bins: dict | None, min_sigma: float, linear_bins: int = 256
+):
+    """The action tokenizer of a run: ``"gaussian"`` (adaptive grids fitted on ``actions_norm (N, 7)``,
+    3 tokens per step), ``"uniform"`` grids, or the ``"linear"`` baseline (``linear_bins`` per dimension,
+    7 tokens per step). ``num_bins`` is the grids' ``action_config["num_bins"]`` dict (None = released)."""
+    if grid == "gaussian":
+        return fit_grids(actions_norm, num_bins, min_sigma)
+    if grid == "uniform":
+        return SpatialActionTokenizer.uniform(num_bins)
+    if grid == "quantile":
+        return quantile_grids(actions_norm, num_bins)
+    if grid in ("linear", "linear256"):
+        return LinearActionTokenizer(256 if grid == "linear256" else linear_bins)
+    raise ValueError(f"grid must be one of {list(GRID_KINDS)}, got {grid!r}")
+
+
+def load_statistics_file(path: str | os.PathLike) -> dict[str, Any]:
+    """``statistics.json`` of ``spatialvla-stats`` -> {key: statistics}; clear errors for other files."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"--statistics: {path} does not exist")
+    data = json.loads(path.read_text())
+    if not isinstance(data, dict) or not data or "action" in data:
+        raise ValueError(
+            f"--statistics {path}: expected {{KEY: {{'action': ...}}}} as written by spatialvla-stats "
+            "(statistics.json, not gaussians.json or a single statistics dict)"
+        )
+    for key, st in data.items():
+        if not isinstance(st, dict) or "action" not in st or not {"q01", "q99"} <= set(st["action"]):
+            raise ValueError(
+                f"--statistics {path}: entry {key!r} lacks action q01/q99 statistics; expected statistics.json "
+                "as written by spatialvla-stats"
+            )
+    return data
+
+
+def load_grids_file(path: str | os.PathLike) -> SpatialActionTokenizer:
+    """``bin_policy.json`` of ``spatialvla-grids`` -> its ``SpatialActionTokenizer``."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"--grids: {path} does not exist")
+    record = json.loads(path.read_text())
+    if not isinstance(record, dict) or "bin_policy" not in record:
+        raise ValueError(
+            f"--grids {path}: expected bin_policy.json as written by spatialvla-grids (a 'bin_policy' entry)"
+        )
+    return SpatialActionTokenizer.from_bin_policy(
+        record["bin_policy"], use_spherical=bool(record.get("use_spherical", True))
+    )
+
+
+def run_action_tokenizer(model_args, actions_norm: np.ndarray, num_bins: dict | None):
+    """The action tokenizer of a new model: ``--grids FILE`` if given, else ``--grid`` built on the data."""
+    if model_args.grids:
+        return load_grids_file(model_args.grids)
+    return build_action_grids(model_args.grid, actions_norm, num_bins, model_args.min_sigma)
+
+
+def set_processor_grids(processor, action_tokenizer: SpatialActionTokenizer, min_sigma: float) -> None:
+    """Give ``processor`` new action grids: its tokenizer, saved ``bin_policy``, ``num_bins``, ``min_sigma``.
+
+    The number of action tokens must stay the same (the tokenizer's action tokens are fixed).
+    """
+    old = processor.action_tokenizer
+    if old is not None and old.vocab_size != action_tokenizer.vocab_size:
+        raise ValueError(
+            f"new grids have {action_tokenizer.vocab_size} action tokens, the processor's tokenizer "
+            f"{old.vocab_size}: re-gridding keeps the vocabulary, change num_bins only with a new tokenizer"
+        )
+    processor.action_tokenizer = action_tokenizer
+    processor.bin_policy = action_tokenizer.bin_policy
+    processor.action_config = {**processor.action_config, **action_tokenizer.action_config}
+    processor.min_sigma = float(min_sigma)
+
+
+def dataset_camera(frames: SpatialVLAFrameDataset) -> dict | None:
+    """The camera of a dataset as a processor ``intrinsic_config`` entry ({intrinsic, height, width}).
+
+    From the fixed K (``--intrinsics_json``), else the first frame's per-frame K feature; None when the
+    dataset has neither (the processor then keeps its own entry / "default").
+    """
+    h, w = (int(v) for v in frames.ds.features[frames.image_key]["shape"][:2])
+    if frames.fixed_K is not None:
+        k = np.asarray(frames.fixed_K, np.float64)
+    elif frames.intrinsic_feature is not None:
+        k = np.asarray(frames.ds.column(frames.intrinsic_feature)[0], np.float64).reshape(3, 3)
+    else:
+        return None
+    return {"intrinsic": k.tolist(), "height": h, "width": w}
+
+
+def register_datasets(processor, frames: dict[str, SpatialVLAFrameDataset]) -> None:
+    """Add every dataset's statistics and camera to ``processor`` under its key (saved in checkpoints)."""
+    for key, d in frames.items():
+        processor.add_statistics(key, d.statistics, intrinsic=dataset_camera(d))
+
+
+def instruction_words(frames: dict[str, SpatialVLAFrameDataset]) -> list[str]:
+    """Sorted lower-case words of every task string (the tiny tokenizer's vocabulary)."""
+    words: set[str] = set()
+    for d in frames.values():
+        for task in d.ds.tasks:
+            words.update(re.findall(r"\S+", str(task).lower()))
+    return sorted(words)
+
+
+def tiny_model_and_processor(
+    frames: dict[str, SpatialVLAFrameDataset],
+    action_tokenizer: SpatialActionTokenizer,
+    use_vision_zoe: bool = False,
+    attention_mode: str = "causal",
+    chunk: int = 4,
+    preset: str = "tiny",
+    use_ego3d: bool = True,
+    ego3d_patch_reso: int | None = None,
+):
+    """A small random SpatialVLA (sizes of ``train/presets.py``'s ``preset``) + processor whose tokenizer
+    knows the datasets' words. ``ego3d_patch_reso``: None keeps the preset's."""
+    sizes = get_preset(preset)
+    reso = sizes.ego3d_patch_reso if ego3d_patch_reso is None else int(ego3d_patch_reso)
+    if reso < 1 or sizes.patch_size % reso:
+        divisors = [r for r in range(1, sizes.patch_size + 1) if sizes.patch_size % r == 0]
+        raise ValueError(
+            f"ego3d_patch_reso {ego3d_patch_reso!r} must divide preset {preset!r}'s patch_size "
+            f"{sizes.patch_size}; valid: {divisors}"
+        )
+    statistics = {k: d.statistics for k, d in frames.items()}
+    processor = build_tiny_processor(
+        action_tokenizer,
+        statistics,
+        words=instruction_words(frames),
+        action_chunk_size=chunk,
+        image_size=sizes.image_size,
+        patch_size=sizes.patch_size,
+    )
+    n_action = action_tokenizer.vocab_size
+    config = SpatialVLAConfig.tiny(
+        use_vision_zoe=use_vision_zoe,
+        base_vocab_size=len(processor.tokenizer) - n_action,
+        action_tokenizer=action_tokenizer,  # its ActionTokenLayout (grids: 3 slots, linear: 7)
+        attention_mode=attention_mode,
+        action_chunk_size=chunk,
+        text_hidden_size=sizes.text_hidden_size,
+        text_layers=sizes.text_layers,
+        vision_hidden_size=sizes.vision_hidden_size,
+        vision_layers=sizes.vision_layers,
+        use_ego3d=use_ego3d,
+        ego3d_patch_reso=reso,
+    )
+    config.vision_config.image_size = sizes.image_size
+    config.vision_config.patch_size = sizes.patch_size
+    config.text_config.num_image_tokens = sizes.num_image_tokens
+    register_datasets(processor, frames)
+    model = SpatialVLAForConditionalGeneration(config)
+    return model, processor
+
+
+def load_model_and_processor(path: str | os.PathLike, dtype: torch.dtype | None = None):
+    """A SpatialVLA checkpoint folder (ours or the released layout) -> (model, processor)."""
+    model = SpatialVLAForConditionalGeneration.from_pretrained(path, dtype=dtype or torch.float32)
+    processor = SpatialVLAProcessor.from_pretrained(path)
+    return model, processor
