@@ -450,8 +450,10 @@ class SpatialVLAForConditionalGeneration(SpatialVLAPreTrainedModel, SpatialVLADe
         """The output head, built and given Gemma2's init at once (the released order of random draws)."""
         text = self.config.text_config
         self.lm_head = nn.Linear(text.hidden_size, text.vocab_size, bias=False)
-        with hf_init.guard_torch_init_functions():
-            language_model._initialize_weights(self.lm_head)
+        # from_pretrained builds on meta and initialises what the checkpoint lacks itself
+        if self.lm_head.weight.device.type != "meta":
+            with hf_init.guard_torch_init_functions():
+                language_model._initialize_weights(self.lm_head)
 
     @classmethod
     def from_pretrained(cls, pretrained_model_name_or_path, *args, **kwargs):

@@ -708,7 +708,9 @@ def test_seeded_new_model_draws_the_single_class_models_weights(tmp_path):
     root = Path(__file__).resolve().parents[1]
     recorded = json.loads((root / "tests" / "fixtures" / "seeded_init_metaworld.json").read_text())["tensors"]
     set_seed(0)
-    model = SpatialVLAForConditionalGeneration(SpatialVLAConfig.from_pretrained(root / "examples" / "metaworld_policy"))
+    model = SpatialVLAForConditionalGeneration(
+        SpatialVLAConfig.from_pretrained(root / "examples" / "metaworld_policy")
+    )
     model.save_pretrained(tmp_path)
     saved = load_file(tmp_path / "model.safetensors")
     assert sorted(saved) == sorted(recorded)
