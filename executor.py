@@ -35,7 +35,14 @@ import numpy as np
 
 from .conventions import ACTION_DIM, GRIPPER_INDEX, GRIPPER_OPEN_THRESHOLD
 
-__all__ = ["EXECUTIONS", "ChunkExecutor", "check_decay", "ensemble_actions", "ensemble_current"]
+__all__ = [
+    "EXECUTIONS",
+    "ChunkExecutor",
+    "check_decay",
+    "default_execution",
+    "ensemble_actions",
+    "ensemble_current",
+]
 
 #: chunk execution strategies (module docstring)
 EXECUTIONS = ("chunk", "receding", "ensemble")
@@ -52,6 +59,14 @@ def check_decay(decay: Any, name: str = "ensemble_decay") -> float:
             f"{name} must be a finite number >= 0 (newest chunk weighs most; SimplerEnv used 0.8), got {decay}"
         )
     return float(decay)
+
+
+def default_execution(execution: str | None, ensemble_decay: float | None) -> tuple[str, float]:
+    """The front ends' shorthand (``SpatialVLAPolicy``, ``RemotePolicy``): no ``execution`` means temporal
+    ensembling when an ``ensemble_decay`` is given, else chunk execution; the decay defaults to 0.8."""
+    if execution is None:
+        execution = "chunk" if ensemble_decay is None else "ensemble"
+    return execution, 0.8 if ensemble_decay is None else ensemble_decay
 
 
 def _binarise_gripper(actions: np.ndarray, gripper_dim: int | None) -> None:

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from .checkpoint_spatialvla import processor_layout
-from .executor import ChunkExecutor, check_decay, ensemble_actions
+from .executor import ChunkExecutor, check_decay, default_execution, ensemble_actions
 
 __all__ = ["SpatialVLAPolicy", "PolicyObservation", "ensemble_actions"]
 
@@ -97,14 +97,13 @@ class SpatialVLAPolicy:
         self.unnorm_key = processor.resolve_unnorm_keys(unnorm_key, 1)[0]
         self.ensemble_decay = ensemble_decay
         self.chunk_size = int(processor.action_chunk_size)
-        if execution is None:
-            execution = "chunk" if ensemble_decay is None else "ensemble"
+        execution, decay = default_execution(execution, ensemble_decay)
         self.executor = ChunkExecutor(
             self.predict_chunks,
             self.chunk_size,
             execution=execution,
             replan_every=replan_every,
-            ensemble_decay=0.8 if ensemble_decay is None else ensemble_decay,
+            ensemble_decay=decay,
             sticky_gripper=sticky_gripper,
         )
 

@@ -22,7 +22,7 @@ from contextlib import ExitStack
 import numpy as np
 
 from ..conventions import ACTION_DIM
-from ..executor import ChunkExecutor
+from ..executor import ChunkExecutor, default_execution
 from .codec import packb, unpackb
 from .protocol import ObservationKeys, keys_from_metadata, make_observation
 
@@ -229,18 +229,17 @@ class RemotePolicy:
         if "action_chunk_size" not in meta:
             raise ValueError(f"the server's metadata has no 'action_chunk_size' (got keys {sorted(meta)})")
         self.chunk_size = int(meta["action_chunk_size"])
-        if execution is None:
-            execution = "chunk" if ensemble_decay is None else "ensemble"
         self.keys = keys or keys_from_metadata(meta)
         self.unnorm_key, self.ensemble_decay = unnorm_key, ensemble_decay
         self.requests = 0  # chunks asked for
         self.last_reply: dict | None = None
+        execution, decay = default_execution(execution, ensemble_decay)
         self.executor = ChunkExecutor(
             self._predict_chunks,
             self.chunk_size,
             execution=execution,
             replan_every=replan_every,
-            ensemble_decay=0.8 if ensemble_decay is None else ensemble_decay,
+            ensemble_decay=decay,
             sticky_gripper=sticky_gripper,
             prefetch=prefetch,
             prefetch_at=prefetch_at,
