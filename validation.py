@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from .conventions import ACTION_DIM_NAMES, MAX_DEPTH_M
+from .ego3d import intrinsics_valid, validate_intrinsics
 
 __all__ = [
     "ACTION_DIM_NAMES",
@@ -374,10 +375,10 @@ def _input_flags(pixel_values, intrinsic, depth, input_ids, size: int, vocab: in
         if intrinsic is None:  # only a use_ego3d=False model accepts none
             k_checks = torch.ones(2, dtype=torch.bool, device=dev)
         else:
-            k = intrinsic.detach().reshape(-1, 9).to(device=dev, dtype=torch.float32)
-            k_lo, k_hi, c_lo, c_hi = _intrinsic_bounds(dev, size)
-            k_ok = ((k >= k_lo) & (k <= k_hi)).all(1) & (k[:, 3].abs() <= 1e-6 * k[:, 4].abs().clamp_min(1.0))
-            k_checks = torch.stack([k_ok.all(), ((k >= c_lo) & (k <= c_hi)).all()])
+            k = intrinsic.detach().reshape(-1, 3, 3).to(device=dev, dtype=torch.float32)
+            c_lo, c_hi = _principal_point_bounds(dev, size)
+            inside = ((k.reshape(-1, 9) >= c_lo) & (k.reshape(-1, 9) <= c_hi)).all()
+            k_checks = torch.stack([intrinsics_valid(k).all(), inside])
         parts = [torch.stack(torch.aminmax(pixel_values.detach())).float(), k_checks]
         if depth is not None:
             parts.append(torch.stack(torch.aminmax(depth.detach())).float().to(dev))
@@ -398,21 +399,16 @@ def _input_flags(pixel_values, intrinsic, depth, input_ids, size: int, vocab: in
 
 
 #: (device, input size) -> element bounds of a valid flattened K (built once per device and size)
-_K_BOUNDS: dict[tuple[str, int], tuple[torch.Tensor, ...]] = {}
+_K_BOUNDS: dict[tuple[str, int], tuple[torch.Tensor, torch.Tensor]] = {}
 
 
-def _intrinsic_bounds(device, size: int) -> tuple[torch.Tensor, ...]:
-    """Element bounds ``(k_lo, k_hi, c_lo, c_hi)`` (each ``(9,)`` float32) of a flattened valid K (``fx, fy
-    > 0``, finite, bottom row ``[0, 0, 1]``) and of a principal point inside the ``size`` x ``size`` input."""
+def _principal_point_bounds(device, size: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Element bounds ``(c_lo, c_hi)`` (each ``(9,)`` float32) of a flattened K whose principal point lies
+    inside the ``size`` x ``size`` input (the pinhole rule itself: ``ego3d.intrinsics_valid``)."""
     key = (str(device), int(size))
     if key not in _K_BOUNDS:
-        big = torch.finfo(torch.float32).max
-        tiny = 1e-45  # the smallest float32 above 0: ``>= tiny`` is ``> 0``
-        tol = 1e-6
         inf = float("inf")
         bounds = (
-            [tiny, -big, -big, -big, tiny, -big, -tol, -tol, 1 - tol],
-            [big, big, big, big, big, big, tol, tol, 1 + tol],
             [-inf, -inf, 0.0, -inf, -inf, 0.0, -inf, -inf, -inf],
             [inf, inf, float(size), inf, inf, float(size), inf, inf, inf],
         )
@@ -422,13 +418,12 @@ def _intrinsic_bounds(device, size: int) -> tuple[torch.Tensor, ...]:
 
 def _raise_input_problem(flags, pixel_values, intrinsic, depth, input_ids, size: int, vocab: int) -> None:
     """Slow path of :func:`check_image_inputs`: the detailed message (or the principal-point warning)."""
-    from .ego3d import validate_intrinsics  # the geometry module names the K problem (error path only)
 
     pixels_bad, k_bad, outside, depth_bad, ids_bad = flags
     if pixels_bad:
         _raise_pixel_problem(pixel_values)
     if k_bad:
-        validate_intrinsics(intrinsic, name="intrinsic")  # raises naming the problem
+        validate_intrinsics(intrinsic, name="intrinsic")  # the geometry module names the K problem
         raise ValueError(f"intrinsic is not a valid pinhole K: {intrinsic.tolist()}")  # pragma: no cover
     if depth_bad:
         _raise_depth_problem(depth)
