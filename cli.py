@@ -1,5 +1,11 @@
 """Console scripts of spatialvla.
 
+Every ``spatialvla-*`` command of ``pyproject.toml`` is a ``*_command`` function here: it runs the
+command's ``main(argv)`` under :mod:`spatialvla.cli_errors` (a user error prints ``<prog>: error: <message>``
+and exits with status 2) and imports that command's module only when it runs, so ``--help`` imports no
+torch. ``spatialvla-eval --server URL`` runs :func:`spatialvla.serve.sim_client.main` (the chunks from a
+policy server); without ``--server`` it runs :func:`spatialvla.sim.evaluate.main`.
+
 ``spatialvla-grids``: build adaptive action grids from Gaussian statistics (a ``gs_*.json`` file) or
 from normalised actions (an ``.npy`` of shape (N, 7)), write the ``bin_policy.json`` that goes into
 ``processor_config.json`` and a picture of the grids (the paper's Fig. 3 idea).
@@ -11,13 +17,16 @@ import argparse
 import json
 import math
 import sys
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import numpy as np
+from .cli_errors import DefaultsHelpFormatter, console_entry, run_main
 
-from .action_tokenizer import ROTATION_NAMES, VARIABLE_RANGES, SpatialActionTokenizer
-from .train.grids import fit_gaussians, gaussian_grids, quantile_grids
+if TYPE_CHECKING:
+    import numpy as np
+
+    from .action_tokenizer import SpatialActionTokenizer
 
 GRIDS_DESCRIPTION = """\
 Build SpatialVLA adaptive action grids and write them to DIR:
@@ -49,7 +58,7 @@ def _grids_parser() -> argparse.ArgumentParser:
         prog="spatialvla-grids",
         description=GRIDS_DESCRIPTION,
         epilog=GRIDS_EPILOG,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=DefaultsHelpFormatter,
     )
     parser.add_argument("stats", metavar="STATS", help="gs_*.json Gaussian statistics or .npy (N, 7) actions")
     parser.add_argument("--out", metavar="DIR", required=True, help="output folder (created if missing)")
@@ -103,6 +112,10 @@ def build_tokenizer_from_stats(
     use_spherical: bool,
 ) -> tuple[SpatialActionTokenizer, dict | None, str]:
     """-> (tokenizer, Gaussians used or None for quantile grids, source description)."""
+    import numpy as np
+
+    from .train.grids import fit_gaussians, gaussian_grids, quantile_grids
+
     if stats_path.suffix == ".npy":
         actions_norm = np.load(stats_path)
         if actions_norm.ndim != 2 or actions_norm.shape[1] != 7:
@@ -125,6 +138,8 @@ def build_tokenizer_from_stats(
 
 def _translation_lines_xyz(tok: SpatialActionTokenizer, samples: int = 60) -> list[np.ndarray]:
     """Cell-edge lines of the polar grid mapped to xyz: ``[(samples, 3) arrays]``."""
+    import numpy as np
+
     e = tok.edges
     lines = []
     phi = np.linspace(-math.pi, math.pi, samples)
@@ -138,6 +153,8 @@ def _translation_lines_xyz(tok: SpatialActionTokenizer, samples: int = 60) -> li
 
 
 def _density(gaussians: dict | None, name: str, grid: np.ndarray, min_sigma: float) -> np.ndarray | None:
+    import numpy as np
+
     if gaussians is None or name not in gaussians:
         return None
     mu, sigma = float(gaussians[name]["mu"]), max(float(gaussians[name]["sigma"]), min_sigma)
@@ -154,6 +171,9 @@ def plot_grids(
 
     require_extra("plot", "spatialvla-grids' grids.png (or pass --no-plot)")
     import matplotlib
+    import numpy as np
+
+    from .action_tokenizer import ROTATION_NAMES, VARIABLE_RANGES
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -255,7 +275,7 @@ def resolve_config(name: str, out_dir: Path | None = None) -> Path:
     configs = packaged_configs()
     stem = Path(name).stem
     if stem not in configs:
-        raise SystemExit(f"spatialvla-config: unknown config {name!r}; available: {sorted(configs)}")
+        raise SystemExit(f"unknown config {name!r}; available: {sorted(configs)}")
     path = configs[stem]
     text = path.read_text()
     resolved = text
@@ -275,21 +295,57 @@ def resolve_config(name: str, out_dir: Path | None = None) -> Path:
     return target
 
 
-def config_main(argv: list[str] | None = None) -> int:
-    """Entry point of ``spatialvla-config``."""
+def _config_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="spatialvla-config",
-        description=CONFIG_DESCRIPTION,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        prog="spatialvla-config", description=CONFIG_DESCRIPTION, formatter_class=DefaultsHelpFormatter
     )
     parser.add_argument("name", nargs="?", help="config name (omit to list them)")
     parser.add_argument(
         "--out", default=None, help="folder for resolved copies (default: ~/.cache/spatialvla/configs)"
     )
-    args = parser.parse_args(argv)
+    return parser
+
+
+def config_main(argv: list[str] | None = None) -> int:
+    """Entry point of ``spatialvla-config``."""
+    args = _config_parser().parse_args(argv)
     if args.name is None:
         for stem, path in packaged_configs().items():
             print(f"{stem}\t{path}")
         return 0
     print(resolve_config(args.name, Path(args.out) if args.out else None))
     return 0
+
+
+# ------------------------------------------------------------------------------------------ console scripts
+def grids_command(argv: Sequence[str] | None = None) -> int:
+    """``spatialvla-grids`` (see ``--help``) under the error contract."""
+    return run_main(grids_main, "spatialvla-grids", argv)
+
+
+def config_command(argv: Sequence[str] | None = None) -> int:
+    """``spatialvla-config`` (see ``--help``) under the error contract."""
+    return run_main(config_main, "spatialvla-config", argv)
+
+
+stats_command = console_entry("spatialvla.train.stats:main", "spatialvla-stats")
+dataset_command = console_entry("spatialvla.train.dataset_cli:main", "spatialvla-dataset")
+demo_command = console_entry("spatialvla.examples.demo:main", "spatialvla-demo")
+collect_command = console_entry("spatialvla.sim.collect:main", "spatialvla-collect")
+eval_remote_command = console_entry("spatialvla.serve.sim_client:main", "spatialvla-eval-remote")
+serve_command = console_entry("spatialvla.serve.server:main", "spatialvla-serve")
+_eval_local = console_entry("spatialvla.sim.evaluate:main", "spatialvla-eval")
+_eval_server = console_entry("spatialvla.serve.sim_client:main", "spatialvla-eval")
+
+
+def uses_server(argv: Sequence[str]) -> bool:
+    """Whether ``spatialvla-eval`` arguments name a policy server (``--server URL`` / ``--server=URL``)."""
+    return any(a == "--server" or a.startswith("--server=") for a in argv)
+
+
+def eval_command(argv: Sequence[str] | None = None) -> int:
+    """``spatialvla-eval``: the policy in this process (:mod:`spatialvla.sim.evaluate`), or with
+    ``--server URL [--api-key KEY]`` its chunks from ``spatialvla-serve``
+    (:func:`spatialvla.serve.sim_client.main`; the ``sim`` package itself never imports ``serve``)."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    return (_eval_server if uses_server(args) else _eval_local)(args)

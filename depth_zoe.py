@@ -101,15 +101,6 @@ def _zoedepth_head_inputs(zoe_model, feature_maps: list[torch.Tensor], hw: tuple
     }
 
 
-def _head_inputs_subset(head_inputs: dict, index: torch.Tensor) -> dict:
-    return {k: ([t[index] for t in v] if isinstance(v, list) else v[index]) for k, v in head_inputs.items()}
-
-
-def _domain_choice(domain_logits: torch.Tensor) -> torch.Tensor:
-    """The head index the library picks for a batch of these logits: argmax of softmax of their sum."""
-    return torch.argmax(torch.softmax(domain_logits.sum(dim=0, keepdim=True), dim=-1), dim=-1)[0]
-
-
 def zoedepth_domain_logits(zoe_model, head_inputs: dict) -> torch.Tensor:
     """Per-image NYU/KITTI logits ``(B, n_domains)`` from the multi-head's own classifier modules."""
     head = zoe_model.metric_head
@@ -117,28 +108,135 @@ def zoedepth_domain_logits(zoe_model, head_inputs: dict) -> torch.Tensor:
     return head.mlp_classifier(head.patch_transformer(bottleneck)[:, 0, :])
 
 
+def _select(t: torch.Tensor, index: torch.Tensor | None) -> torch.Tensor:
+    return t if index is None else t[index]
+
+
+#: ``inv_attractor``'s constants as the library's unnormed attractor calls it (its defaults)
+_ATTRACTOR_ALPHA, _ATTRACTOR_GAMMA = 300, 2
+#: elements of one ``(n, bins, rows, W)`` tile of the attractor loop (256 KiB of float32: stays in cache)
+_ATTRACTOR_TILE = 1 << 16
+
+
+def _attractor(attractor, x, prev_bin, prev_bin_embedding) -> tuple[torch.Tensor, torch.Tensor]:
+    """``attractor(x, prev_bin, prev_bin_embedding, interpolate=True)``: the next ``prev_bin`` and the bin
+    centres, ``(n, bins, H, W)`` each (the same tensor for the unnormed attractor).
+
+    For the library's memory-efficient unnormed attractor (the released two-head model's) its operations,
+    with the loop over the attractor points run tile by tile over image rows so the ``(n, bins, rows, W)``
+    intermediates stay in cache; the loop is exact elementwise arithmetic (subtract, square, multiply, add,
+    divide), so the result is bit-identical to the library's, only faster. Any other attractor: the
+    library's module.
+    """
+    if type(attractor).__name__ != "ZoeDepthAttractorLayerUnnormed" or not attractor.memory_efficient:
+        return attractor(x, prev_bin, prev_bin_embedding, interpolate=True)
+    x = x + F.interpolate(prev_bin_embedding, x.shape[-2:], mode="bilinear", align_corners=True)
+    points = attractor.act2(attractor.conv2(attractor.act1(attractor.conv1(x))))
+    height, width = points.shape[-2:]
+    bin_centers = F.interpolate(prev_bin, (height, width), mode="bilinear", align_corners=True)
+    out = torch.empty_like(bin_centers)
+    rows = max(1, _ATTRACTOR_TILE // (bin_centers.shape[0] * bin_centers.shape[1] * width))
+    for r0 in range(0, height, rows):
+        centers, tile_points = bin_centers[:, :, r0 : r0 + rows], points[:, :, r0 : r0 + rows]
+        delta = torch.zeros_like(centers)
+        for i in range(attractor.n_attractors):
+            dx = tile_points[:, i : i + 1] - centers
+            delta.add_(dx.div_(dx.pow(_ATTRACTOR_GAMMA).mul_(_ATTRACTOR_ALPHA).add_(1)))
+        if attractor.kind == "mean":
+            delta = delta / attractor.n_attractors
+        torch.add(centers, delta, out=out[:, :, r0 : r0 + rows])
+    return out, out
+
+
+def _conditional_log_binomial(module, main_feature, condition_feature) -> torch.Tensor:
+    """``module(main_feature, condition_feature)`` (the library's ``ZoeDepthConditionalLogBinomialSoftmax``):
+    per-pixel bin probabilities ``(n, bins, H, W)``. Its operations in its order, the ``(n, bins, H, W)``
+    steps of the log-binomial done in place (fewer large temporaries; addition commutes exactly, so the
+    same numbers). Any other module: the module."""
+    transform = getattr(module, "log_binomial_transform", None)
+    if type(module).__name__ != "ZoeDepthConditionalLogBinomialSoftmax" or transform is None:
+        return module(main_feature, condition_feature)
+    if getattr(transform, "act", None) is not torch.softmax:
+        return module(main_feature, condition_feature)
+    out = module.mlp(torch.concat((main_feature, condition_feature), dim=1))
+    probabilities, temperature = out[:, :2, ...], out[:, 2:, ...]
+    probabilities = probabilities + module.p_eps
+    probabilities = probabilities[:, 0, ...] / (probabilities[:, 0, ...] + probabilities[:, 1, ...])
+    temperature = temperature + module.p_eps
+    temperature = temperature[:, 0, ...] / (temperature[:, 0, ...] + temperature[:, 1, ...])
+    temperature = temperature.unsqueeze(1)
+    temperature = (module.max_temp - module.min_temp) * temperature + module.min_temp
+    # LogBinomialSoftmax.forward (eps 1e-4), y = log_binom(k - 1, k) + k log p + (k - 1 - k) log(1 - p)
+    probabilities = probabilities.unsqueeze(1)
+    one_minus = (1 - probabilities).clamp(min=1e-4, max=1.0)
+    probabilities = probabilities.clamp(min=1e-4, max=1.0)
+    k, k_minus_1 = transform.k_idx, transform.k_minus_1
+    y = k * torch.log(probabilities)
+    y.add_(_log_binom(k_minus_1, k))
+    y.add_((k_minus_1 - k) * torch.log(one_minus))
+    return torch.softmax(y.div_(temperature), dim=1)
+
+
+def _log_binom(n: torch.Tensor, k: torch.Tensor, eps: float = 1e-7) -> torch.Tensor:
+    """log(n choose k) by Stirling's approximation (the library's ``log_binom``)."""
+    n = n + eps
+    k = k + eps
+    return n * torch.log(n) - k * torch.log(k) - (n - k) * torch.log(n - k + eps)
+
+
+def _one_head(head, conf: dict, x, bin_embeddings, last, index: torch.Tensor | None) -> torch.Tensor:
+    """The library's head-specific part (seed bins, attractors, conditional log-binomial) of bin
+    configuration ``conf`` for the images ``index`` (None = all), on inputs already computed once for the
+    batch: ``x = conv2(bottleneck)``, the seed and per-block bin embeddings, ``outconv_activation``.
+    The library's operations in its order, so the same numbers as its forward on these images.
+    Returns ``(n, 1, 384, 384)`` metres."""
+    name, min_depth, max_depth = conf["name"], conf["min_depth"], conf["max_depth"]
+    _, seed_bin_centers = head.seed_bin_regressors[name](_select(x, index))
+    if head.bin_centers_type in ["normed", "hybrid2"]:
+        prev_bin = (seed_bin_centers - min_depth) / (max_depth - min_depth)
+    else:
+        prev_bin = seed_bin_centers
+    prev_bin_embedding = _select(bin_embeddings[0], index)
+    for attractor, bin_embedding in zip(head.attractors[name], bin_embeddings[1:]):
+        bin_embedding = _select(bin_embedding, index)
+        prev_bin, bin_centers = _attractor(attractor, bin_embedding, prev_bin, prev_bin_embedding)
+        prev_bin_embedding = bin_embedding
+    last = _select(last, index)
+    bin_centers = F.interpolate(bin_centers, last.shape[-2:], mode="bilinear", align_corners=True)
+    bin_embedding = F.interpolate(prev_bin_embedding, last.shape[-2:], mode="bilinear", align_corners=True)
+    probs = _conditional_log_binomial(head.conditional_log_binomial[name], last, bin_embedding)
+    return torch.sum(probs.mul_(bin_centers), dim=1, keepdim=True)
+
+
 def _metric_depth_grouped(zoe_model, head_inputs: dict) -> tuple[torch.Tensor, torch.Tensor | None]:
     """Metric head for a batch with every image on its own head, and the per-image domain logits.
 
-    The library's multi-head runs one head for the whole batch (the argmax of its summed vote) and returns
-    each image's own logits. One run therefore suffices whenever every image's own vote agrees with the
-    summed one (always for a single image); only the images that disagree run again, grouped by their own
-    head (a group whose summed vote still disagrees, by a few ulps, runs image by image). The classifier is
-    never run outside the library's head.
+    One pass: the parts every head shares (bottleneck conv, the domain classifier, the seed and block
+    projectors) run once for the batch, then each head's own part (seed regressor, attractors,
+    conditional log-binomial) once for the images whose own vote chose it, so the cost is that of one
+    batched pass whatever the votes. Each image gets the head the library would pick for it alone
+    (argmax of the softmax of its own logits), and the library's operations in its order: for a batch
+    whose images all agree, exactly the library's ``metric_head`` output. One host read per batch (the
+    chosen heads: a Python-level module choice, as in the library's own head).
     """
-    depth, logits = zoe_model.metric_head(**head_inputs)
-    if len(getattr(zoe_model.config, "bin_configurations", [])) <= 1:
-        return depth, None
+    head = zoe_model.metric_head
+    configurations = getattr(zoe_model.config, "bin_configurations", [])
+    if len(configurations) <= 1:
+        return head(**head_inputs)[0], None
+    x = head.conv2(head_inputs["bottleneck"])
+    logits = head.mlp_classifier(head.patch_transformer(x)[:, 0, :])
     own_choice = torch.argmax(torch.softmax(logits, dim=-1), dim=-1)
-    disagree = torch.nonzero(own_choice != _domain_choice(logits)).flatten()
-    if disagree.numel() == 0:
-        return depth, logits
-    depth = depth.clone()
-    for domain in torch.unique(own_choice[disagree]).tolist():
-        index = disagree[own_choice[disagree] == domain]
-        groups = [index] if int(_domain_choice(logits[index])) == domain else list(index[:, None])
-        for group in groups:
-            depth[group] = zoe_model.metric_head(**_head_inputs_subset(head_inputs, group))[0]
+    bin_embeddings = [head.seed_projector(x)] + [
+        projector(feature) for projector, feature in zip(head.projectors, head_inputs["feature_blocks"])
+    ]
+    last = head_inputs["outconv_activation"]
+    choices = own_choice.tolist()  # the one host read
+    if len(set(choices)) == 1:
+        return _one_head(head, head.bin_configurations[choices[0]], x, bin_embeddings, last, None), logits
+    depth = last.new_empty((last.shape[0], 1, *last.shape[-2:]))
+    for domain in sorted(set(choices)):
+        index = (own_choice == domain).nonzero().flatten()
+        depth[index] = _one_head(head, head.bin_configurations[domain], x, bin_embeddings, last, index)
     return depth, logits
 
 
@@ -150,8 +248,10 @@ def _predict_per_image_heads(
     The backbone (about 60% of the released model's time) always runs once for the batch.
     ``batch_invariant=True`` (default) then runs the neck and heads image by image: torch's CPU
     convolutions in the neck round differently for different batch sizes (~5e-6 relative), so this is
-    what makes an image's depth bit-identical alone or in any batch. ``False`` runs them batched, with
-    the metric head once per head group (faster on GPUs; equal up to that rounding).
+    what makes an image's depth bit-identical alone or in any batch, and on CPU it is also the faster
+    one (the head's ``(n, 64, 384, 384)`` elementwise work stays in cache; ``bench/bench_ego3d.py``).
+    ``False`` runs them batched, every head once for its images (:func:`_metric_depth_grouped`: one
+    batched pass; faster on GPUs; equal up to that rounding).
     """
     feature_maps = _zoedepth_feature_maps(zoe_model, x)
     hw = tuple(x.shape[-2:])

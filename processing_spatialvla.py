@@ -105,6 +105,8 @@ class SpatialVLAProcessorKwargs(ProcessingKwargs, total=False):
     Per-sample inputs (never merged with defaults): ``unnorm_key`` (None, a key or B keys), ``intrinsic``
     ((3, 3), (B, 3, 3) or B 3x3 at each image's size), ``depth`` (B maps (H, W)), ``suffix_actions``
     ((B, T, 7) normalised), ``action_mask`` ((B, T) bool). Options: ``depth_unit`` ("m" default, "mm"),
+    ``allow_implausible_depth`` (bool, default False: a depth map whose valid median is outside 5 cm .. 20 m
+    raises, see ``inputs_spatialvla.check_depth_plausible``),
     ``text_kwargs`` (:class:`SpatialVLATextKwargs`), ``images_kwargs`` (the image processor's own options,
     passed through; a name it does not take raises, a rescale other than 1/255 warns, normalisation, another
     size, a crop or pad raise: see ``inputs_spatialvla.image_processor_kwargs``).
@@ -118,6 +120,7 @@ class SpatialVLAProcessorKwargs(ProcessingKwargs, total=False):
     suffix_actions: Any
     action_mask: Any
     depth_unit: str
+    allow_implausible_depth: bool
 
 
 #: per-sample inputs among the keywords (validated by the processor itself, not merged with defaults)
@@ -201,6 +204,8 @@ class SpatialVLAProcessor(ProcessorMixin):
     text_kwargs = {"padding": "longest", "padding_side": "left", "return_tensors": "pt", "lowercase": True}
     #: default of the ``depth_unit`` keyword (metres)
     depth_unit = "m"
+    #: default of the ``allow_implausible_depth`` keyword (implausible depth raises)
+    allow_implausible_depth = False
 
     def __init__(
         self,
@@ -320,6 +325,22 @@ class SpatialVLAProcessor(ProcessorMixin):
         # the released pixels come from PIL's bicubic resize; torchvision's differs, so pin PIL unless asked
         kwargs.setdefault("backend", "pil")
         return super().from_pretrained(pretrained_model_name_or_path, **kwargs)
+
+    @classmethod
+    def _load_tokenizer_from_pretrained(
+        cls, sub_processor_type, pretrained_model_name_or_path, subfolder="", **kwargs
+    ):
+        """``ProcessorMixin``'s tokenizer hook, returning the tokenizer ``from_pretrained`` already loaded.
+
+        transformers 5.24-5.26 ignore a ``tokenizer=`` keyword here and load the folder again through
+        ``AutoTokenizer``, which reads ``config.json`` (model type ``spatialvla``, remote code) and prompts
+        "Do you wish to run the custom code?" on every model folder."""
+        given = kwargs.get(sub_processor_type)
+        if given is not None:
+            return given
+        return super()._load_tokenizer_from_pretrained(
+            sub_processor_type, pretrained_model_name_or_path, subfolder=subfolder, **kwargs
+        )
 
     @classmethod
     def from_dict(cls, processor_dict: dict[str, Any], **kwargs):
@@ -565,6 +586,10 @@ class SpatialVLAProcessor(ProcessorMixin):
                 =True`` returns it without a suffix too (all 0).
             lowercase: True (default) lower-cases the instructions.
             depth_unit: "m" (default) or "mm" (integer depth requires "mm").
+            allow_implausible_depth: False (default): a depth map whose median valid depth lies outside
+                5 cm .. 20 m (a unit mistake: metres cast to uint16 millimetres, millimetres given as
+                metres, metres with ``depth_unit="mm"``) raises ``ValueError`` naming the likely mistake;
+                True accepts it (sensors that really see that near / far).
             images_kwargs: image-processor options (e.g. ``resample``), flat or grouped, passed through. A
                 name the image processor does not take raises ``TypeError`` listing the valid ones; a rescale
                 other than 1/255 (``do_rescale=False``, ``rescale_factor``) is honoured with a UserWarning (the
@@ -579,6 +604,7 @@ class SpatialVLAProcessor(ProcessorMixin):
         """
         sample = {k: kwargs.pop(k) for k in _SAMPLE_KWARGS if k in kwargs}
         self._check_call_keywords(kwargs)
+        kwargs = _lift_processor_options(kwargs)
         merged = self._merge_kwargs(
             SpatialVLAProcessorKwargs, tokenizer_init_kwargs=self.tokenizer.init_kwargs, **kwargs
         )
@@ -587,6 +613,7 @@ class SpatialVLAProcessor(ProcessorMixin):
         return_tensors = text_kw.get("return_tensors")
         lowercase = text_kw.get("lowercase", True)
         depth_unit = merged.get("depth_unit", "m")
+        allow_implausible_depth = merged.get("allow_implausible_depth", False)
         pil = [to_pil(im, i) for i, im in enumerate(as_list(images, "images"))]
         texts = as_list(text, "text")
         if len(texts) != len(pil):
@@ -621,7 +648,9 @@ class SpatialVLAProcessor(ProcessorMixin):
             labels[suffix_mask] = suffix_labels.reshape(-1)
             data["labels"] = labels
         if sample.get("depth") is not None:
-            data["depth"] = depth_batch(sample["depth"], sizes, self.image_size, depth_unit).numpy()
+            data["depth"] = depth_batch(
+                sample["depth"], sizes, self.image_size, depth_unit, allow_implausible_depth
+            ).numpy()
         return BatchFeature(data=data, tensor_type=return_tensors)
 
     def _check_call_keywords(self, kwargs: dict) -> None:
@@ -777,6 +806,23 @@ class SpatialVLAProcessor(ProcessorMixin):
                 action_token_ids=torch.from_numpy(ids).to(device),
             )
         return SpatialVLADecodedActions(actions=actions, actions_norm=norm, action_token_ids=ids)
+
+
+#: the processor's own options (not the tokenizer's or the image processor's)
+_PROCESSOR_OPTIONS = ("depth_unit", "allow_implausible_depth")
+
+
+def _lift_processor_options(kwargs: dict) -> dict:
+    """The processor's own options given in ``common_kwargs`` -> flat keywords (a flat keyword wins), as
+    ``_merge_kwargs`` validates ``common_kwargs`` against the common group only (a library TypeError)."""
+    common = kwargs.get("common_kwargs")
+    if not common or not any(k in common for k in _PROCESSOR_OPTIONS):
+        return kwargs
+    kwargs = {**kwargs, "common_kwargs": {k: v for k, v in common.items() if k not in _PROCESSOR_OPTIONS}}
+    for key in _PROCESSOR_OPTIONS:
+        if key in common:
+            kwargs.setdefault(key, common[key])
+    return kwargs
 
 
 def _image_options(image_processor) -> list[str]:

@@ -1,28 +1,41 @@
 """Inference benchmark: the fast constrained decoder (``predict_action``) vs the plain HF ``generate`` path.
 
-For every config x dtype x batch it runs both paths on the same random prompts (256 image tokens +
-``<bos>`` + 12 words + ``"\\n"``, sensor depth unless the config has its own ZoeDepth):
+For every config x dtype x depth source x batch it runs both paths on the same random prompts (256 image
+tokens + ``<bos>`` + 12 words + ``"\\n"``); a config with a ZoeDepth model is measured twice, with the depth
+from its ZoeDepth (``depth_source="zoedepth"``) and with a sensor depth map, the depth model not run
+(``"sensor"``, what a deployment with a depth camera runs):
 
 * ``path="fast"``: ``model.predict_action(**inputs)``: prefill once into a static KV cache, then ``T*k``
   greedy steps whose logits cover only the current slot's rows of the output head;
 * ``path="generate"``: ``model.generate(**inputs, max_new_tokens=T*k, do_sample=False,
   logits_processor=[ActionSlotLogitsProcessor(...)])``: dynamic cache, full-vocabulary head every step,
-  the same slot constraint as a logits processor (what a plain HF user gets);
+  the same slot constraint as a logits processor (what a plain HF user gets; the tokens reference);
 
 and prints, with ``--json``, one JSON list of records: ``config``, ``batch``, ``dtype``, ``path``,
-``p50_ms`` / ``p99_ms`` (one chunk, end to end), ``chunks_per_s``, ``actions_per_s``, ``prefill_ms``
-(time to the first token: vision, embeddings, decoder over the prompt, first head), ``decode_step_ms``
-(each later token), ``head_ms`` (the output-head work of one step measured alone on the real hidden
-shape: full ``lm_head`` + softcap for ``generate``, the slot rows for ``fast``), ``head_share``
+``depth_source``, ``p50_ms`` / ``p99_ms`` (one chunk, end to end), ``chunks_per_s``, ``actions_per_s``,
+``prefill_ms`` (time to the first token: depth, vision, embeddings, decoder over the prompt, first head),
+``decode_step_ms`` (each later token), ``head_ms`` (the output-head work of one step measured alone on the
+real hidden shape: full ``lm_head`` + softcap for ``generate``, the slot rows for ``fast``), ``head_share``
 (= head_ms / decode_step_ms), ``decode_bytes`` / ``hbm_bound_ms`` (bytes read per decode step: decoder
 weights + head rows + KV cache, and that divided by ``--hbm-gbps`` when given or known for the GPU),
 ``peak_rss_mb`` (process high-water mark during the record, CPU), ``tokens_identical`` (fast tokens ==
-generate tokens), ``speedup_vs_generate`` and ``prefill_vs_generate`` (fast records). ``--compile`` adds
+generate tokens), ``speedup_vs_generate`` and ``prefill_vs_generate`` (fast records). Fast records on the
+CPU also get ``stages_ms`` (:func:`stage_seconds`; ``--no-stages`` skips them): ``processor``, ``depth``
+(ZoeDepth, None with a sensor map), ``vision`` (SigLIP + Ego3D + projector), ``prefill``,
+``decode_step`` and ``decode_to_actions`` (ids -> un-normalised actions). ``--compile`` adds
 ``path="fast_compiled"`` (the decode step under ``torch.compile``, ``--compile-mode``).
 
-Configs: ``tiny`` (tests' sizes, with its two-head ZoeDepth; ``tiny_sensor_depth`` without it), ``mid`` (hidden 512, 6 layers, released
-8194 action tokens), ``released_width`` (released hidden sizes and the full 265,347 vocabulary, 2 text +
-2 vision layers so it fits a CPU), ``released`` (the full released 4B layout without ZoeDepth: GPU).
+Configs: ``tiny`` (tests' sizes, with its two-head ZoeDepth; ``tiny_sensor_depth`` without it), ``mid``
+(:func:`mid_config`: SigLIP 6 layers x 384, Gemma2 6 layers x 512, the released 8194 action tokens and
+265,347-token vocabulary, the tiny ZoeDepth, 311M parameters; ``mid_sensor_depth`` without the depth
+model; ``bench/ab_authors.py`` runs this size against the authors' code), ``released_width`` (released
+hidden sizes and the full 265,347 vocabulary, 2 text + 2 vision layers so it fits a CPU), ``released`` (the
+full released 4B layout without ZoeDepth: GPU). The processor of the stage times is built locally
+(:func:`make_processor`: ``tiny_tokenizer`` padded to the config's vocabulary; no Hub).
+
+``--quick``: ``tiny`` and ``mid`` at batch 1, float32, 2 timed rounds, 1 call per stage, and OpenMP's idle
+threads sleeping (``OMP_WAIT_POLICY=PASSIVE``, set before torch starts when run as a script) so that a
+run beside other CPU-bound processes is not stalled by its own spinning threads.
 
 Usage: ``python bench/bench_inference.py --json [--quick] [--configs tiny,mid,released_width]
 [--batches 1,8,32] [--dtypes float32,bfloat16] [--repeats 5] [--threads 2] [--device cpu]``;
@@ -42,13 +55,34 @@ from collections.abc import Callable
 from functools import partial
 
 import numpy as np
-import torch
+
+if __name__ == "__main__" and "--quick" in sys.argv:
+    # before torch starts OpenMP: idle threads sleep instead of spinning, so a quick run on cores that other
+    # processes keep busy is not stalled by its own spinning threads (oversubscription)
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+import torch  # noqa: E402
 
 RELEASED_VOCAB = 265347
 SEQ_LEN = 270
 N_SUPERVISED = 13
 BATCH = 32
-CONFIG_NAMES = ("tiny", "tiny_sensor_depth", "mid", "released_width", "released")
+CONFIG_NAMES = ("tiny", "tiny_sensor_depth", "mid", "mid_sensor_depth", "released_width", "released")
+#: the ``mid`` sizes (bench/ab_authors.py runs the same checkpoint on the authors' code): SigLIP 6 layers x 384,
+#: Gemma2 6 layers x 512 (MLPs 4 x hidden), the released 8194 action tokens and 265,347-token vocabulary
+MID_SIZES = dict(
+    base_vocab_size=RELEASED_VOCAB - 8194, action_slot_sizes=(4096, 4096, 2),
+    text_hidden_size=512, text_layers=6, vision_hidden_size=384, vision_layers=6,
+)  # fmt: skip
+MID_INTERMEDIATE = {"text": 2048, "vision": 1536}
+BENCH_STATISTICS = {
+    "bench": {
+        "action": {
+            "q01": [-0.03, -0.04, -0.03, -0.13, -0.13, -0.17, 0.0],
+            "q99": [0.03, 0.04, 0.04, 0.13, 0.13, 0.17, 1.0],
+            "mask": [True, True, True, True, True, True, False],
+        }
+    }
+}
 #: peak HBM bandwidth (GB/s) of known GPUs, for the memory-bound floor of a decode step
 HBM_GBPS = {"H100": 3350.0, "H200": 4800.0, "A100": 2039.0}
 
@@ -64,18 +98,24 @@ def build_config(name: str):
         return SpatialVLAConfig.tiny(use_vision_zoe=True), False
     if name == "tiny_sensor_depth":
         return SpatialVLAConfig.tiny(use_vision_zoe=False), True
-    if name == "mid":
-        cfg = SpatialVLAConfig.tiny(
-            use_vision_zoe=False, base_vocab_size=16385, action_slot_sizes=(4096, 4096, 2),
-            text_hidden_size=512, text_layers=6, vision_hidden_size=256, vision_layers=6,
-        )  # fmt: skip
-        return cfg, True
+    if name in ("mid", "mid_sensor_depth"):
+        return mid_config(use_vision_zoe=name == "mid"), name == "mid_sensor_depth"
     if name in ("released_width", "released"):
         cfg = SpatialVLAConfig.released_4b(use_vision_zoe=False, vision_zoe_config=None)
         if name == "released_width":
             _truncate_layers(cfg, text_layers=2, vision_layers=2)
         return cfg, True
     raise ValueError(f"unknown config {name!r}; choose from {list(CONFIG_NAMES)}")
+
+
+def mid_config(use_vision_zoe: bool = True):
+    """The ``mid`` config (:data:`MID_SIZES`, 311M parameters with the tiny two-head ZoeDepth)."""
+    from spatialvla.configuration_spatialvla import SpatialVLAConfig
+
+    cfg = SpatialVLAConfig.tiny(use_vision_zoe=use_vision_zoe, **MID_SIZES)
+    cfg.text_config.intermediate_size = MID_INTERMEDIATE["text"]
+    cfg.vision_config.intermediate_size = MID_INTERMEDIATE["vision"]
+    return cfg
 
 
 def _truncate_layers(cfg, text_layers: int, vision_layers: int) -> None:
@@ -121,6 +161,72 @@ def make_inputs(config, batch: int, sensor_depth: bool, device: str, seed: int =
     if sensor_depth:
         inputs["depth"] = 0.5 + 2.5 * torch.rand(batch, 1, 224, 224, generator=g)
     return {k: v.to(device) for k, v in inputs.items()}
+
+
+def _grids_for(config):
+    """Gaussian grids (the released bridge Gaussians) with the config's slot sizes: the released 16/32/8 +
+    16/16/16 + 2 for 8194 action tokens, the fixture's 4/8/2 + 4/4/4 + 2 for 130."""
+    from pathlib import Path
+
+    from spatialvla.train.grids import gaussian_grids
+
+    sizes = tuple(config.get_action_token_layout(fallback="none").slot_sizes)
+    gaussians = json.loads(
+        (Path(__file__).resolve().parents[1] / "assets/reference/gs_bridge.json").read_text()
+    )
+    small = {"translation": {"theta_bins": 4, "phi_bins": 8, "r_bins": 2},
+             "rotation": {"roll_bins": 4, "pitch_bins": 4, "yaw_bins": 4}, "gripper": 2}  # fmt: skip
+    return gaussian_grids(gaussians, num_bins=None if sizes == (4096, 4096, 2) else small)
+
+
+def make_processor(config):
+    """A processor for the config (no Hub): ``tiny_tokenizer`` with the fixture's words, then synthetic
+    words up to the config's base vocabulary (``<image>`` = its last id), the grids of :func:`_grids_for`
+    and :data:`BENCH_STATISTICS` (key ``"bench"``)."""
+    from spatialvla.tiny_tokenizer import DEFAULT_WORDS, build_tiny_processor
+
+    n_fixed = 4 + 1 + 1024 + 128 + 1  # specials, "\n", <loc>, <seg>, <image>
+    n_words = config.image_token_index + 1 - n_fixed
+    words = list(DEFAULT_WORDS) + [f"w{i}" for i in range(n_words - len(DEFAULT_WORDS))]
+    return build_tiny_processor(_grids_for(config), BENCH_STATISTICS, words=words)
+
+
+def _min_s(fn: Callable[[], object], repeats: int) -> float:
+    """Fastest of ``repeats`` calls (after one warm-up), seconds."""
+    fn()
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+@torch.no_grad()
+def stage_seconds(model, processor, inputs: dict, ids: torch.Tensor, repeats: int) -> dict:
+    """Seconds of each stage of the fast path, each timed alone (fastest of ``repeats``): ``processor``
+    (B 224 x 224 uint8 images + instructions -> tensors, with the sensor depth maps where the case has
+    them), ``depth`` (ZoeDepth; None where the case has a sensor depth map), ``vision`` (SigLIP + Ego3D + projector on a
+    given depth) and ``decode_to_actions`` (the chunk's ids -> un-normalised actions)."""
+    from spatialvla.decoding_spatialvla import decode_with_processor
+
+    batch = ids.shape[0]
+    images = [
+        (255 * inputs["pixel_values"][i].permute(1, 2, 0)).to(torch.uint8).numpy() for i in range(batch)
+    ]
+    call = {"images": images, "text": ["pick up the cube"] * batch, "intrinsic": inputs["intrinsic"].numpy()}
+    if "depth" in inputs:
+        call["depth"] = [inputs["depth"][i, 0].numpy() for i in range(batch)]
+    depth = inputs.get("depth")
+    out = {"processor": _min_s(lambda: processor(**call), repeats), "depth": None}
+    if depth is None:  # the case's depth comes from the model's ZoeDepth
+        out["depth"] = _min_s(lambda: model.estimate_depth(inputs["pixel_values"]), repeats)
+        depth = model.estimate_depth(inputs["pixel_values"])
+    enc = model.model.encode_images
+    out["vision"] = _min_s(lambda: enc(inputs["pixel_values"], inputs["intrinsic"], depth), repeats)
+    keys = ["bench"] * batch
+    out["decode_to_actions"] = _min_s(lambda: decode_with_processor(processor, ids, keys), repeats)
+    return out
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -333,6 +439,7 @@ def _record(model, config_name: str, batch: int, dtype_name: str, path: str, m: 
         "path": path,
         "device": args.device_name,
         "threads": torch.get_num_threads(),
+        "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "default"),
         "p50_ms": round(1e3 * p50, 2),
         "p99_ms": round(1e3 * float(np.percentile(m["times"], 99)), 2),
         "repeats": len(m["times"]),
@@ -353,9 +460,12 @@ def _record(model, config_name: str, batch: int, dtype_name: str, path: str, m: 
     }
 
 
-def bench_case(model, config_name: str, batch: int, dtype_name: str, args) -> list[dict]:
-    """Records of every path on the same prompts, measured interleaved."""
-    inputs = make_inputs(model.config, batch, args.sensor_depth, args.device)
+def bench_case(model, config_name: str, batch: int, dtype_name: str, args, sensor_depth: bool,
+               processor=None) -> list[dict]:  # fmt: skip
+    """Records of every path on the same prompts, measured interleaved; ``sensor_depth``: the prompts
+    carry a depth map (the depth model, if any, is not run), else the model's ZoeDepth makes it. The
+    fast record gets the per-stage times (``stages_ms``) when a ``processor`` is given."""
+    inputs = make_inputs(model.config, batch, sensor_depth, args.device)
     paths = ["generate", "fast"] + (["fast_compiled"] if args.compile else [])
     fns = {}
     for path in paths:
@@ -369,6 +479,8 @@ def bench_case(model, config_name: str, batch: int, dtype_name: str, args) -> li
     records = {
         p: _record(model, config_name, batch, dtype_name, p, measured[p], n_prompt, args) for p in paths
     }
+    for rec in records.values():
+        rec["depth_source"] = "sensor" if sensor_depth else "zoedepth"
     reference = measured["generate"]["out"].cpu()
     gen = records["generate"]
     for path in paths[1:]:
@@ -377,6 +489,17 @@ def bench_case(model, config_name: str, batch: int, dtype_name: str, args) -> li
         rec["speedup_vs_generate"] = round(gen["p50_ms"] / rec["p50_ms"], 3)
         rec["prefill_vs_generate"] = round(rec["prefill_ms"] / gen["prefill_ms"], 3)
     gen["tokens_identical"] = all(records[p]["tokens_identical"] for p in paths[1:])
+    if processor is not None and args.device == "cpu":
+        fast = records["fast"]
+        stages = stage_seconds(model, processor, inputs, measured["fast"]["out"], args.stage_repeats)
+        fast["stages_ms"] = {
+            "processor": round(1e3 * stages["processor"], 2),
+            "depth": None if stages["depth"] is None else round(1e3 * stages["depth"], 2),
+            "vision": round(1e3 * stages["vision"], 2),
+            "prefill": fast["prefill_ms"],
+            "decode_step": fast["decode_step_ms"],
+            "decode_to_actions": round(1e3 * stages["decode_to_actions"], 3),
+        }
     if args.device.startswith("cuda"):
         for rec in records.values():
             rec["peak_gpu_mb"] = round(torch.cuda.max_memory_allocated() / 2**20, 1)
@@ -384,18 +507,22 @@ def bench_case(model, config_name: str, batch: int, dtype_name: str, args) -> li
 
 
 def bench_config(name: str, args) -> list[dict]:
-    """Records of one config for every dtype and batch (the first dtype's weights, then cast)."""
-    config, args.sensor_depth = build_config(name)
+    """Records of one config for every dtype, batch and depth source (the first dtype's weights, then
+    cast): a config with a depth model is measured with its ZoeDepth and with a sensor depth map."""
+    config, sensor_only = build_config(name)
+    processor = make_processor(config) if args.stages and not name.startswith("released") else None
+    depth_cases = [True] if sensor_only else [False, True]
     records = []
     model = None
     for dtype_name in args.dtypes:
         dtype = getattr(torch, dtype_name)
         model = make_model(config, dtype, args.device) if model is None else model.to(dtype)
-        for batch in args.batches:
-            for rec in bench_case(model, name, batch, dtype_name, args):
-                records.append(rec)
-                if args.progress:
-                    print(json.dumps(rec), file=sys.stderr, flush=True)
+        for sensor_depth in depth_cases:
+            for batch in args.batches:
+                for rec in bench_case(model, name, batch, dtype_name, args, sensor_depth, processor):
+                    records.append(rec)
+                    if args.progress:
+                        print(json.dumps(rec), file=sys.stderr, flush=True)
     del model
     return records
 
@@ -489,9 +616,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--compile-mode", default=None, help="torch.compile mode, e.g. reduce-overhead")
     parser.add_argument("--train-memory", action="store_true", help="print the training-logits memory JSON")
     parser.add_argument("--full-batch", type=int, default=2)
+    parser.add_argument("--no-stages", dest="stages", action="store_false", help="skip the per-stage times")
+    parser.add_argument("--stage-repeats", type=int, default=3, help="timed calls per stage (fastest kept)")
     args = parser.parse_args(argv)
     if args.quick:
-        args.configs, args.batches, args.dtypes, args.repeats = "tiny,mid", "1,8", "float32", 2
+        args.configs, args.batches, args.dtypes = "tiny,mid", "1", "float32"
+        args.repeats, args.max_record_s, args.stage_repeats = 2, 0.0, 1
     args.configs, args.dtypes = _csv(args.configs), _csv(args.dtypes)
     args.batches = [int(b) for b in _csv(args.batches)]
     for name in args.dtypes:

@@ -21,24 +21,39 @@ HERE = Path(__file__).resolve().parent
 POLICY_DIR = HERE / "metaworld_policy"
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="spatialvla-demo", description=__doc__.split("\n\n")[0])
+def build_parser() -> argparse.ArgumentParser:
+    """The options of ``spatialvla-demo``."""
+    from ..cli_errors import DefaultsHelpFormatter
+
+    p = argparse.ArgumentParser(
+        prog="spatialvla-demo", description=__doc__.split("\n\n")[0], formatter_class=DefaultsHelpFormatter
+    )
     p.add_argument(
         "--policy", default=str(POLICY_DIR), help="checkpoint folder (default: the shipped policy)"
     )
-    p.add_argument("--tasks", nargs="+", default=None, help="default: the policy's tasks (metaworld.json)")
+    p.add_argument(
+        "--tasks", nargs="+", default=None, help="MetaWorld tasks (default: the policy's, its metaworld.json)"
+    )
     p.add_argument("--episodes", type=int, default=3, help="held-out episodes per task")
     p.add_argument("--seed", type=int, default=0, help="held-out configuration seed")
     p.add_argument("--out", default="runs/demo", help="report.json and videos/ go here")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = build_parser()
     args = p.parse_args(argv)
+    if args.episodes < 1:
+        p.error(f"--episodes must be >= 1, got {args.episodes}")
     meta_path = Path(args.policy) / "metaworld.json"
     if not meta_path.is_file():
         raise SystemExit(f"{args.policy} has no metaworld.json: not a MetaWorld policy folder")
     meta = json.loads(meta_path.read_text())
-    from ..sim.evaluate import build_parser, evaluate
+    from ..sim.evaluate import build_parser as eval_parser
+    from ..sim.evaluate import evaluate
 
     tasks = args.tasks or meta["tasks"]
-    eval_args = build_parser().parse_args(
+    eval_args = eval_parser().parse_args(
         [
             "--policy",
             args.policy,
@@ -71,4 +86,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from ..cli_errors import run_main
+
+    sys.exit(run_main(main, "spatialvla-demo"))

@@ -5,17 +5,23 @@ See ``docs/LEROBOT_FORMAT.md`` for the layout these constants name.
 
 from __future__ import annotations
 
+import json
+import os
 from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.parquet as pq
 
 CODEBASE_VERSION = "v3.0"
 CHUNKS_SIZE = 1000
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
 EPISODES_PATH = "meta/episodes/chunk-000/file-000.parquet"
+TASKS_PATH = "meta/tasks.parquet"
+#: names of a flat (9,) intrinsics feature: K row-major (docs/LEROBOT_FORMAT.md, "Intrinsics")
+K_NAMES = ["k00", "k01", "k02", "k10", "k11", "k12", "k20", "k21", "k22"]
 PTS_TOL_S = 1e-4
 QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
 DEFAULT_FEATURES: dict[str, dict[str, Any]] = {
@@ -96,3 +102,78 @@ def column_to_numpy(col: pa.ChunkedArray, shape: Sequence[int]) -> np.ndarray:
     if shape == [1]:
         return flat.reshape(n)
     return flat.reshape(n, *shape)
+
+
+# ---------------------------------------------------------------------------------------------- tasks
+def _pandas_metadata() -> bytes:
+    """The ``pandas`` schema metadata pyarrow writes for LeRobot's tasks frame (``task_index`` column,
+    string index named ``task``), as ``DataFrame.to_parquet`` does in LeRobot 0.6.1."""
+    try:
+        import pandas
+
+        pandas_version = pandas.__version__
+    except ImportError:  # pragma: no cover - pandas comes with datasets
+        pandas_version = "2.3.3"
+    meta = {
+        "index_columns": ["task"],
+        "column_indexes": [
+            {"name": None, "field_name": None, "pandas_type": "unicode", "numpy_type": "object",
+             "metadata": {"encoding": "UTF-8"}},
+        ],
+        "columns": [
+            {"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64",
+             "metadata": None},
+            {"name": "task", "field_name": "task", "pandas_type": "unicode", "numpy_type": "object",
+             "metadata": None},
+        ],
+        "attributes": {},
+        "creator": {"library": "pyarrow", "version": pa.__version__},
+        "pandas_version": pandas_version,
+    }  # fmt: skip
+    return json.dumps(meta).encode()
+
+
+def write_tasks(path: str | os.PathLike, tasks: Sequence[str]) -> None:
+    """Write ``meta/tasks.parquet`` in LeRobot 0.6.1's layout: columns ``task_index`` (int64) and ``task``
+    (string), ``task`` being the pandas index (LeRobot looks a task string up in that index).
+    ``tasks[i]`` is the task of ``task_index`` i."""
+    schema = pa.schema(
+        [("task_index", pa.int64()), ("task", pa.string())], metadata={b"pandas": _pandas_metadata()}
+    )
+    table = pa.table(
+        [pa.array(range(len(tasks)), pa.int64()), pa.array([str(t) for t in tasks], pa.string())],
+        schema=schema,
+    )
+    pq.write_table(table, path)
+
+
+def read_tasks(path: str | os.PathLike) -> list[str]:
+    """Task strings by ``task_index`` from ``meta/tasks.parquet`` in either layout: LeRobot's (the string in
+    the pandas index column, ``task`` for LeRobot 0.6) or the older ``__index_level_0__`` column without
+    pandas metadata. ValueError when it has no task column or the indices are not 0..n-1."""
+    table = pq.read_table(path)
+    names = table.column_names
+    meta = (table.schema.metadata or {}).get(b"pandas")
+    candidates = []
+    if meta:
+        candidates += [c for c in json.loads(meta).get("index_columns", []) if isinstance(c, str)]
+    candidates += ["task", "__index_level_0__"]
+    column = next((c for c in candidates if c in names and c != "task_index"), None)
+    if column is None or "task_index" not in names:
+        raise ValueError(f"{path}: no task strings (columns {names}; expected task_index and task)")
+    indices = [int(i) for i in table.column("task_index").to_pylist()]
+    if sorted(indices) != list(range(len(indices))):
+        raise ValueError(f"{path}: task_index values {sorted(indices)[:20]} are not 0..{len(indices) - 1}")
+    tasks = [""] * len(indices)
+    for i, t in zip(indices, table.column(column).to_pylist()):
+        tasks[i] = str(t)
+    return tasks
+
+
+def is_flat_intrinsic(ft: Mapping[str, Any]) -> bool:
+    """A (9,) float feature whose names are ``K_NAMES``: a row-major K stored flat."""
+    return (
+        list(ft.get("shape", ())) == [9]
+        and list(ft.get("names") or []) == K_NAMES
+        and "float" in str(ft.get("dtype"))
+    )

@@ -14,9 +14,10 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from .depth import DepthQuantizer, is_depth_video
 from .images import decode_png
-from .layout import PTS_TOL_S, column_to_numpy
-from .video import frame_to_rgb
+from .layout import PTS_TOL_S, TASKS_PATH, column_to_numpy, is_flat_intrinsic, read_tasks
+from .video import frame_to_depth_codes, frame_to_rgb
 
 
 class LeRobotDataset:
@@ -24,7 +25,13 @@ class LeRobotDataset:
 
     Attributes:
         fps, features (info.json), info, episodes (list of dicts, one per episode), tasks (list[str] by
-        task_index), stats (stats.json, numpy arrays), video_keys, num_frames, num_episodes.
+        task_index; ``meta/tasks.parquet`` in LeRobot's or the older layout), stats (stats.json, numpy
+        arrays), video_keys, depth_keys (LeRobot ``is_depth_map`` videos), camera_keys (video / image
+        features that are not depth), depth_quantizers ({depth key: ``DepthQuantizer``}), num_frames,
+        num_episodes.
+
+    Depth videos decode to (H, W) float32 metres (0 = invalid; ``depth_m``); flat intrinsics features
+    (shape [9], names ``K_NAMES``) come back as (3, 3) from ``column`` / ``get_value``.
 
     Columns are read from the parquet files and converted to numpy once, lazily per key (shared
     copy-on-write by fork workers).
@@ -50,14 +57,19 @@ class LeRobotDataset:
         self.fps = int(self.info["fps"])
         self.features: dict[str, dict[str, Any]] = self.info["features"]
         self.video_keys = [k for k, f in self.features.items() if f["dtype"] == "video"]
+        self.depth_keys = [k for k, f in self.features.items() if is_depth_video(f)]
+        self.camera_keys = [
+            k
+            for k, f in self.features.items()
+            if f["dtype"] in ("video", "image") and k not in self.depth_keys
+        ]
+        self.depth_quantizers = {
+            k: DepthQuantizer.from_info(self.features[k].get("info")) for k in self.depth_keys
+        }
         stats_path = self.root / "meta" / "stats.json"
         raw_stats = json.loads(stats_path.read_text()) if stats_path.exists() else {}
         self.stats = {k: {s: np.asarray(v) for s, v in d.items()} for k, d in raw_stats.items()}
-        tasks = pq.read_table(self.root / "meta" / "tasks.parquet").to_pydict()
-        names = tasks.get("__index_level_0__") or tasks.get("task")
-        self.tasks = [""] * len(tasks["task_index"])
-        for t, i in zip(names, tasks["task_index"]):
-            self.tasks[int(i)] = t
+        self.tasks = read_tasks(self.root / TASKS_PATH)
         ep_files = sorted((self.root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
         ep_rows: list[dict[str, Any]] = []
         for f in ep_files:
@@ -161,6 +173,8 @@ class LeRobotDataset:
             col = self._read_column(key)
             if key in self.features and self.features[key]["dtype"] == "image":
                 values = col.combine_chunks().field("bytes").to_numpy(zero_copy_only=False)
+            elif key in self.features and is_flat_intrinsic(self.features[key]):
+                values = column_to_numpy(col, [3, 3])
             else:
                 values = column_to_numpy(col, self.features[key]["shape"] if key in self.features else [1])
             self._columns[key] = values
@@ -189,20 +203,39 @@ class LeRobotDataset:
     def decode_video(
         self, key: str, episode_index: int, start: int = 0, stop: int | None = None
     ) -> np.ndarray:
-        """Decode frames [start, stop) of an episode as (n, H, W, 3) uint8 (no cache)."""
+        """Decode frames [start, stop) of an episode as (n, H, W, 3) uint8 (no cache); depth videos as
+        (n, H, W) uint16 12-bit codes (``depth_quantizers[key].dequantize_m`` gives metres)."""
         ep = self.episodes[episode_index]
         length = int(ep["length"])
         stop = length if stop is None else min(stop, length)
         from_ts = float(ep[f"videos/{key}/from_timestamp"])
         h, w = self.features[key]["shape"][:2]
-        out = np.empty((stop - start, h, w, 3), dtype=np.uint8)
+        depth = key in self.depth_quantizers
+        out = np.empty(
+            (stop - start, h, w) if depth else (stop - start, h, w, 3), dtype=np.uint16 if depth else np.uint8
+        )
+        convert = frame_to_depth_codes if depth else frame_to_rgb
         filled = np.zeros(stop - start, dtype=bool)
+        target_ts = from_ts + start / self.fps
+        self._decode_into(key, ep, from_ts, target_ts, start, stop, out, filled, convert)
+        if not filled.all() and target_ts > from_ts:
+            # A seek lands on the key frame *decoded* before the target (mp4 indexes decode time): with
+            # B-frames (LeRobot's HEVC depth videos) that can be the next GOP's open key frame, whose leading
+            # frames cannot be decoded from there. Each episode starts on a key frame: decode from its start.
+            self._decode_into(key, ep, from_ts, from_ts, start, stop, out, filled, convert)
+        if not filled.all():
+            missing = (np.flatnonzero(~filled) + start).tolist()
+            raise RuntimeError(f"{key} episode {episode_index}: frames {missing[:8]} not found in the video")
+        return out
+
+    def _decode_into(self, key, ep, from_ts, seek_ts, start, stop, out, filled, convert) -> None:
+        """Seek to ``seek_ts`` (seconds), decode forward and fill ``out[k - start]`` / ``filled`` for the
+        episode's frames k in [start, stop) (matched by pts within ``PTS_TOL_S``)."""
         with av.open(str(self._video_path(key, ep))) as container:
             stream = container.streams.video[0]
             stream.codec_context.thread_count = self.decode_threads
-            target_ts = from_ts + start / self.fps
             container.seek(
-                int(max(target_ts - PTS_TOL_S, 0.0) / stream.time_base), stream=stream, backward=True
+                int(max(seek_ts - PTS_TOL_S, 0.0) / stream.time_base), stream=stream, backward=True
             )
             for frame in container.decode(stream):
                 if frame.pts is None:
@@ -213,15 +246,12 @@ class LeRobotDataset:
                     continue
                 if k >= stop:
                     break
-                out[k - start] = frame_to_rgb(frame)
+                out[k - start] = convert(frame)
                 filled[k - start] = True
-        if not filled.all():
-            missing = (np.flatnonzero(~filled) + start).tolist()
-            raise RuntimeError(f"{key} episode {episode_index}: frames {missing[:8]} not found in the video")
-        return out
 
     def episode_video(self, key: str, episode_index: int) -> np.ndarray:
-        """All frames of an episode (L, H, W, 3) uint8, through the LRU cache."""
+        """All frames of an episode (L, H, W, 3) uint8 (depth videos: (L, H, W) uint16 codes), through the
+        LRU cache."""
         ck = (key, episode_index)
         if ck in self._video_cache:
             self._video_cache.move_to_end(ck)
@@ -234,18 +264,86 @@ class LeRobotDataset:
         return frames
 
     # ------------------------------------------------------------------ access
+    def _video_frame(self, key: str, index: int) -> np.ndarray:
+        """Frame ``index`` of a video feature as stored (RGB uint8 or depth codes), through the cache."""
+        e = self.episode_of(index)
+        k = index - self.episode_bounds(e)[0]
+        if self.cache_episodes <= 0:
+            return self.decode_video(key, e, k, k + 1)[0]
+        return self.episode_video(key, e)[k]
+
+    def depth_m(self, key: str, index: int) -> np.ndarray:
+        """Depth feature ``key`` at frame ``index`` as (H, W) float32 metres, 0 = invalid.
+
+        A LeRobot depth video is dequantised (code 0 = invalid, see ``depth.py``); a uint16 column is
+        millimetres; a float column is metres as stored (NaN / negative values raise ValueError).
+        """
+        self._check_key(key, what="depth feature")
+        index = self._check_index(index)
+        ft = self.features[key]
+        if key in self.depth_quantizers:
+            if ft["dtype"] != "video":
+                raise ValueError(
+                    f"depth feature {key!r} of {self.root} is stored as {ft['dtype']!r} depth images; only depth "
+                    "videos and uint16 / float depth columns are read"
+                )
+            return self.depth_quantizers[key].dequantize_m(self._video_frame(key, index))
+        depth = self.column(key)[index]
+        if np.issubdtype(depth.dtype, np.integer):
+            return depth.astype(np.float32) * np.float32(1e-3)
+        depth_m = depth.astype(np.float32)
+        if not (depth_m >= 0).all():
+            raise ValueError(
+                f"depth feature {key!r} holds NaN or negative values at {self.locate(index)} of {self.root}; "
+                "depth must be metres >= 0 with 0 = no reading"
+            )
+        return depth_m
+
+    def depth_sample(self, key: str, frames: int = 64) -> tuple[np.ndarray, str]:
+        """Depth feature ``key`` at up to ``frames`` frames spread evenly over the dataset, as stored:
+        ``(values (n, H, W), unit)``, unit "mm" for an integer column, "m" for a float column or a depth
+        video (dequantised by :meth:`depth_m`; at most 16 frames, each decoded alone, not whole episodes).
+        For dataset-level depth checks and summaries."""
+        self._check_key(key, what="depth feature")
+        video = key in self.depth_quantizers or self.features[key]["dtype"] in ("video", "image")
+        n = min(int(frames), self.num_frames, 16 if video else self.num_frames)
+        if n <= 0:
+            return np.zeros((0, 1, 1), np.float32), "m"
+        idx = np.unique(np.linspace(0, self.num_frames - 1, n).round().astype(np.int64))
+        if not video:
+            values = self.column(key)[idx]
+            return values, "mm" if values.dtype.kind in "iu" else "m"
+        cache, self.cache_episodes = self.cache_episodes, 0  # single-frame decodes, the cache untouched
+        try:
+            return np.stack([self.depth_m(key, int(i)) for i in idx]), "m"
+        finally:
+            self.cache_episodes = cache
+
+    def check_depth(self, key: str, allow_implausible: bool = False, frames: int = 64) -> float:
+        """Median valid depth (metres, NaN when no sampled pixel is valid) of depth feature ``key`` over
+        :meth:`depth_sample`; ``ValueError`` naming the dataset, the feature and the likely unit mistake
+        when it is implausible (``inputs_spatialvla.check_depth_plausible``), unless ``allow_implausible``."""
+        from ..inputs_spatialvla import check_depth_plausible  # imports torch: only where depth is checked
+
+        values, unit = self.depth_sample(key, frames)
+        return check_depth_plausible(
+            values,
+            declared_unit=unit,
+            name=f"depth feature {key!r} of the dataset {self.root}",
+            allow_implausible=allow_implausible,
+            opt_out="allow_implausible_depth=True (training: --allow_implausible_depth True)",
+        )
+
     def get_value(self, key: str, index: int) -> np.ndarray | str:
-        """One feature of one frame (video frames (H,W,3) uint8)."""
+        """One feature of one frame (video frames (H,W,3) uint8; depth videos (H,W) float32 metres)."""
         if key == "task":
             return self.task_of(index)
         self._check_key(key)
         index = self._check_index(index)
+        if key in self.depth_quantizers:
+            return self.depth_m(key, index)
         if self.features[key]["dtype"] == "video":
-            e = self.episode_of(index)
-            k = index - self.episode_bounds(e)[0]
-            if self.cache_episodes <= 0:
-                return self.decode_video(key, e, k, k + 1)[0]
-            return self.episode_video(key, e)[k]
+            return self._video_frame(key, index)
         if self.features[key]["dtype"] == "image":
             return decode_png(self.column(key)[index])
         return self.column(key)[index]
@@ -276,7 +374,8 @@ class LeRobotDataset:
     def get_chunk(self, index: int, keys: Iterable[str], horizon: int) -> dict[str, np.ndarray]:
         """Features ``keys`` at frames ``index .. index+horizon-1`` of the same episode.
 
-        Returns {key: (horizon, *shape)} padded by repeating the episode's last frame, plus
+        Returns {key: (horizon, *shape)} (depth videos: (horizon, H, W) float32 metres) padded by repeating
+        the episode's last frame, plus
         ``"is_pad"`` (horizon,) bool, True on padded steps (LeRobot's ``<key>_is_pad``).
         """
         idx, mask = self.chunk_indices(index, horizon)
@@ -289,6 +388,8 @@ class LeRobotDataset:
                     out[k] = self.decode_video(k, e, int(local[0]), int(local[-1]) + 1)[local - local[0]]
                 else:
                     out[k] = self.episode_video(k, e)[local]
+                if k in self.depth_quantizers:
+                    out[k] = self.depth_quantizers[k].dequantize_m(out[k])
             elif self.features[k]["dtype"] == "image":
                 out[k] = np.stack([decode_png(self.column(k)[i]) for i in idx])
             else:

@@ -7,6 +7,7 @@ from typing import Any
 
 import numpy as np
 
+from .depth import is_depth_video
 from .layout import NUMERIC_DTYPES, QUANTILES
 
 
@@ -32,8 +33,14 @@ def array_stats(values: np.ndarray, reduce_axes: tuple[int, ...] = (0,)) -> dict
 
 
 def feature_stats(name: str, ft: Mapping[str, Any], values: np.ndarray) -> dict[str, np.ndarray] | None:
-    """Stats for one feature; videos/images in [0, 1] with shape (3,1,1); big 2-D features as scalars."""
+    """Stats for one feature; videos/images in [0, 1] with shape (3,1,1); depth videos ((L, H, W) uint16 mm)
+    in millimetres with shape (1,1,1), as LeRobot records them (its ``depth_unit``); big 2-D features as
+    scalars."""
     dtype = ft["dtype"]
+    if is_depth_video(ft):  # <= ~8 frames, every 2nd pixel, invalid (0) pixels included as LeRobot does
+        sub = values[:: max(1, len(values) // 8), ::2, ::2].reshape(-1, 1)
+        st = array_stats(sub.astype(np.float32))
+        return {k: (v.reshape(1, 1, 1) if k != "count" else np.array([len(values)])) for k, v in st.items()}
     if dtype in ("video", "image"):
         # <= ~8 frames, every 2nd pixel: (n, 3) pixels in [0, 1]
         sub = values[:: max(1, len(values) // 8), ::2, ::2].reshape(-1, values.shape[-1])

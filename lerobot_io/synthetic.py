@@ -66,8 +66,13 @@ def write_synthetic_dataset(
     fps: int = 10,
     seed: int = 0,
     depth: bool = True,
+    depth_storage: str = "video",
+    intrinsic_storage: str = "flat",
 ) -> Path:
-    """Write a small synthetic LeRobot v3.0 dataset (see ``synthetic_episode``); returns its root."""
+    """Write a small synthetic LeRobot v3.0 dataset (see ``synthetic_episode``); returns its root.
+
+    ``depth_storage`` / ``intrinsic_storage``: as ``LeRobotWriter`` (default: LeRobot's depth video and a
+    flat K, the layout LeRobot's loader and tools handle)."""
     rng = np.random.default_rng(seed)
     features: dict[str, dict[str, Any]] = {
         "observation.images.image": {
@@ -89,7 +94,14 @@ def write_synthetic_dataset(
             "shape": [height, width],
             "names": ["height", "width"],
         }
-    writer = LeRobotWriter(root, fps, features, robot_type="synthetic")
+    writer = LeRobotWriter(
+        root,
+        fps,
+        features,
+        robot_type="synthetic",
+        depth_storage=depth_storage,
+        intrinsic_storage=intrinsic_storage,
+    )
     tasks = ["pick up the red block", "open the drawer", "push the button"]
     for e, length in enumerate(lengths):
         frames = synthetic_episode(int(length), height, width, rng)

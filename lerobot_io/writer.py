@@ -13,6 +13,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from .depth import DepthQuantizer, depth_video_feature, is_depth_video
 from .images import encode_png
 from .layout import (
     CHUNKS_SIZE,
@@ -20,13 +21,19 @@ from .layout import (
     DATA_PATH,
     DEFAULT_FEATURES,
     EPISODES_PATH,
+    K_NAMES,
+    TASKS_PATH,
     VIDEO_PATH,
     arrow_column,
     file_position,
     hf_feature,
+    write_tasks,
 )
 from .stats import aggregate_stats, feature_stats, jsonable
-from .video import VideoEncoder, pick_video_codec
+from .video import VideoEncoder, depth_video_encoder, pick_video_codec
+
+DEPTH_STORAGE = ("video", "uint16")
+INTRINSIC_STORAGE = ("flat", "matrix")
 
 
 class LeRobotWriter:
@@ -38,8 +45,15 @@ class LeRobotWriter:
         features: {name: {"dtype", "shape", "names"?}}; dtype "video" features take (L, H, W, 3) uint8
             (encoded to mp4), dtype "image" (L, H, W, 3) uint8 (PNG in the parquet), numeric features
             (L, *shape); the five bookkeeping features are added automatically. Depth: dtype "uint16",
-            shape [H, W], millimetres, 0 = invalid (stored losslessly as Array2D).
+            shape [H, W], millimetres, 0 = invalid, stored as ``depth_storage`` says; or a LeRobot depth
+            video spec (``depth.depth_video_feature``) fed the same (L, H, W) uint16 millimetres.
+            Intrinsics: a float32 [3, 3] feature, stored as ``intrinsic_storage`` says.
         robot_type: recorded in info.json.
+        depth_storage: "video" (default): 2-D uint16 depth becomes LeRobot's native depth video
+            (``is_depth_map``, 12-bit log codes, lossless HEVC; ``depth.py``), which LeRobot's loader and
+            tools read; "uint16": a lossless (H, W) Array2D column (LeRobot's tools cannot process it).
+        intrinsic_storage: "flat" (default): a (3, 3) float feature is stored as shape [9] row-major with
+            names ``K_NAMES`` (the reader gives it back as (3, 3)); "matrix": as a (3, 3) Array2D.
         video_crf: encoder quality (lower = better).
         data_files_size_in_mb / video_files_size_in_mb: a new data parquet / mp4 starts at the next
             episode once the current one holds this much; files are numbered file-000.. within
@@ -60,9 +74,17 @@ class LeRobotWriter:
         data_files_size_in_mb: float = 100,
         video_files_size_in_mb: float = 200,
         chunks_size: int = CHUNKS_SIZE,
+        depth_storage: str = "video",
+        intrinsic_storage: str = "flat",
     ) -> None:
         import datasets
 
+        if depth_storage not in DEPTH_STORAGE:
+            raise ValueError(f"depth_storage must be one of {DEPTH_STORAGE}, got {depth_storage!r}")
+        if intrinsic_storage not in INTRINSIC_STORAGE:
+            raise ValueError(
+                f"intrinsic_storage must be one of {INTRINSIC_STORAGE}, got {intrinsic_storage!r}"
+            )
         self.root = Path(root)
         self.fps = int(fps)
         self.robot_type = robot_type
@@ -71,16 +93,30 @@ class LeRobotWriter:
         self.data_mb, self.video_mb = float(data_files_size_in_mb), float(video_files_size_in_mb)
         self.chunks_size = int(chunks_size)
         self.features: dict[str, dict[str, Any]] = {}
+        self._quantizers: dict[str, DepthQuantizer] = {}  # depth videos
+        self._flat_K: set[str] = set()
         for name, ft in features.items():
             ft = dict(ft)
             ft["shape"] = list(ft["shape"])
             ft.setdefault("names", None)
-            if ft["dtype"] == "video":
+            if ft["dtype"] == "uint16" and len(ft["shape"]) == 2 and depth_storage == "video":
+                ft = depth_video_feature(*ft["shape"], fps=self.fps)
+            elif ft["dtype"].startswith("float") and ft["shape"] == [3, 3] and intrinsic_storage == "flat":
+                ft = {"dtype": ft["dtype"], "shape": [9], "names": list(K_NAMES)}
+                self._flat_K.add(name)
+            if is_depth_video(ft):
+                if ft["dtype"] != "video" or len(ft["shape"]) != 3 or ft["shape"][2] != 1:
+                    raise ValueError(
+                        f"{name}: a depth map feature must be a video of shape [H, W, 1], got {ft}"
+                    )
+                self._quantizers[name] = DepthQuantizer.from_info(ft.get("info"))
+                self.depth_encoder = depth_video_encoder()
+            elif ft["dtype"] == "video":
                 h, w, c = ft["shape"]
                 ft["info"] = {
                     "video.height": h,
                     "video.width": w,
-                    "video.codec": self.codec,
+                    "video.codec": pick_video_codec(w)[1],
                     "video.pix_fmt": "yuv420p",
                     "video.is_depth_map": False,
                     "video.fps": self.fps,
@@ -135,7 +171,16 @@ class LeRobotWriter:
             chunk, file = file_position(self._video_file[name], self.chunks_size)
             h, w, _ = self.features[name]["shape"]
             path = self.root / VIDEO_PATH.format(video_key=name, chunk_index=chunk, file_index=file)
-            enc = self._encoders[name] = VideoEncoder(path, self.fps, h, w, self.encoder, self.crf)
+            depth = name in self._quantizers
+            enc = self._encoders[name] = VideoEncoder(
+                path,
+                self.fps,
+                h,
+                w,
+                self.depth_encoder if depth else pick_video_codec(w)[0],
+                self.crf,
+                depth=depth,
+            )
         return enc
 
     # ------------------------------------------------------------------ episodes
@@ -178,7 +223,22 @@ class LeRobotWriter:
             values = book[name] if name in book else np.asarray(frames[name])
             if ft["shape"] == [1] and ft["dtype"] not in ("video", "image"):
                 values = values.reshape(length)
-            if ft["dtype"] in ("video", "image"):
+            if name in self._flat_K and values.shape[1:] == (3, 3):
+                values = values.reshape(length, 9)
+            if name in self._quantizers:
+                h, w, _ = ft["shape"]
+                if values.shape[1:] == (h, w, 1):
+                    values = values[..., 0]
+                if values.shape[1:] != (h, w) or values.dtype != np.uint16:
+                    raise ValueError(
+                        f"{name}: a depth video takes (L,{h},{w}) uint16 millimetres (0 = invalid), got "
+                        f"{values.shape} {values.dtype}"
+                    )
+                try:
+                    codes = self._quantizers[name].quantize_mm(values)
+                except ValueError as err:
+                    raise ValueError(f"{name}, episode {len(self._episodes)}: {err}") from None
+            elif ft["dtype"] in ("video", "image"):
                 h, w, c = ft["shape"]
                 if values.shape[1:] != (h, w, c) or values.dtype != np.uint8:
                     raise ValueError(
@@ -192,7 +252,7 @@ class LeRobotWriter:
                 row[f"videos/{name}/chunk_index"] = chunk
                 row[f"videos/{name}/file_index"] = file
                 row[f"videos/{name}/from_timestamp"] = enc.num_frames / self.fps
-                enc.add(values)
+                enc.add(codes if name in self._quantizers else values)
                 row[f"videos/{name}/to_timestamp"] = enc.num_frames / self.fps
             elif ft["dtype"] == "image":
                 png = np.empty(length, dtype=object)
@@ -225,14 +285,7 @@ class LeRobotWriter:
         meta = self.root / "meta"
         (meta / "episodes" / "chunk-000").mkdir(parents=True, exist_ok=True)
         pq.write_table(pa.Table.from_pylist(self._episodes), self.root / EPISODES_PATH)
-        tasks = sorted(self._tasks.items(), key=lambda kv: kv[1])
-        task_table = pa.table(
-            {
-                "task_index": pa.array([i for _, i in tasks], pa.int64()),
-                "__index_level_0__": [t for t, _ in tasks],
-            }
-        )
-        pq.write_table(task_table, meta / "tasks.parquet")
+        write_tasks(self.root / TASKS_PATH, [t for t, _ in sorted(self._tasks.items(), key=lambda kv: kv[1])])
 
         stats = aggregate_stats({k: np.concatenate(v) for k, v in self._stats_values.items()}, self.features)
         for st in stats.values():  # subsampled features: count all frames

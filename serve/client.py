@@ -28,6 +28,8 @@ from .protocol import ObservationKeys, keys_from_metadata, make_observation
 
 __all__ = [
     "ServerError",
+    "ServerAuthError",
+    "ServerUnavailableError",
     "PolicyClient",
     "OpenpiClientAdapter",
     "connect_openpi",
@@ -42,6 +44,44 @@ class ServerError(RuntimeError):
     def __init__(self, message: str, code: int | None = None) -> None:
         super().__init__(message)
         self.code = code
+
+
+class ServerAuthError(ServerError, PermissionError):
+    """The server refused the handshake's API key (HTTP 401 / 403); ``code`` is the HTTP status. A
+    ``PermissionError`` too: the commands report it as a user error (one line, status 2)."""
+
+
+class ServerUnavailableError(ServerError, ConnectionError):
+    """No policy server answered at the URL (connection refused, timeout, HTTP 503)."""
+
+
+def _handshake_error(url: str, api_key: str | None, exc: BaseException) -> ServerError | None:
+    """The :class:`ServerError` for a failed opening handshake, or None when ``exc`` is no such failure.
+    Its message names the URL and the HTTP status, never the key."""
+    from websockets.exceptions import InvalidStatus
+
+    if isinstance(exc, InvalidStatus):
+        status = exc.response.status_code
+        body = bytes(exc.response.body or b"").decode("utf-8", errors="replace").strip()[:200]
+        if status in (401, 403):
+            if api_key:
+                return ServerAuthError(f"the server at {url} refused the API key (HTTP {status})", status)
+            return ServerAuthError(
+                f"the server at {url} requires an API key (HTTP {status}) and none was given "
+                "(--api-key KEY or $SPATIALVLA_API_KEY)",
+                status,
+            )
+        if status == 503:
+            return ServerUnavailableError(
+                f"the server at {url} is not taking connections (HTTP 503: {body})", 503
+            )
+        return ServerError(f"the server at {url} refused the connection (HTTP {status}: {body})", status)
+    if isinstance(exc, (ConnectionRefusedError, TimeoutError)):
+        what = "connection refused" if isinstance(exc, ConnectionRefusedError) else "no answer in time"
+        return ServerUnavailableError(
+            f"could not connect to {url}: {what} (is spatialvla-serve running there?)"
+        )
+    return None
 
 
 class PolicyClient:
@@ -70,21 +110,32 @@ class PolicyClient:
         self.connect()
 
     def connect(self) -> dict:
-        """(Re)open the connection; returns the server's metadata."""
+        """(Re)open the connection; returns the server's metadata.
+
+        Raises:
+            ServerAuthError: the server refused the API key (HTTP 401 / 403).
+            ServerUnavailableError: nothing listens at the URL, or the server is full / shutting down.
+        """
         from websockets.sync.client import connect
 
         self.close()
         headers = {"Authorization": f"Api-Key {self.api_key}"} if self.api_key else None
         self._stack = ExitStack()  # the connection as a context manager (websockets >= 17 wants that)
-        self._ws = self._stack.enter_context(
-            connect(
-                self.url,
-                compression=None,
-                max_size=None,
-                additional_headers=headers,
-                open_timeout=self.open_timeout,
+        try:
+            self._ws = self._stack.enter_context(
+                connect(
+                    self.url,
+                    compression=None,
+                    max_size=None,
+                    additional_headers=headers,
+                    open_timeout=self.open_timeout,
+                )
             )
-        )
+        except Exception as exc:
+            error = _handshake_error(self.url, self.api_key, exc)
+            if error is None:
+                raise
+            raise error from None
         self._metadata = unpackb(self._ws.recv(timeout=self.open_timeout))
         return self._metadata
 
@@ -176,7 +227,13 @@ def connect_openpi(url: str = "ws://127.0.0.1:8000", api_key: str | None = None)
             "openpi_client is not installed: pip install --no-deps openpi-client && pip install msgpack "
             f"websockets dm-tree typing_extensions pillow ({exc})"
         ) from None
-    return OpenpiClientAdapter(WebsocketClientPolicy(host=url, api_key=api_key))
+    try:
+        return OpenpiClientAdapter(WebsocketClientPolicy(host=url, api_key=api_key))
+    except Exception as exc:
+        error = _handshake_error(url, api_key, exc)
+        if error is None:
+            raise
+        raise error from None
 
 
 class RemotePolicy:

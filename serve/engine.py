@@ -30,6 +30,8 @@ from .codec import brief
 from .protocol import ACTION_NAMES, ObservationKeys, RequestError
 
 __all__ = [
+    "DEFAULT_TORCH_THREADS",
+    "set_torch_threads",
     "ObservationKeys",
     "PolicyRequest",
     "RequestError",
@@ -37,6 +39,35 @@ __all__ = [
     "PolicyEngine",
     "ACTION_NAMES",
 ]
+
+
+#: torch intra-op threads of ``spatialvla-serve`` unless ``--threads`` says otherwise (docs/SERVING.md,
+#: "Threads": more threads collapse as soon as another process uses the CPU; batching gives the throughput)
+DEFAULT_TORCH_THREADS = 1
+
+
+def set_torch_threads(threads: int) -> dict:
+    """Set the process's torch threads once, before the model loads: ``threads`` intra-op threads (>= 1;
+    0: leave torch's own, one per core or ``$OMP_NUM_THREADS``) and one inter-op thread. Returns
+    ``{"intra_op": n, "inter_op": m}`` as in effect afterwards.
+
+    Intra-op threads are process-wide (the worker thread uses the number set here). torch allows the
+    inter-op count to be set only before its first parallel work; when that has already happened it is left
+    as it is (the server never uses inter-op parallelism).
+    """
+    import torch
+
+    threads = int(threads)
+    if threads < 0:
+        raise ValueError(f"threads must be >= 0 (0: torch's own count, one per core), got {threads}")
+    if threads > 0:
+        torch.set_num_threads(threads)
+    if torch.get_num_interop_threads() != 1:
+        try:
+            torch.set_num_interop_threads(1)
+        except RuntimeError:  # inter-op work already started in this process: torch refuses a change
+            pass
+    return {"intra_op": torch.get_num_threads(), "inter_op": torch.get_num_interop_threads()}
 
 
 @dataclass
@@ -167,6 +198,9 @@ class PolicyEngine:
             "default_unnorm_key": self.default_unnorm_key,
             "image_size": int(self.processor.image_size),
             "depth_required": self.depth_required,
+            "device": str(self.device),
+            "dtype": str(next(self.model.parameters()).dtype).removeprefix("torch."),
+            "torch_threads": _torch_threads(),
             "observation_keys": {name: v for name, v in asdict(k).items() if name != "ignored"},
             "required_keys": required,
             "optional_keys": optional,
@@ -380,6 +414,12 @@ class PolicyEngine:
             for i, outcome in zip(good, self._run_group([requests[i] for i in good])):
                 outcomes[i] = outcome
         return outcomes  # type: ignore[return-value]
+
+
+def _torch_threads() -> int:
+    import torch
+
+    return int(torch.get_num_threads())
 
 
 @contextmanager

@@ -18,8 +18,14 @@ Protocol (openpi's, so ``openpi_client.websocket_client_policy.WebsocketClientPo
   ``Bearer KEY``, else the handshake is refused with 401.
 
 Concurrent requests are batched into one ``predict_action`` call on a worker thread (see
-:mod:`spatialvla.serve.batcher`); the model is batch-invariant, so a client gets the chunk it would get
-alone. No pickle anywhere (:mod:`spatialvla.serve.codec`).
+:mod:`spatialvla.serve.batcher`), one call at a time; the model is batch-invariant, so a client gets the
+chunk it would get alone. No pickle anywhere (:mod:`spatialvla.serve.codec`).
+
+The model runs on ``--threads`` torch threads (default 1: more threads stall one another as soon as
+another process uses the CPU; docs/SERVING.md, "Threads"). A refused handshake (wrong or missing key,
+server full) is logged with the client's address and the reason, never the key. On SIGTERM / SIGINT the
+server logs it, drops the requests not yet answered (their clients get close code 1001), closes every
+connection and exits within 1 s, with status 0.
 """
 
 from __future__ import annotations
@@ -39,7 +45,7 @@ from collections.abc import Callable, Sequence
 
 from .batcher import DynamicBatcher
 from .codec import CodecError, packb, unpackb
-from .engine import PolicyEngine
+from .engine import DEFAULT_TORCH_THREADS, PolicyEngine, set_torch_threads
 from .protocol import ObservationKeys, RequestError
 
 __all__ = ["PolicyServer", "RunningServer", "build_parser", "main", "DEFAULT_PORT"]
@@ -57,9 +63,15 @@ def _reason(text: str, limit: int = 120) -> str:
     return data.decode("utf-8", errors="ignore")
 
 
-def _auth_ok(headers, api_key: str) -> bool:
-    """True when the handshake carries ``Authorization: Api-Key KEY`` / ``Bearer KEY`` or ``X-Api-Key: KEY``."""
+#: Authorization schemes named in the log of a refused handshake (any other first word could be a key)
+_KNOWN_SCHEMES = ("basic", "digest", "token", "negotiate", "ntlm", "hoba", "mutual", "oauth")
+
+
+def _auth_problem(headers, api_key: str) -> str | None:
+    """None when the handshake carries ``Authorization: Api-Key KEY`` / ``Bearer KEY`` or ``X-Api-Key: KEY``;
+    else what is wrong, for the log (never a value the client sent, except a known scheme's name)."""
     sent = []
+    scheme = None
     auth = headers.get("Authorization")
     if auth:
         scheme, _, value = auth.partition(" ")
@@ -68,7 +80,30 @@ def _auth_ok(headers, api_key: str) -> bool:
     if headers.get("X-Api-Key"):
         sent.append(headers.get("X-Api-Key").strip())
     expected = api_key.encode()
-    return any(hmac.compare_digest(v.encode(), expected) for v in sent)
+    if any(hmac.compare_digest(v.encode(), expected) for v in sent):
+        return None
+    if sent:
+        return "wrong API key"
+    if scheme is not None and scheme.lower() in _KNOWN_SCHEMES:
+        return f"Authorization scheme {scheme!r} is not 'Api-Key' or 'Bearer'"
+    if scheme is not None:
+        return "an Authorization header that is not 'Api-Key <key>' or 'Bearer <key>'"
+    return "no API key sent"
+
+
+def _auth_ok(headers, api_key: str) -> bool:
+    """True when the handshake carries the right key (see :func:`_auth_problem`)."""
+    return _auth_problem(headers, api_key) is None
+
+
+def _peer(connection) -> str:
+    """``host:port`` of a connection's client."""
+    addr = getattr(connection, "remote_address", None)
+    return f"{addr[0]}:{addr[1]}" if isinstance(addr, tuple) and len(addr) >= 2 else str(addr)
+
+
+class _ClientLeft(Exception):
+    """The client closed its connection while its request waited for the model."""
 
 
 class PolicyServer:
@@ -82,6 +117,7 @@ class PolicyServer:
         max_queue: requests waiting for a batch before ``recv`` of more is paused (back-pressure).
         max_message_bytes: largest accepted request message; larger ones are closed with 1009.
         max_clients: open websocket connections accepted at once (more get HTTP 503 at the handshake).
+        shutdown_timeout_s: longest time :meth:`serve` takes to return once ``stop`` is set (s).
     """
 
     def __init__(
@@ -96,6 +132,7 @@ class PolicyServer:
         max_queue: int = 64,
         max_message_bytes: int = 16 * MIB,
         max_clients: int = 64,
+        shutdown_timeout_s: float = 0.5,
     ) -> None:
         if int(max_message_bytes) < 1024:
             raise ValueError(f"max_message_bytes must be >= 1024, got {max_message_bytes}")
@@ -106,6 +143,9 @@ class PolicyServer:
         self.api_key = api_key or None
         self.max_message_bytes, self.max_clients = int(max_message_bytes), int(max_clients)
         self.connections = 0
+        self.shutdown_timeout_s = float(shutdown_timeout_s)
+        self.stopping = False
+        self.shutdown_ms: float | None = None
         self.batcher = DynamicBatcher(
             engine.infer_batch, max_batch, max_wait_ms, max_queue, senders=lambda: self.connections
         )
@@ -122,17 +162,27 @@ class PolicyServer:
 
     # ------------------------------------------------------------------ HTTP side
     def _process_request(self, connection, request):
-        """websockets ``process_request``: /healthz, client limit and the API key, before the upgrade."""
+        """websockets ``process_request``: /healthz, client limit and the API key, before the upgrade.
+        A refused handshake is logged (client address, reason; never the key)."""
         if request.path.split("?")[0] == "/healthz":
             return connection.respond(http.HTTPStatus.OK, "OK\n")
-        if self.api_key is not None and not _auth_ok(request.headers, self.api_key):
+        if self.stopping:
+            return connection.respond(http.HTTPStatus.SERVICE_UNAVAILABLE, "the server is shutting down\n")
+        problem = None if self.api_key is None else _auth_problem(request.headers, self.api_key)
+        if problem is not None:
             self.stats["rejected"] += 1
+            logger.warning("refused connection from %s: %s (HTTP 401)", _peer(connection), problem)
             return connection.respond(
                 http.HTTPStatus.UNAUTHORIZED,
                 "missing or wrong API key: send the header 'Authorization: Api-Key <key>'\n",
             )
         if self.connections >= self.max_clients:
             self.stats["rejected"] += 1
+            logger.warning(
+                "refused connection from %s: %d clients connected, the --max-clients limit (HTTP 503)",
+                _peer(connection),
+                self.connections,
+            )
             return connection.respond(
                 http.HTTPStatus.SERVICE_UNAVAILABLE, f"server full: {self.max_clients} clients connected\n"
             )
@@ -152,7 +202,12 @@ class PolicyServer:
                 message = await ws.recv()
                 t0 = time.perf_counter()
                 try:
-                    reply = await self._answer(message, prev_total_ms)
+                    reply = await self._answer(message, prev_total_ms, ws)
+                except _ClientLeft:  # its request was dropped from the queue / batch
+                    return
+                except ConnectionAbortedError:  # stop(): the request will not be answered
+                    await ws.close(code=1001, reason="the server is shutting down")
+                    return
                 except (CodecError, RequestError) as exc:
                     await self._fail(ws, f"invalid request: {exc}")
                     return
@@ -167,14 +222,18 @@ class PolicyServer:
         finally:
             self.connections -= 1
 
-    async def _answer(self, message, prev_total_ms: float | None) -> dict:
-        """Decode, validate, batch, infer: the reply dict for one request message."""
+    async def _answer(self, message, prev_total_ms: float | None, ws=None) -> dict:
+        """Decode, validate, batch, infer: the reply dict for one request message. With ``ws``, a client
+        that closes its connection while waiting is no longer waited for (:class:`_ClientLeft`)."""
         t0 = time.perf_counter()
         self.stats["requests"] += 1
         if isinstance(message, str):
             raise RequestError("expected a binary msgpack frame, got a text frame")
         request = self.engine.parse_request(unpackb(message))
-        outcome, queue_ms = await self.batcher.submit(request)
+        if ws is None:
+            outcome, queue_ms = await self.batcher.submit(request)
+        else:
+            outcome, queue_ms = await self._submit_while_connected(ws, request)
         if outcome.error is not None:
             err = outcome.error
             raise RequestError(str(err)) if isinstance(err, (ValueError, TypeError)) else err
@@ -194,6 +253,26 @@ class PolicyServer:
             "policy_timing": {"infer_ms": outcome.infer_ms},
         }
 
+    async def _submit_while_connected(self, ws, request) -> tuple:
+        """``batcher.submit(request)``, given up when the client closes its connection first: its request
+        then leaves the queue (a batch not yet run drops it) and its connection stops counting against
+        ``max_clients``."""
+        submit = asyncio.ensure_future(self.batcher.submit(request))
+        closed = asyncio.ensure_future(ws.wait_closed())
+        try:
+            await asyncio.wait({submit, closed}, return_when=asyncio.FIRST_COMPLETED)
+        except BaseException:  # this handler is cancelled (shutdown): take the request along
+            submit.cancel()
+            closed.cancel()
+            raise
+        closed.cancel()
+        if submit.done():
+            return submit.result()
+        submit.cancel()  # cancels the request's future: the batcher skips it
+        await asyncio.gather(submit, return_exceptions=True)
+        self.stats["abandoned"] += 1
+        raise _ClientLeft
+
     async def _fail(self, ws, text: str) -> None:
         """openpi's error convention: a text frame with the message, then close 1011."""
         self.stats["errors"] += 1
@@ -203,26 +282,59 @@ class PolicyServer:
 
     # ------------------------------------------------------------------ running
     async def serve(self, on_ready: Callable[[int], None] | None = None, stop: asyncio.Event | None = None):
-        """Serve until ``stop`` is set (forever without one); ``on_ready(port)`` once listening."""
+        """Serve until ``stop`` is set (forever without one); ``on_ready(port)`` once listening.
+
+        When ``stop`` is set: no new connections; requests not yet answered are dropped (their clients
+        get close code 1001); open connections are closed, waiting at most ``shutdown_timeout_s`` in all
+        for close handshakes and for a model call still running (it is abandoned on its daemon thread).
+        """
         from websockets.asyncio.server import serve
 
         await self.batcher.start()
+        server = None
         try:
-            async with serve(
+            server = await serve(
                 self._handler,
                 self.host,
                 self.port,
                 compression=None,  # no permessage-deflate: no decompression bombs, no CPU spent on it
                 max_size=self.max_message_bytes,
                 max_queue=2,  # frames buffered per connection before reading pauses (memory bound)
+                close_timeout=self.shutdown_timeout_s,  # a client that ignores a close frame is dropped
                 process_request=self._process_request,
-            ) as server:
-                self.port = server.sockets[0].getsockname()[1]
-                if on_ready is not None:
-                    on_ready(self.port)
-                await (stop.wait() if stop is not None else asyncio.Future())
+            )
+            self.port = server.sockets[0].getsockname()[1]
+            if on_ready is not None:
+                on_ready(self.port)
+            await (stop.wait() if stop is not None else asyncio.Future())
         finally:
-            await self.batcher.stop()
+            await self._shutdown(server)
+
+    async def _shutdown(self, server) -> None:
+        """Stop accepting, drop unanswered requests, close every connection: at most
+        ``shutdown_timeout_s`` seconds."""
+        t0 = time.perf_counter()
+        self.stopping = True  # handshakes from now on get HTTP 503
+        abandoned = not await self.batcher.stop(timeout=0)  # unanswered requests: their clients get 1001
+        if server is not None:
+            server.close(close_connections=True, reason="the server is shutting down")
+            left = max(0.05, self.shutdown_timeout_s - (time.perf_counter() - t0))
+            try:
+                await asyncio.wait_for(server.wait_closed(), left)
+            except (asyncio.TimeoutError, asyncio.CancelledError):
+                pass
+        if self.batcher.worker is not None and self.batcher.worker.busy:
+            left = max(0.0, self.shutdown_timeout_s - (time.perf_counter() - t0))
+            deadline = time.perf_counter() + left
+            while self.batcher.worker.busy and time.perf_counter() < deadline:
+                await asyncio.sleep(0.005)
+            abandoned = self.batcher.worker.busy
+        self.shutdown_ms = (time.perf_counter() - t0) * 1e3
+        logger.info(
+            "stopped in %.0f ms%s",
+            self.shutdown_ms,
+            " (a model call still running was abandoned)" if abandoned else "",
+        )
 
     def start_in_thread(self, timeout: float = 60.0) -> RunningServer:
         """Serve on a background thread (its own event loop); returns once listening."""
@@ -278,36 +390,66 @@ class RunningServer:
 
 # ---------------------------------------------------------------------------------------------- CLI
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="spatialvla-serve", description=__doc__.split("\n\n")[0])
+    from ..cli_errors import DefaultsHelpFormatter
+
+    p = argparse.ArgumentParser(
+        prog="spatialvla-serve", description=__doc__.split("\n\n")[0], formatter_class=DefaultsHelpFormatter
+    )
     p.add_argument("checkpoint", help="checkpoint folder (Hub layout, loaded with trust_remote_code)")
     p.add_argument("--host", default="127.0.0.1", help="bind address (default loopback only)")
     p.add_argument("--port", type=int, default=DEFAULT_PORT, help="port (0: any free port)")
-    p.add_argument("--api-key", default=os.environ.get("SPATIALVLA_API_KEY"),
-                   help="shared secret checked at connect (default: $SPATIALVLA_API_KEY)")  # fmt: skip
+    p.add_argument("--api-key", default=None,
+                   help="shared secret checked at connect (default: $SPATIALVLA_API_KEY; none: no check)")  # fmt: skip
     p.add_argument("--max-batch", type=int, default=8, help="most requests per model call")
-    p.add_argument("--max-wait-ms", type=float, default=5.0, help="wait for more requests after the first")
+    p.add_argument("--max-wait-ms", type=float, default=5.0,
+                   help="wait for more requests after the first (default 5; longer, up to 10%% of the last "
+                   "model call, when that call took longer)")  # fmt: skip
     p.add_argument("--max-queue", type=int, default=64, help="queued requests before back-pressure")
     p.add_argument("--max-message-mb", type=float, default=16.0, help="largest request message (MiB)")
     p.add_argument("--max-clients", type=int, default=64, help="open connections accepted at once")
     p.add_argument("--unnorm-key", default=None, help="statistics key for requests that send none")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1)")
-    p.add_argument("--dtype", default="float32", choices=("float32", "bfloat16", "float16"))
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    p.add_argument("--dtype", default="float32", choices=("float32", "bfloat16", "float16"),
+                   help="weights and activations")  # fmt: skip
+    p.add_argument(
+        "--threads",
+        type=_threads,
+        default=DEFAULT_TORCH_THREADS,
+        help=f"torch intra-op CPU threads of the model (default {DEFAULT_TORCH_THREADS}: more threads stall "
+        "one another as soon as another process uses the CPU, and batching already gives the throughput; "
+        "see docs/SERVING.md; 0: torch's own count, one per core)",
+    )
     p.add_argument("--compile", action="store_true", help="torch.compile the decode step")
     keys = ObservationKeys()
     for name in ("image", "prompt", "depth", "intrinsic", "unnorm_key"):
         p.add_argument(f"--{name.replace('_', '-')}-key", default=getattr(keys, name),
                        help=f"request key of the {name} (default {getattr(keys, name)!r})")  # fmt: skip
-    p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"),
+                   help="server log verbosity")  # fmt: skip
     return p
 
 
-def server_from_args(args: argparse.Namespace) -> PolicyServer:
-    """Load the checkpoint and build the server described by parsed CLI ``args``."""
-    if args.threads:
-        import torch
+def _threads(text: str) -> int:
+    """``--threads``: an int >= 0."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0 (0: torch's own count), got {n}")
+    return n
 
-        torch.set_num_threads(int(args.threads))
+
+def api_key_from_args(args: argparse.Namespace) -> str | None:
+    """``--api-key``, else ``$SPATIALVLA_API_KEY``, else None (read at run time: ``--help`` never shows it)."""
+    return args.api_key or os.environ.get("SPATIALVLA_API_KEY") or None
+
+
+def server_from_args(args: argparse.Namespace) -> PolicyServer:
+    """Load the checkpoint and build the server described by parsed CLI ``args`` (sets the process's torch
+    threads first, once)."""
+    threads = set_torch_threads(args.threads)
+    logger.info("torch threads: %d intra-op, %d inter-op", threads["intra_op"], threads["inter_op"])
     keys = ObservationKeys(
         image=args.image_key,
         prompt=args.prompt_key,
@@ -327,7 +469,7 @@ def server_from_args(args: argparse.Namespace) -> PolicyServer:
         engine,
         host=args.host,
         port=args.port,
-        api_key=args.api_key,
+        api_key=api_key_from_args(args),
         max_batch=args.max_batch,
         max_wait_ms=args.max_wait_ms,
         max_queue=args.max_queue,
@@ -340,7 +482,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     logging.getLogger("websockets").setLevel(logging.WARNING)
-    if args.host not in _LOOPBACK and not args.api_key:
+    if args.host not in _LOOPBACK and not api_key_from_args(args):
         logger.warning(
             "serving on %s without --api-key: anyone who can reach this port can drive it", args.host
         )
@@ -348,22 +490,45 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     def ready(port: int) -> None:
         print(
-            f"spatialvla-serve: listening on ws://{args.host}:{port} (model {server.engine.name})", flush=True
+            f"spatialvla-serve: listening on ws://{args.host}:{port} (model {server.engine.name}, "
+            f"{server.metadata['torch_threads']} torch threads)",
+            flush=True,
         )
+
+    signalled: list[signal.Signals] = []
 
     async def run() -> None:
         stop = asyncio.Event()
         loop = asyncio.get_running_loop()
+
+        def on_signal(sig: signal.Signals) -> None:
+            signalled.append(sig)
+            if not stop.is_set():
+                logger.info(
+                    "%s received: shutting down (%d connections open, %d requests queued)",
+                    sig.name,
+                    server.connections,
+                    server.batcher.queued,
+                )
+            stop.set()
+
         for sig in (signal.SIGINT, signal.SIGTERM):
             try:
-                loop.add_signal_handler(sig, stop.set)
+                loop.add_signal_handler(sig, on_signal, sig)
             except (NotImplementedError, RuntimeError):  # not the main thread / not supported
                 pass
         await server.serve(on_ready=ready, stop=stop)
 
     asyncio.run(run())
+    if signalled:  # stopped by SIGTERM / SIGINT: exit now, without the interpreter's 1-4 s teardown of torch
+        logging.shutdown()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(0)
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from ..cli_errors import run_main
+
+    sys.exit(run_main(main, "spatialvla-serve"))

@@ -5,8 +5,10 @@ environments that need a chunk at a step each send their observation on their ow
 before any reply is read, so the server batches them). :class:`ServerBatchPolicy` is that predictor plus
 the simulator's batch policy (:class:`spatialvla.sim.policies.ChunkBatchPolicy`: chunk / receding /
 ensemble execution, sticky gripper, blank-input checks), so with a batch-invariant server the episodes
-equal in-process evaluation. :func:`main` is ``spatialvla-eval`` with ``--server``: the serving side
-depends on the simulator, never the other way round.
+equal in-process evaluation. :func:`main` is ``spatialvla-eval`` with ``--server`` (and ``--api-key``):
+the serving side depends on the simulator, never the other way round. Its ``report.json`` records the
+server (``"server"``: the URL without credentials, whether a key was sent, what the server's metadata
+says about its model and settings, the batch sizes of its model calls).
 """
 
 from __future__ import annotations
@@ -14,17 +16,35 @@ from __future__ import annotations
 import os
 import sys
 import weakref
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from urllib.parse import urlsplit, urlunsplit
 
 import numpy as np
 
+from ..atomic import write_json
 from ..sim.evaluate import build_parser as build_eval_parser
 from ..sim.evaluate import evaluate as evaluate_policy
 from ..sim.policies import ChunkBatchPolicy
 from .client import PolicyClient
 from .protocol import make_observation
 
-__all__ = ["ServerChunkPredictor", "ServerBatchPolicy", "build_parser", "evaluate", "main"]
+__all__ = [
+    "ServerChunkPredictor",
+    "ServerBatchPolicy",
+    "build_parser",
+    "evaluate",
+    "main",
+    "public_url",
+    "server_record",
+]
+
+#: metadata entries of a spatialvla-serve server copied into the report
+REPORTED_METADATA = (
+    "server", "protocol", "model", "model_class", "action_chunk_size", "unnorm_keys", "default_unnorm_key",
+    "image_size", "depth_required", "device", "dtype", "torch_threads", "max_batch", "max_wait_ms",
+    "api_key_required",
+)  # fmt: skip
 
 
 def _close_all(clients: list[PolicyClient]) -> None:
@@ -99,25 +119,68 @@ class ServerBatchPolicy(ChunkBatchPolicy):
         self.predictor.close()
 
 
+def public_url(url: str) -> str:
+    """``url`` without user name, password, query or fragment (what a report may show)."""
+    parts = urlsplit(url)
+    host = parts.hostname or ""
+    if ":" in host:
+        host = f"[{host}]"
+    netloc = host + (f":{parts.port}" if parts.port is not None else "")
+    return urlunsplit((parts.scheme, netloc, parts.path, "", ""))
+
+
+def server_record(url: str, api_key: str | None, metadata: Mapping, batch_sizes: Sequence[int]) -> dict:
+    """The report's ``"server"`` entry: ``url`` (no credentials), ``api_key_sent``, the server's
+    ``metadata`` (the entries of :data:`REPORTED_METADATA` it has), ``requests`` and the
+    ``mean_batch_size`` of the model calls that answered them."""
+    sizes = [int(b) for b in batch_sizes]
+    return {
+        "url": public_url(url),
+        "api_key_sent": bool(api_key),
+        "metadata": {k: metadata[k] for k in REPORTED_METADATA if k in metadata},
+        "requests": len(sizes),
+        "mean_batch_size": round(sum(sizes) / len(sizes), 3) if sizes else None,
+    }
+
+
 def build_parser():
-    """``spatialvla-eval``'s arguments plus ``--server`` (required)."""
+    """``spatialvla-eval``'s arguments plus ``--server`` (required) and ``--api-key``."""
     p = build_eval_parser()
-    p.prog = "spatialvla-eval-remote"
+    p.prog = "spatialvla-eval" if Path(sys.argv[0]).name == "spatialvla-eval" else "spatialvla-eval-remote"
     p.description = "MetaWorld evaluation with the chunks from a policy server (spatialvla-serve)."
     p.add_argument(
         "--server",
         required=True,
-        help="ws://HOST:PORT of spatialvla-serve: chunks come from it (API key: $SPATIALVLA_API_KEY); "
-        "--policy then only names the checkpoint for the camera and the report",
+        help="ws://HOST:PORT of spatialvla-serve: chunks come from it; --policy then only names the "
+        "checkpoint for the camera and the report",
     )
+    if "--api-key" not in p._option_string_actions:  # the local parser may declare it (for --help)
+        p.add_argument(
+            "--api-key",
+            default=None,
+            help="the server's shared secret (default: $SPATIALVLA_API_KEY; none: no key sent)",
+        )
     return p
 
 
+def api_key_from_args(args) -> str | None:
+    """``--api-key``, else ``$SPATIALVLA_API_KEY``, else None (read at run time, so ``--help`` never shows
+    a key)."""
+    return getattr(args, "api_key", None) or os.environ.get("SPATIALVLA_API_KEY") or None
+
+
 def evaluate(args) -> dict:
-    """:func:`spatialvla.sim.evaluate.evaluate` with a :class:`ServerBatchPolicy` on ``args.server``."""
+    """:func:`spatialvla.sim.evaluate.evaluate` with a :class:`ServerBatchPolicy` on ``args.server``; the
+    report (returned and in ``args.out/report.json``) gets a ``"server"`` entry (:func:`server_record`).
+
+    Raises:
+        ServerAuthError: the server refused the API key (HTTP 401 / 403); a ``PermissionError``.
+        ServerUnavailableError: nothing answered at ``args.server``.
+    """
+    api_key = api_key_from_args(args)
     policy = ServerBatchPolicy(
         args.server,
-        api_key=os.environ.get("SPATIALVLA_API_KEY"),
+        api_key=api_key,
         unnorm_key=args.unnorm_key,
         execution=args.execution,
         replan_every=args.replan_every,
@@ -127,20 +190,30 @@ def evaluate(args) -> dict:
         blank_depths=args.blank_depth,
     )
     try:
-        return evaluate_policy(args, policy=policy)
+        report = evaluate_policy(args, policy=policy)
     finally:
         policy.close()
+    report["server"] = server_record(args.server, api_key, policy.server_metadata, policy.server_batch_sizes)
+    write_json(Path(args.out) / "report.json", report)
+    return report
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     from ..sim.evaluate import print_report
+    from .client import ServerUnavailableError
 
     args = build_parser().parse_args(argv)
     if args.episodes < 1:
         raise SystemExit("--episodes must be >= 1")
-    print_report(evaluate(args), args.out)
+    try:
+        report = evaluate(args)
+    except ServerUnavailableError as exc:  # the URL, not the program: a one-line error
+        raise SystemExit(str(exc)) from None
+    print_report(report, args.out)
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from ..cli_errors import run_main
+
+    sys.exit(run_main(main, "spatialvla-eval-remote"))

@@ -98,7 +98,14 @@ def rollout_expert(
             break
         if terminated or truncated:
             break
-    return {k: np.stack(v) for k, v in frames.items()}, success
+    from ..inputs_spatialvla import check_depth_plausible  # imports torch: not at module level
+
+    episode = {k: np.stack(v) for k, v in frames.items()}
+    check_depth_plausible(  # the renderer's metres -> millimetres, once per episode (a frame subsample)
+        episode["observation.depth"], declared_unit="mm", opt_out=None,
+        name=f"{env.task}: simulator depth of configuration {config_index} (camera {env.renderer.spec.name!r})",
+    )  # fmt: skip
+    return episode, success
 
 
 def _collect_task(job: dict) -> tuple[list[dict[str, np.ndarray]], dict]:
@@ -203,6 +210,7 @@ def collect(
     action_noise_m: float = 0.0,
     workers: int = 1,
     action_scale_m: float = ACTION_SCALE_M,
+    depth_storage: str = "video",
 ) -> dict:
     """Collect successful expert demos per task into a LeRobot v3 dataset at ``out``.
 
@@ -210,6 +218,8 @@ def collect(
     ``parse_episodes``). ``workers`` > 1 rolls tasks out in that many processes (rendering and the expert
     run there; the writer, video encoding included, stays here), the dataset identical to ``workers=1``.
     ``action_scale_m``: the robot's largest step in metres (``MetaWorldEnv``; another value = another robot).
+    ``depth_storage``: ``"video"`` (LeRobot's native depth video, 12-bit log codes, <= 1.4 mm off between
+    0.2 and 5 m) or ``"uint16"`` (lossless millimetres, the layout the shipped policy was trained on).
     Returns the summary written to ``meta/collect.json`` (kept / dropped per task, frames, seconds).
     """
     from tqdm.auto import tqdm
@@ -238,7 +248,13 @@ def collect(
         }
         for task in tasks
     ]
-    writer = LeRobotWriter(out, fps=80, features=dataset_features(image_size), robot_type="sawyer_metaworld")
+    writer = LeRobotWriter(
+        out,
+        fps=80,
+        features=dataset_features(image_size),
+        robot_type="sawyer_metaworld",
+        depth_storage=depth_storage,
+    )
     summary: dict = {
         "tasks": {},
         "seed": seed,
@@ -287,7 +303,13 @@ def collect(
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="spatialvla-collect", description=__doc__.split("\n\n")[0])
+    from ..cli_errors import DefaultsHelpFormatter
+
+    p = argparse.ArgumentParser(
+        prog="spatialvla-collect",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=DefaultsHelpFormatter,
+    )
     p.add_argument("--tasks", nargs="+", required=True, help="MetaWorld task names (reach push ...)")
     p.add_argument(
         "--episodes",
@@ -321,6 +343,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="metres the hand moves per unit MetaWorld action (its largest step; MetaWorld's 0.01): another robot",
     )
     p.add_argument("--workers", type=int, default=1, help="processes rolling tasks out in parallel")
+    p.add_argument(
+        "--depth-storage",
+        choices=("video", "uint16"),
+        default="video",
+        help="depth as LeRobot's native depth video (12-bit log codes) or as lossless uint16 millimetres",
+    )
     p.add_argument("--out", required=True, help="output dataset folder")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --out")
     return p
@@ -342,10 +370,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         action_noise_m=args.action_noise_m,
         workers=args.workers,
         action_scale_m=args.action_scale_m,
+        depth_storage=args.depth_storage,
     )
     print(json.dumps(summary))
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from ..cli_errors import run_main
+
+    sys.exit(run_main(main, "spatialvla-collect"))

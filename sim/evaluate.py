@@ -2,15 +2,16 @@
 
     spatialvla-eval --policy examples/metaworld_policy --tasks reach push --episodes 50 --seed 0 --out runs/eval
     spatialvla-eval --policy expert --tasks reach --episodes 50 --out runs/eval_expert
-    spatialvla-eval-remote --policy examples/metaworld_policy --server ws://127.0.0.1:8000 --tasks reach --out runs/eval_ws
+    spatialvla-eval --policy examples/metaworld_policy --server ws://127.0.0.1:8000 --api-key KEY --tasks reach --out runs/eval_ws
 
 ``--policy`` is ``expert`` (MetaWorld's scripted expert), ``random`` or a SpatialVLA checkpoint folder
 (loaded with ``AutoModel`` / ``AutoProcessor.from_pretrained(..., trust_remote_code=True)``). Episode ``e``
 of a task runs held-out configuration ``e`` of ``--seed`` (``split="heldout"``: never a configuration that
 ``spatialvla-collect --seed S`` used, for any S). ``--num-envs K`` steps K environments in lockstep and
 calls the model once per step for all of them that need a chunk; the model is batch-invariant, so the
-per-episode results equal one-at-a-time evaluation (``--num-envs 1``). ``spatialvla-eval-remote`` (in
-:mod:`spatialvla.serve.sim_client`) is the same evaluation with the chunks from a policy server.
+per-episode results equal one-at-a-time evaluation (``--num-envs 1``). ``spatialvla-eval --server URL``
+(also spelt ``spatialvla-eval-remote``; :mod:`spatialvla.serve.sim_client`) is the same evaluation with the
+chunks from a policy server (``--api-key KEY`` or ``$SPATIALVLA_API_KEY`` for a keyed one).
 
 The camera (name, image size, crop) and the robot's largest step (``action_scale_m``) default to the
 checkpoint's ``metaworld.json`` (written by the shipped policy's training script); ``--camera`` /
@@ -20,7 +21,9 @@ than the checkpoint's warns: e.g. the eval-time centre crop of a policy trained 
 ``DIR/report.json``: ``{"tasks": {TASK: {"success_rate", "ci95", "episodes", "successes",
 "mean_steps_to_success", "mean_return", "episode_success", "episode_steps", "episode_returns"}}, "policy",
 "seed", "execution", ..., "seconds", "episodes_per_min"}``; ``DIR/videos/TASK_epE.mp4`` (+ ``.gif``) for the
-first ``--videos`` episodes of each task, instruction and outcome overlaid.
+first ``--videos`` episodes of each task, instruction and outcome overlaid; with ``--blank-image`` /
+``--blank-depth`` every frame also carries an amber band saying so (the video shows the real scene, the
+policy was given the blank input).
 """
 
 from __future__ import annotations
@@ -107,9 +110,11 @@ def evaluate_task(
     video_dir: Path | None = None,
     progress=None,
     action_scale_m: float = ACTION_SCALE_M,
+    video_marks: Sequence[str] = (),
 ) -> TaskResult:
     """Run ``episodes`` held-out episodes of ``task`` with a batch policy (``reset(n, ids)`` / ``act``);
-    ``action_scale_m``: the robot's largest step (``MetaWorldEnv``)."""
+    ``action_scale_m``: the robot's largest step (``MetaWorldEnv``); ``video_marks``: lines on every video
+    frame's amber band (:func:`input_check_marks`: what the policy was given instead of the scene)."""
     from .video import annotate, write_gif, write_mp4
 
     camera = camera or CameraSpec()
@@ -134,9 +139,8 @@ def evaluate_task(
                     if done[j]:
                         continue
                     if e in frames:
-                        frames[e].append(
-                            annotate(obs[j]["image"], _frame_lines(env.instruction, task, e, env.steps))
-                        )
+                        lines = _frame_lines(env.instruction, task, e, env.steps)
+                        frames[e].append(annotate(obs[j]["image"], lines, marks=video_marks))
                     obs[j], reward, terminated, truncated, info = env.step(actions[j])
                     ret[j] += reward
                     if terminated or truncated:
@@ -144,9 +148,8 @@ def evaluate_task(
                         outcomes[e] = (bool(info["success"]), env.steps, ret[j])
                         if e in frames:
                             ok = bool(info["success"])
-                            last = annotate(
-                                obs[j]["image"], _frame_lines(env.instruction, task, e, env.steps), ok
-                            )
+                            lines = _frame_lines(env.instruction, task, e, env.steps)
+                            last = annotate(obs[j]["image"], lines, ok, marks=video_marks)
                             frames[e].extend([last] * 10)
                             name = f"{task}_ep{e:03d}_{'success' if ok else 'failure'}"
                             write_mp4(video_dir / f"{name}.mp4", frames[e])
@@ -162,6 +165,16 @@ def evaluate_task(
         result.steps.append(steps)
         result.returns.append(ret_e)
     return result
+
+
+def input_check_marks(blank_image: bool, blank_depth: bool) -> list[str]:
+    """The video band lines of the input checks: what the policy sees instead of the rendered scene."""
+    marks = []
+    if blank_image:
+        marks.append("POLICY SEES A BLANK IMAGE (constant grey)")
+    if blank_depth:
+        marks.append("POLICY SEES A BLANK DEPTH MAP (one plane)")
+    return marks
 
 
 def load_model_policy(path: str | Path, **policy_kwargs) -> ModelBatchPolicy:
@@ -225,6 +238,11 @@ def action_scale_for_policy(policy: str, action_scale_m: float | None) -> float:
 
 def make_policy(args) -> object:
     """``expert`` | ``random`` | checkpoint folder -> a batch policy (None for ``expert``: built per task)."""
+    if args.policy in ("expert", "random") and (args.blank_image or args.blank_depth):
+        raise ValueError(
+            f"--blank-image / --blank-depth replace what a model sees; --policy {args.policy} looks at no "
+            "image or depth: give a checkpoint folder"
+        )
     if args.policy == "expert":
         return None  # built per task
     if args.policy == "random":
@@ -250,14 +268,16 @@ def evaluate(args, policy=None) -> dict:
     policy to evaluate instead of the one ``args.policy`` names (which then only picks the camera)."""
     from tqdm.auto import tqdm
 
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     camera = camera_for_policy(args.policy, args.camera, args.image_size, args.crop)
     scale_m = action_scale_for_policy(args.policy, args.action_scale_m)
-    policy = make_policy(args) if policy is None else policy
+    policy = make_policy(args) if policy is None else policy  # a bad --policy fails before --out is made
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     report: dict = {"tasks": {}}
     bar = tqdm(total=args.episodes * len(args.tasks), desc="eval", unit="ep", disable=args.quiet)
+    # what the policy really replaces (a model or server policy; expert and random look at no image)
+    marks = input_check_marks(getattr(policy, "blank_images", False), getattr(policy, "blank_depths", False))
     for task in args.tasks:
         bar.set_postfix(task=task)
         if policy is None and args.policy == "expert":
@@ -276,6 +296,7 @@ def evaluate(args, policy=None) -> dict:
             video_dir=out / "videos",
             progress=bar,
             action_scale_m=scale_m,
+            video_marks=marks,
         )
         report["tasks"][task] = res.summary()
     bar.close()
@@ -305,10 +326,23 @@ def evaluate(args, policy=None) -> dict:
     return report
 
 
+REMOTE_EPILOG = """\
+policy server:
+  --server ws://HOST:PORT [--api-key KEY]
+                        take the chunks from spatialvla-serve instead of running the policy here
+                        (every other option the same; --policy then only names the checkpoint for the
+                        camera and the report; the key defaults to $SPATIALVLA_API_KEY). The same as
+                        spatialvla-eval-remote (its --help lists the server options)."""
+
+
 def build_parser() -> argparse.ArgumentParser:
+    """The options of ``spatialvla-eval`` (``spatialvla-eval-remote`` adds the server's)."""
+    from ..cli_errors import DefaultsHelpFormatter
     from .collect import parse_crop
 
-    p = argparse.ArgumentParser(prog="spatialvla-eval", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(
+        prog="spatialvla-eval", description=__doc__.split("\n\n")[0], formatter_class=DefaultsHelpFormatter
+    )
     p.add_argument("--policy", required=True, help="expert | random | CHECKPOINT_DIR")
     p.add_argument("--tasks", nargs="+", required=True, help="MetaWorld task names")
     p.add_argument("--episodes", type=int, default=50, help="held-out episodes per task")
@@ -318,11 +352,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--execution", choices=EXECUTIONS, default="chunk", help="chunk execution strategy")
     p.add_argument(
-        "--replan-every", type=int, default=None, help="receding: actions executed per chunk (T//2)"
+        "--replan-every",
+        type=int,
+        default=None,
+        help="receding: actions executed per chunk (default: half the chunk, T // 2)",
     )
     p.add_argument("--ensemble-decay", type=float, default=0.8, help="ensemble: weight exp(-decay * age)")
     p.add_argument("--sticky-gripper", type=int, default=0, help="hold a gripper change this many steps")
-    p.add_argument("--blank-image", action="store_true", help="replace every image by a constant one")
+    p.add_argument(
+        "--blank-image",
+        action="store_true",
+        help="replace every image the model sees by a constant grey one: the vision check (videos still "
+        "show the scene, with a band saying so)",
+    )
     p.add_argument(
         "--blank-depth",
         action="store_true",
@@ -371,18 +413,26 @@ def print_report(report: dict, out: str | Path) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """The in-process evaluation. The ``spatialvla-eval`` command sends ``--server`` arguments to
+    :func:`spatialvla.serve.sim_client.main` before this runs (``spatialvla.cli.eval_command``); here
+    (``python -m spatialvla.sim.evaluate``, or a direct call) ``--server`` is an error naming the commands."""
     argv = sys.argv[1:] if argv is None else list(argv)
     if any(a == "--server" or a.startswith("--server=") for a in argv):
         raise SystemExit(
-            "spatialvla-eval runs the policy in this process; to take the chunks from a policy server run "
-            "spatialvla-eval-remote --server ws://HOST:PORT with the same other arguments"
+            "this entry runs the policy in this process; to take the chunks from a policy server run "
+            "spatialvla-eval --server ws://HOST:PORT (or spatialvla-eval-remote --server ws://HOST:PORT) "
+            "with the same other arguments"
         )
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    parser.epilog = REMOTE_EPILOG
+    args = parser.parse_args(argv)
     if args.episodes < 1:
-        raise SystemExit("--episodes must be >= 1")
+        parser.error(f"--episodes must be >= 1, got {args.episodes}")
     print_report(evaluate(args), args.out)
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from ..cli_errors import run_main
+
+    sys.exit(run_main(main, "spatialvla-eval"))

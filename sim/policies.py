@@ -18,7 +18,6 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from ..ego3d import median_depth_plane
 from ..executor import EXECUTIONS, ChunkExecutor
 from .actions import ACTION_SCALE_M
 from .expert import ExpertPolicy
@@ -84,6 +83,8 @@ def blank_depth(depth_m: np.ndarray) -> np.ndarray:
     """A constant depth map of the same shape: the median of the frame's valid (> 0, finite) pixels
     everywhere, so Ego3D sees one plane facing the camera and no shapes (the depth check; the plane that
     ``--depth_dropout`` trains on)."""
+    from ..ego3d import median_depth_plane  # torch: imported on first use (spatialvla-eval --help stays fast)
+
     return median_depth_plane(depth_m)
 
 

@@ -8,14 +8,33 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageDraw
 
-__all__ = ["annotate", "write_mp4", "write_gif", "read_mp4", "contact_sheet"]
+__all__ = [
+    "MARK_BAND_RGB",
+    "MARK_TEXT_RGB",
+    "annotate",
+    "write_mp4",
+    "write_gif",
+    "read_mp4",
+    "contact_sheet",
+]
+
+
+#: colours of the input-check band (``marks``): amber band, yellow text
+MARK_BAND_RGB = (110, 70, 0)
+MARK_TEXT_RGB = (255, 220, 0)
 
 
 def annotate(
-    frame_rgb: np.ndarray, lines: Sequence[str], success: bool | None = None, scale: int = 2
+    frame_rgb: np.ndarray,
+    lines: Sequence[str],
+    success: bool | None = None,
+    scale: int = 2,
+    marks: Sequence[str] = (),
 ) -> np.ndarray:
     """Upscale ``frame_rgb`` (H, W, 3) uint8 by ``scale`` and write ``lines`` on a dark band at the top;
-    a green (success) or red (failure) border when ``success`` is known."""
+    a green (success) or red (failure) border when ``success`` is known. ``marks`` (e.g. ``"POLICY SEES A
+    BLANK IMAGE"``) go on an amber band (:data:`MARK_BAND_RGB`) at the bottom: the frame shows the real
+    scene, the band says that the policy was given something else. Returns (scale*H, scale*W, 3) uint8."""
     img = Image.fromarray(frame_rgb).resize(
         (frame_rgb.shape[1] * scale, frame_rgb.shape[0] * scale), Image.NEAREST
     )
@@ -24,6 +43,11 @@ def annotate(
     draw.rectangle([0, 0, img.width, band], fill=(0, 0, 0))
     for k, line in enumerate(lines):
         draw.text((4, 2 + 12 * k), line, fill=(255, 255, 255))
+    if marks:
+        top = img.height - (12 * len(marks) + 4)
+        draw.rectangle([0, top, img.width, img.height], fill=MARK_BAND_RGB)
+        for k, mark in enumerate(marks):
+            draw.text((4, top + 2 + 12 * k), mark, fill=MARK_TEXT_RGB)
     if success is not None:
         color = (40, 200, 40) if success else (220, 40, 40)
         draw.rectangle([0, 0, img.width - 1, img.height - 1], outline=color, width=4)

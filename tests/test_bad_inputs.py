@@ -367,6 +367,14 @@ CASES: list[Case] = [
       "inf is not a depth"),
     C("processor", "depth_float_millimetres", lambda c: _call(c, depth=[np.full((48, 64), 1500.0)]), ValueError,
       r"reaches 1500.0 m.*millimetres\? pass depth_unit='mm'"),
+    C("processor", "depth_metres_cast_to_uint16_mm", lambda c: _call(c, depth=[np.full((48, 64), 1, np.uint16)],
+      depth_unit="mm"), ValueError, r"depth\[0\]: median valid depth 0.001 m.*metres stored as integer millimetres"),
+    C("processor", "depth_float_millimetres_below_1000", lambda c: _call(c, depth=[np.full((48, 64), 650.0)]),
+      ValueError, r"depth\[0\]: median valid depth 650 m.*millimetres given as metres.*allow_implausible_depth"),
+    C("processor", "depth_metres_with_unit_mm", lambda c: _call(c, depth=[np.full((48, 64), 0.65)], depth_unit="mm"),
+      ValueError, r"median valid depth 0.00065 m.*metres given as millimetres"),
+    C("processor", "depth_allow_implausible_not_bool", lambda c: _call(c, depth=[np.ones((48, 64))],
+      allow_implausible_depth=1), TypeError, "allow_implausible_depth must be True or False"),
     C("processor", "depth_count", lambda c: _call(c, depth=[np.ones((48, 64))] * 2), ValueError,
       "got 2 depth maps for 1 images"),
     C("processor", "depth_unit_cm", lambda c: _call(c, depth=[np.ones((48, 64))], depth_unit="cm"), ValueError,
@@ -488,6 +496,8 @@ CASES: list[Case] = [
       ValueError, r"one \(3, 3\) matrix"),
     C("policy", "depth_mm_without_unit", lambda c: _policy(c).select_action(_image(), "put",
       depth=np.full((48, 64), 900, np.uint16)), ValueError, "depth_unit='mm'"),
+    C("policy", "depth_millimetres_as_metres", lambda c: _policy(c).select_action(_image(), "put",
+      depth=np.full((48, 64), 900.0, np.float32)), ValueError, "millimetres given as metres"),
     # -- loading
     C("loading", "model_missing_folder", lambda c: SpatialVLAForConditionalGeneration.from_pretrained(
       c.tmp / "nope" / "deeper"), FileNotFoundError, "does not exist.*nearest existing parent"),
@@ -554,7 +564,7 @@ CASES: list[Case] = [
     C("data", "frames_image_key_not_visual", lambda c: _frames(c, image_key="action"), ValueError,
       r"image_key 'action' .* has dtype 'float32', expected one of \['video', 'image'\]"),
     C("data", "frames_depth_not_2d", lambda c: _frames(c, depth_key="observation.state"), ValueError,
-      r"expected a 2-D \(H, W\) map; 2-D features: \[.*'observation.depth'\]"),
+      r"expected a 2-D \(H, W\) map.*features: \[.*'observation.depth'\]"),
     C("data", "frames_intrinsic_shape", lambda c: _frames(c, intrinsic_feature="observation.state"), ValueError,
       r"expected \[3, 3\]"),
     C("data", "frames_action_dims", lambda c: _frames(c, action_key="observation.state"), ValueError,
@@ -571,6 +581,9 @@ CASES: list[Case] = [
       r"\(global index 5\), dimension 2 \(z\) = nan"),
     C("data", "frames_nan_intrinsics", lambda c: _frames_nan_k(c), ValueError,
       r"'observation.intrinsic' at data/chunk-000/file-000.parquet, episode 0, frame 1.*non-finite"),
+    C("data", "frames_float_depth_in_millimetres", lambda c: _frames_float_mm(c), ValueError,
+      r"depth feature 'observation.depth' of the dataset .*median valid depth 1.*millimetres given as metres.*"
+      r"--allow_implausible_depth True"),
     C("data", "frames_nan_float_depth", lambda c: _frames_nan_depth(c)[4], ValueError,
       r"depth feature 'observation.depth' holds NaN or negative values at .*episode 1, frame 1"),
     C("data", "mixture_several", lambda c: load_mixture_weights({"a": [["x", 1]], "b": [["y", 1]], "note": "n"}),
@@ -674,6 +687,20 @@ def _frames_nan_k(c):
     root = c.tmp / "nan_k"
     root = root if root.exists() else _write_dataset(root, edit=edit)
     return SpatialVLAFrameDataset(root, horizon=4, intrinsic_feature="observation.intrinsic")
+
+
+def _frames_float_mm(c):
+    """A float depth column holding millimetres (~1500), which a float column declares as metres."""
+
+    def features(f):
+        f["observation.depth"]["dtype"] = "float32"
+
+    def edit(e, frames):
+        frames["observation.depth"] = frames["observation.depth"] * 1000
+
+    root = c.tmp / "float_mm_depth"
+    root = root if root.exists() else _write_dataset(root, edit=edit, features_edit=features)
+    return SpatialVLAFrameDataset(root, horizon=4, depth_key="observation.depth")
 
 
 def _frames_nan_depth(c):

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from spatialvla.lerobot_io import LeRobotDataset, write_synthetic_dataset
+from spatialvla.lerobot_io import LeRobotDataset, synthetic_episode, write_synthetic_dataset
 from spatialvla.train.data import (
     AugmentConfig,
     MixtureDataset,
@@ -86,12 +86,62 @@ def test_episodes_shorter_than_horizon(tmp_path):
     np.testing.assert_array_equal(ds[1]["actions"], a[[1, 2, 2, 2]])
 
 
+def test_a_depth_video_is_never_the_camera_and_is_read_as_metres(tmp_path):
+    """LeRobot's native depth listed first: the default camera is still the RGB video; ``depth_key`` takes the
+    depth video (metres, 0 = invalid), refuses a colour video, and ``image_key`` refuses the depth video."""
+    from spatialvla.lerobot_io import LeRobotWriter
+
+    rng = np.random.default_rng(5)
+    ep = synthetic_episode(6, 32, 32, rng)
+    feats = {
+        "observation.images.depth": {"dtype": "uint16", "shape": [32, 32]},  # -> a LeRobot depth video
+        "observation.images.image": {"dtype": "video", "shape": [32, 32, 3]},
+        "action": {"dtype": "float32", "shape": [7]},
+        "observation.intrinsic": {"dtype": "float32", "shape": [3, 3]},  # -> flat (9,)
+    }
+    w = LeRobotWriter(tmp_path / "d", 10, feats)
+    w.add_episode(
+        {
+            "observation.images.depth": ep["observation.depth"],
+            "observation.images.image": ep["observation.images.image"],
+            "action": ep["action"],
+            "observation.intrinsic": ep["observation.intrinsic"],
+        },
+        "t",
+    )
+    root = w.finalize()
+    ds = SpatialVLAFrameDataset(
+        root, depth_key="observation.images.depth", intrinsic_feature="observation.intrinsic", horizon=2
+    )
+    assert ds.image_key == "observation.images.image"
+    s = ds[2]
+    assert (
+        s["image"].shape == (32, 32, 3)
+        and s["depth_m"].shape == (32, 32)
+        and s["depth_m"].dtype == np.float32
+    )
+    src_mm = ep["observation.depth"][2].astype(np.float64)
+    np.testing.assert_array_equal(s["depth_m"] == 0, src_mm == 0)
+    assert np.abs(s["depth_m"] * 1000.0 - src_mm).max() < 1.0  # a 1.5 m plane: half a code is ~0.82 mm
+    np.testing.assert_array_equal(s["intrinsic"], ep["observation.intrinsic"][2])
+    with pytest.raises(ValueError, match="is a video feature without is_depth_map"):
+        SpatialVLAFrameDataset(root, depth_key="observation.images.image")
+    with pytest.raises(ValueError, match="is a depth map video"):
+        SpatialVLAFrameDataset(root, image_key="observation.images.depth")
+
+
 def test_sample_fields_and_normalisation(lerobot):
     ds = _frame_ds(lerobot)
     s = ds[3]
     assert s["image"].shape == (56, 56, 3) and s["image"].dtype == np.uint8
     assert s["depth_m"].dtype == np.float32 and s["intrinsic"].shape == (3, 3)
-    np.testing.assert_allclose(s["depth_m"], lerobot.column("observation.depth")[3] / 1000.0, rtol=1e-6)
+    # the stored depth is LeRobot's 12-bit log depth video of the synthetic plane: metres within half a quantum
+    # of the source millimetres (the plane depends on K only), invalid pixels exactly 0
+    src_mm = synthetic_episode(1, 56, 56, np.random.default_rng(0))["observation.depth"][0].astype(np.float64)
+    assert lerobot.features["observation.depth"]["info"]["is_depth_map"]
+    np.testing.assert_array_equal(s["depth_m"] == 0, src_mm == 0)
+    half_quantum_mm = 500 * (src_mm / 1000 + 3.5) * np.log(13.5 / 3.51) / 4095  # LeRobot's default quantiser
+    assert np.all(np.abs(s["depth_m"] * 1000.0 - src_mm) <= half_quantum_mm + 5e-3)  # + float32 rounding
     assert s["instruction"] == "pick up the red block" and s["dataset_key"] == "syn"
     st = compute_statistics(lerobot)["action"]
     q01, q99 = np.array(st["q01"]), np.array(st["q99"])

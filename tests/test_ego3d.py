@@ -475,6 +475,36 @@ def test_library_batch_vote_would_change_depth(zoe_model, zoe_images, zoe_alone)
     # (ours on a mixed batch: test_zoedepth_batch_independent_heads)
 
 
+@needs_fixture
+def test_batched_heads_run_once_per_image_with_the_library_numbers(zoe_model, zoe_images):
+    """The batched metric head (``batch_invariant=False``) on the mixed NYU/KITTI batch: the classifier runs
+    once for the batch and each head only on the images that chose it (one batched pass, no head re-run);
+    on images that agree it gives exactly the library's ``metric_head`` numbers."""
+    from spatialvla.depth_zoe import _metric_depth_grouped, _zoedepth_feature_maps, _zoedepth_head_inputs
+
+    head = zoe_model.metric_head
+    x = zoedepth_preprocess(torch.cat(zoe_images))
+    seen: dict[str, list[int]] = {}
+    watched = [("classifier", head.patch_transformer), *head.seed_bin_regressors.items()]
+    hooks = [
+        m.register_forward_hook(lambda _m, a, _o, n=n: seen.setdefault(n, []).append(len(a[0])))
+        for n, m in watched
+    ]
+    with torch.no_grad():
+        inputs = _zoedepth_head_inputs(zoe_model, _zoedepth_feature_maps(zoe_model, x), tuple(x.shape[-2:]))
+        try:
+            depth, logits = _metric_depth_grouped(zoe_model, inputs)
+        finally:
+            for h in hooks:
+                h.remove()
+        assert logits.argmax(-1).tolist() == [0, 1, 0, 1]
+        assert seen == {"classifier": [4], "nyu": [2], "kitti": [2]}
+        for index in ([0, 2], [1, 3]):  # each head group alone: the library's head, bit for bit
+            sub = {k: ([t[index] for t in v] if isinstance(v, list) else v[index]) for k, v in inputs.items()}
+            assert torch.equal(_metric_depth_grouped(zoe_model, sub)[0], head(**sub)[0])
+            torch.testing.assert_close(depth[index], head(**sub)[0], rtol=1e-5, atol=1e-6)
+
+
 def test_ego3d_features_batch_independent():
     gen = torch.Generator().manual_seed(3)
     depth = torch.rand(4, 1, 224, 224, generator=gen) * 4 + 0.2

@@ -10,6 +10,7 @@ from pathlib import Path
 import av
 import datasets
 import numpy as np
+import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
@@ -43,7 +44,15 @@ def written(tmp_path_factory):
         "observation.intrinsic": {"dtype": "float32", "shape": [3, 3]},
         "observation.images.wrist": {"dtype": "image", "shape": [24, 32, 3]},
     }
-    writer = LeRobotWriter(root, fps=10, features=features, robot_type="test_bot")
+    # the older, lossless layout (uint16 (H, W) depth and (3, 3) K columns): still written on request, still read
+    writer = LeRobotWriter(
+        root,
+        fps=10,
+        features=features,
+        robot_type="test_bot",
+        depth_storage="uint16",
+        intrinsic_storage="matrix",
+    )
     episodes = []
     for e, length in enumerate(LENGTHS):
         fr = synthetic_episode(length, 64, 64, rng)
@@ -96,8 +105,13 @@ def test_parquet_schema(written):
     assert IMG not in schema.names
     eps = pq.read_table(root / "meta/episodes/chunk-000/file-000.parquet").column_names
     assert "stats/action/q99" in eps and f"videos/{IMG}/to_timestamp" in eps
+    # LeRobot's layout: the task string is the pandas index (LeRobot looks tasks up in it)
     tasks = pq.read_table(root / "meta/tasks.parquet")
-    assert tasks.column_names == ["task_index", "__index_level_0__"]
+    assert tasks.column_names == ["task_index", "task"]
+    assert json.loads(tasks.schema.metadata[b"pandas"])["index_columns"] == ["task"]
+    frame = pd.read_parquet(root / "meta/tasks.parquet")
+    assert frame.index.name == "task" and list(frame.index) == ["task 0", "task 1"]
+    assert frame.loc["task 1", "task_index"] == 1 and list(frame.columns) == ["task_index"]
 
 
 def test_roundtrip_bit_exact_and_video_error(written):
@@ -346,7 +360,11 @@ def test_synthetic_helper(tmp_path):
     root = write_synthetic_dataset(tmp_path / "syn", lengths=(5, 7), height=32, width=48)
     ds = LeRobotDataset(root)
     assert len(ds) == 12 and ds.get_frame(11)[IMG].shape == (32, 48, 3)
-    assert ds.column("observation.depth").dtype == np.uint16
+    assert ds.depth_keys == ["observation.depth"] and ds.camera_keys == [IMG]
+    depth = ds.get_value("observation.depth", 11)
+    assert depth.dtype == np.float32 and depth.shape == (32, 48) and depth[0, 0] == 0 and depth.max() > 1.0
+    legacy = LeRobotDataset(write_synthetic_dataset(tmp_path / "old", lengths=(3,), depth_storage="uint16"))
+    assert legacy.column("observation.depth").dtype == np.uint16 and legacy.depth_keys == []
 
 
 def test_frame_conversion_without_threads_argument_gives_the_same_frames(written, monkeypatch):
@@ -378,3 +396,187 @@ def test_dataset_io_and_the_simulator_do_not_import_the_training_stack():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
+
+
+# ------------------------------------------------------------------------- LeRobot's layout (the default)
+DEPTH = "observation.depth"
+
+
+def _half_quantum_mm(depth_mm: np.ndarray) -> np.ndarray:
+    """Half a code of LeRobot 0.6's default depth quantiser (12-bit log over 0.01..10 m, shift 3.5 m) in mm:
+    code = 4095 ln((d + 3.5) / 3.51) / ln(13.5 / 3.51), so a code spans (d + 3.5) ln(13.5 / 3.51) / 4095 m."""
+    return 500.0 * (np.asarray(depth_mm, np.float64) / 1000.0 + 3.5) * np.log(13.5 / 3.51) / 4095
+
+
+def _depth_ds(root: Path, depth_mm: np.ndarray, first: str | None = None) -> LeRobotDataset:
+    """Write (L, H, W) uint16 mm as the default depth feature (and a black camera), read it back."""
+    length, h, w = depth_mm.shape
+    features = {
+        IMG: {"dtype": "video", "shape": [h, w, 3]},
+        "action": {"dtype": "float32", "shape": [7]},
+        DEPTH: {"dtype": "uint16", "shape": [h, w]},
+    }
+    if first:  # the depth feature listed first
+        features = {first: features.pop(first), **features}
+    writer = LeRobotWriter(root, 10, features)
+    writer.add_episode(
+        {
+            IMG: np.zeros((length, h, w, 3), np.uint8),
+            "action": np.zeros((length, 7), np.float32),
+            DEPTH: depth_mm,
+        },
+        "measure depth",
+    )
+    return LeRobotDataset(writer.finalize())
+
+
+def test_default_layout_is_what_lerobots_tools_handle(tmp_path):
+    """No 2-D parquet column (LeRobot 0.6.1's merge / delete_episodes / recompute_stats break on them): depth is
+    a LeRobot depth video, K a flat row-major (9,) feature that reads back as (3, 3)."""
+    root = write_synthetic_dataset(tmp_path / "syn", lengths=(4, 6), height=16, width=24)
+    schema = pq.read_schema(root / "data/chunk-000/file-000.parquet")
+    for field in schema:
+        t = field.type
+        flat = pa.types.is_fixed_size_list(t) and not pa.types.is_nested(t.value_type)
+        assert flat or not pa.types.is_nested(t), (field.name, t)
+    assert DEPTH not in schema.names
+    info = json.loads((root / "meta/info.json").read_text())["features"]
+    d = info[DEPTH]
+    assert d["dtype"] == "video" and d["shape"] == [16, 24, 1]
+    assert d["info"]["is_depth_map"] is True and d["info"]["depth_unit"] == "mm"
+    assert d["info"]["video.pix_fmt"] == "gray12le" and d["info"]["video.extra_options"] == {
+        "x265-params": "lossless=1:bframes=0:open-gop=0"
+    }
+    assert (d["info"]["video.depth_min"], d["info"]["video.depth_max"], d["info"]["video.shift"]) == (
+        0.01,
+        10.0,
+        3.5,
+    )
+    with av.open(str(root / "videos" / DEPTH / "chunk-000/file-000.mp4")) as c:
+        assert (
+            c.streams.video[0].codec_context.name == "hevc" and c.streams.video[0].format.name == "gray12le"
+        )
+    assert info["observation.intrinsic"]["shape"] == [9]
+    assert info["observation.intrinsic"]["names"] == [
+        "k00",
+        "k01",
+        "k02",
+        "k10",
+        "k11",
+        "k12",
+        "k20",
+        "k21",
+        "k22",
+    ]
+    ds = LeRobotDataset(root)
+    K = np.array([[0.9 * 24, 0, 12], [0, 0.9 * 24, 8], [0, 0, 1]], np.float32)  # synthetic_episode's K
+    assert ds.column("observation.intrinsic").shape == (10, 3, 3)
+    np.testing.assert_array_equal(ds.column("observation.intrinsic"), np.broadcast_to(K, (10, 3, 3)))
+    flat = pq.read_table(root / "data/chunk-000/file-000.parquet").column("observation.intrinsic").to_pylist()
+    np.testing.assert_array_equal(flat[0], K.reshape(-1))  # row-major on disk
+    stats = json.loads((root / "meta/stats.json").read_text())
+    assert np.asarray(stats[DEPTH]["mean"]).shape == (1, 1, 1) and 1000 < stats[DEPTH]["mean"][0][0][0] < 2000
+
+
+def test_depth_video_round_trip_is_within_the_quantisation(tmp_path):
+    """Every millimetre from 0.2 to 5 m through the depth video: within half a 12-bit log code of the uint16
+    source (measured: max 1.39 mm, mean 0.50 mm), invalid (0) pixels stay exactly 0, the video is lossless."""
+    from spatialvla.lerobot_io.depth import DepthQuantizer
+
+    mm = np.arange(200, 5001, dtype=np.uint16)
+    img = np.zeros(40 * 128, np.uint16)
+    img[: mm.size] = mm  # the rest: invalid
+    frames = np.stack([img.reshape(40, 128), np.roll(img, 7).reshape(40, 128)])
+    ds = _depth_ds(tmp_path / "q", frames)
+    for k in range(2):
+        got_mm = ds.depth_m(DEPTH, k).astype(np.float64) * 1000.0
+        assert ds.get_value(DEPTH, k).dtype == np.float32
+        src = frames[k].astype(np.float64)
+        np.testing.assert_array_equal(got_mm == 0, src == 0)
+        err = np.abs(got_mm - src)[src > 0]
+        assert np.all(err <= _half_quantum_mm(src[src > 0]) + 5e-3)  # + float32 rounding (~1e-3 mm at 10 m)
+        assert err.max() < 1.4 and err.mean() < 0.6
+    # the codes in the video are exactly the quantiser's (x265 lossless): the only loss is the quantisation
+    codes = ds.decode_video(DEPTH, 0)
+    assert codes.dtype == np.uint16 and codes.shape == (2, 40, 128)
+    np.testing.assert_array_equal(codes, DepthQuantizer().quantize_mm(frames))
+    chunk = ds.get_chunk(1, [DEPTH], 3)
+    assert chunk["is_pad"].tolist() == [False, True, True] and chunk[DEPTH].dtype == np.float32
+    np.testing.assert_array_equal(chunk[DEPTH][1], ds.depth_m(DEPTH, 1))
+    single = LeRobotDataset(ds.root, cache_episodes=0)
+    np.testing.assert_array_equal(single.depth_m(DEPTH, 1), ds.depth_m(DEPTH, 1))
+
+
+def test_depth_video_refuses_depth_it_would_clip(tmp_path):
+    ok = np.full((1, 8, 8), 1500, np.uint16)
+    for bad_mm, where in ((10_001, "10001"), (4, "4..4")):
+        frames = ok.copy()
+        frames[0, 3, 3] = bad_mm
+        with pytest.raises(ValueError, match=rf"{where} mm\) lie outside the depth video's range.*uint16"):
+            _depth_ds(tmp_path / f"bad{bad_mm}", frames)
+    with pytest.raises(ValueError, match="uint16 millimetres"):
+        _depth_ds(tmp_path / "float", ok.astype(np.float32))
+    with pytest.raises(ValueError, match="depth_storage must be one of"):
+        LeRobotWriter(tmp_path / "x", 10, {}, depth_storage="png")
+
+
+def test_lerobot_task_layout_written_by_pandas_and_the_older_one_both_read(tmp_path):
+    """``meta/tasks.parquet`` as LeRobot writes it (``DataFrame(index=Index(tasks, name="task")).to_parquet``)
+    and the older ``__index_level_0__`` column: the reader and ``spatialvla-dataset info`` take both, and ours
+    is the same frame to pandas as LeRobot's."""
+    from spatialvla.lerobot_io.layout import read_tasks, write_tasks
+    from spatialvla.train.dataset_cli import dataset_info
+
+    root = tmp_path / "hand"
+    _independent_dataset(root)  # the older layout
+    assert LeRobotDataset(root).tasks == ["stack cups", "wipe table"]
+    assert dataset_info(root)["tasks"] == ["stack cups", "wipe table"]
+    tasks = ["wipe table", "stack cups"]
+    pd.DataFrame({"task_index": range(2)}, index=pd.Index(tasks, name="task")).to_parquet(
+        root / "meta/tasks.parquet"
+    )
+    assert LeRobotDataset(root).tasks == tasks and dataset_info(root)["tasks"] == tasks
+    assert LeRobotDataset(root).get_frame(6)["task"] == "stack cups"  # task_index 1
+    write_tasks(tmp_path / "ours.parquet", tasks)
+    pd.testing.assert_frame_equal(
+        pd.read_parquet(tmp_path / "ours.parquet"), pd.read_parquet(root / "meta/tasks.parquet")
+    )
+    assert read_tasks(tmp_path / "ours.parquet") == tasks
+    pq.write_table(pa.table({"task_index": [0, 2]}), tmp_path / "broken.parquet")
+    with pytest.raises(ValueError, match="no task strings"):
+        read_tasks(tmp_path / "broken.parquet")
+
+
+def test_info_describes_both_layouts(written, tmp_path):
+    from spatialvla.train.dataset_cli import dataset_info, format_info
+
+    old = dataset_info(written[0])
+    assert old["tasks"] == ["task 0", "task 1"] and old["depth_features"] == [DEPTH]
+    assert old["depth_videos"] == {} and old["intrinsic_features"] == ["observation.intrinsic"]
+    new = dataset_info(write_synthetic_dataset(tmp_path / "syn", lengths=(3,), height=16, width=16))
+    assert new["depth_features"] == [DEPTH] and new["intrinsic_features"] == ["observation.intrinsic"]
+    assert new["image_features"] == [IMG] and new["depth_videos"][DEPTH]["unit"] == "mm"
+    assert new["depth_videos"][DEPTH]["max_error_mm_at_5m"] == pytest.approx(
+        _half_quantum_mm(5000.0), abs=1e-3
+    )
+    assert new["train_flags"] == [
+        "--image_key", IMG, "--depth_key", DEPTH, "--intrinsic_feature", "observation.intrinsic",
+    ]  # fmt: skip
+    assert "LeRobot depth video: 12-bit log codes" in format_info(new)
+
+
+def test_single_frame_reads_of_a_b_frame_depth_video_equal_whole_episodes(tmp_path, monkeypatch):
+    """LeRobot's own depth videos use x265 B-frames with open GOPs: a seek can land on the next GOP's key
+    frame, from which the frames before it cannot be decoded; the reader then decodes from the episode start."""
+    from spatialvla.lerobot_io import video
+
+    monkeypatch.setattr(video, "DEPTH_X265_PARAMS", "lossless=1")  # LeRobot 0.6.1's x265-params
+    rng = np.random.default_rng(2)
+    frames = rng.integers(300, 4000, size=(24, 16, 16), dtype=np.uint16)
+    ds = _depth_ds(tmp_path / "b", frames)
+    with av.open(str(ds.root / "videos" / DEPTH / "chunk-000/file-000.mp4")) as c:
+        packets = [p for p in c.demux(c.streams.video[0]) if p.pts is not None]
+    assert any(p.pts != p.dts for p in packets)  # frames are reordered: B-frames
+    single = LeRobotDataset(ds.root, cache_episodes=0)
+    for i in range(len(ds)):
+        np.testing.assert_array_equal(single.depth_m(DEPTH, i), ds.depth_m(DEPTH, i))

@@ -353,3 +353,53 @@ def test_eval_without_a_server_points_to_the_remote_command():
 
     with pytest.raises(SystemExit, match="spatialvla-eval-remote --server"):
         main(["--policy", "expert", "--tasks", "reach", "--out", "unused", "--server", "ws://127.0.0.1:1"])
+
+
+# ------------------------------------------------------------------------------------------- input checks
+def test_annotate_marks_go_on_an_amber_band_and_leave_the_frame_otherwise_unchanged():
+    from spatialvla.sim.video import MARK_BAND_RGB, MARK_TEXT_RGB, annotate
+
+    frame = np.random.default_rng(0).integers(0, 256, (40, 48, 3), dtype=np.uint8)
+    plain = annotate(frame, ["instruction"])
+    marked = annotate(frame, ["instruction"], marks=["POLICY SEES A BLANK IMAGE"])
+    assert plain.shape == marked.shape == (80, 96, 3)
+    band = 12 + 4  # one mark line
+    np.testing.assert_array_equal(plain[-band:], np.repeat(np.repeat(frame, 2, 0), 2, 1)[-band:])
+    bottom = marked[-band + 1 :].reshape(-1, 3)
+    is_band = (bottom == MARK_BAND_RGB).all(1)
+    is_text = np.abs(bottom.astype(int) - MARK_TEXT_RGB).max(1) < 60
+    assert is_band.mean() > 0.5 and is_text.sum() > 20  # an amber band with yellow letters on it
+    np.testing.assert_array_equal(plain[:-band], marked[:-band])  # the rest is the real scene
+
+
+def test_blank_image_videos_carry_the_mark_and_the_policy_sees_grey(tmp_path):
+    from spatialvla.sim.evaluate import evaluate, input_check_marks
+    from spatialvla.sim.policies import ChunkBatchPolicy
+    from spatialvla.sim.video import MARK_BAND_RGB, read_mp4
+
+    seen = []
+
+    def still(observations):  # a real predictor: records the images it is given, asks for no motion
+        seen.extend(o["image"] for o in observations)
+        return np.zeros((len(observations), 4, 7))
+
+    args = _eval_args(tmp_path, episodes=1, num_envs=1, image_size=48, videos=1, max_steps=6)
+    args.blank_image = True
+    policy = ChunkBatchPolicy(still, 4, blank_images=True)
+    report = evaluate(args, policy=policy)
+    assert report["blank_image"] is True and seen
+    assert all((img == 128).all() for img in seen)  # the policy saw a constant grey image
+    video = read_mp4(next((tmp_path / "ev" / "videos").glob("*.mp4")))
+    band = video[:, -12:, :, :].reshape(-1, 3).astype(int)  # the band (video compression: colours near)
+    assert (np.abs(band - MARK_BAND_RGB).max(1) < 40).mean() > 0.5
+    assert input_check_marks(False, False) == [] and len(input_check_marks(True, True)) == 2
+
+
+def test_blank_image_with_the_expert_is_an_error(tmp_path):
+    from spatialvla.sim.evaluate import evaluate
+
+    args = _eval_args(tmp_path, episodes=1)
+    args.blank_image = True
+    with pytest.raises(ValueError, match="looks at no image"):
+        evaluate(args)
+    assert not (tmp_path / "ev").exists()

@@ -72,15 +72,21 @@ def test_collected_dataset_layout(mw_dataset):
     ds = LeRobotDataset(root)
     feats = ds.features
     assert feats["observation.images.image"]["dtype"] == "video"
-    assert feats["observation.depth"]["dtype"] == "uint16" and feats["observation.depth"]["shape"] == [64, 64]
-    assert feats["observation.intrinsic"]["shape"] == [3, 3] and feats["action"]["shape"] == [7]
+    # LeRobot's layout: depth as a native depth video, K flat row-major (read back as (3, 3))
+    assert feats["observation.depth"]["dtype"] == "video" and feats["observation.depth"]["shape"] == [
+        64,
+        64,
+        1,
+    ]
+    assert ds.depth_keys == ["observation.depth"] and ds.column("observation.intrinsic").shape[1:] == (3, 3)
+    assert feats["observation.intrinsic"]["shape"] == [9] and feats["action"]["shape"] == [7]
     assert feats["observation.state"]["shape"] == [39]
     assert ds.num_episodes == 4 and sorted(set(ds.tasks)) == sorted(
         ["Reach a goal position", "Press a button from the top"]
     )
     assert summary["frames"] == len(ds) and all(t["dropped"] == 0 for t in summary["tasks"].values())
     frame = ds.get_frame(0)
-    assert frame["observation.depth"].dtype == np.uint16 and (frame["observation.depth"] == 0).any()
+    assert frame["observation.depth"].dtype == np.float32 and (frame["observation.depth"] == 0).any()
     # state starts with the hand position, actions are metres per step within +-1 cm
     actions = ds.column("action")
     assert np.abs(actions[:, :3]).max() <= 0.01 + 1e-7 and np.all(actions[:, 3:6] == 0)
@@ -107,16 +113,18 @@ def test_chunks_are_the_experts_true_future_actions(mw_dataset):
     start, stop = frames.ds.episode_bounds(0)
     assert stop - start == len(replay["action"])
     np.testing.assert_array_equal(frames.actions[start:stop], replay["action"])
-    np.testing.assert_array_equal(
-        frames.ds.column("observation.depth")[start:stop], replay["observation.depth"]
-    )
+    stored_mm = np.stack([frames.ds.depth_m("observation.depth", i) for i in range(start, stop)]) * 1000.0
+    np.testing.assert_array_equal(stored_mm == 0, replay["observation.depth"] == 0)
+    assert np.abs(stored_mm - replay["observation.depth"]).max() <= 1.4  # half a 12-bit log code up to 5 m
     for t in (0, 5, stop - start - 2):
         sample = frames[start + t]
         valid = sample["action_mask"]
         n = int(valid.sum())
         assert n == min(4, stop - start - t)
         np.testing.assert_array_equal(sample["actions"][:n], replay["action"][t : t + n])
-        np.testing.assert_allclose(sample["depth_m"], replay["observation.depth"][t] * np.float32(1e-3))
+        np.testing.assert_allclose(
+            sample["depth_m"], replay["observation.depth"][t] * np.float32(1e-3), atol=1.4e-3
+        )
         np.testing.assert_array_equal(sample["intrinsic"], replay["observation.intrinsic"][t])
 
 

@@ -4,22 +4,45 @@ group, and the settings every SpatialVLA run needs.
     model_args, data_args, training_args = parse_training_cli(
         (ModelArguments, DataArguments, TrainingArguments), argv, prog="spatialvla.train.pretrain"
     )
+
+This module imports no transformers (and so no torch) at import time. ``--help`` of ``pretrain`` and
+``finetune`` prints a stored copy of the live ``HfArgumentParser`` help (``train/help_texts.py``) when it
+was generated for the installed Python and transformers versions, so it takes well under a second;
+otherwise the live parser prints it. Regenerate the copy after changing an option or a help text::
+
+    python -m spatialvla.train.arguments --write-help
+
+(``tests/test_cli_contract.py`` checks that the copy equals the live help.)
 """
 
 from __future__ import annotations
 
+import argparse
+import json
+import os
+import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import lru_cache
+from importlib import import_module
+from pathlib import Path
+from typing import TYPE_CHECKING
 
-from transformers import HfArgumentParser, TrainingArguments
+if TYPE_CHECKING:
+    from transformers import TrainingArguments
 
 __all__ = [
     "DEFAULT_LOGGING_STEPS",
     "DataArguments",
-    "GroupedTrainingArguments",
+    "GroupedTrainingArguments",  # noqa: F822 - module __getattr__ builds it (transformers)
     "ModelArguments",
+    "TRAINING_COMMANDS",
+    "TrainingHelpFormatter",
     "finalize_training_args",
+    "live_help",
     "parse_training_cli",
+    "print_stored_help",
+    "training_parser",
 ]
 
 
@@ -44,7 +67,19 @@ class DataArguments:
     )
     mixture_name: str | None = field(default=None, metadata={"help": "entry of a multi-mixture JSON"})
     image_key: str | None = field(default=None, metadata={"help": "camera feature (default: first video)"})
-    depth_key: str | None = field(default=None, metadata={"help": "2-D depth feature (uint16 mm or metres)"})
+    depth_key: str | None = field(
+        default=None,
+        metadata={
+            "help": "depth feature: a LeRobot depth video (is_depth_map) or a 2-D uint16 mm / float m column"
+        },
+    )
+    allow_implausible_depth: bool = field(
+        default=False,
+        metadata={
+            "help": "accept a --depth_key whose median valid depth is outside 0.05-20 m (refused by default as a "
+            "unit mistake: metres stored as millimetres, millimetres as metres)"
+        },
+    )
     intrinsic_feature: str | None = field(default=None, metadata={"help": "per-frame (3,3) K feature"})
     intrinsics_json: str | None = field(
         default=None,
@@ -164,6 +199,53 @@ class ModelArguments:
 
 
 DEFAULT_LOGGING_STEPS = 10
+#: help text of ``--resume_from_checkpoint`` (transformers' own does not know ``last``)
+RESUME_HELP = (
+    "checkpoint-N folder to resume from, or `last`: the newest complete checkpoint in --output_dir (a "
+    "fresh start when there is none yet, so one command line both starts a run and resumes it after a "
+    "crash; train/checkpoints.py) (default: no resume)"
+)
+#: prog -> module of the training commands whose ``--help`` has a stored copy (``train/help_texts.py``)
+TRAINING_COMMANDS = {
+    "python -m spatialvla.train.pretrain": "spatialvla.train.pretrain",
+    "python -m spatialvla.train.finetune": "spatialvla.train.finetune",
+}
+#: terminal width the stored help is rendered at
+HELP_COLUMNS = 110
+
+
+class TrainingHelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """``HfArgumentParser``'s formatter with each default shown once: ``(default: X)`` is appended only to
+    help that does not already say what its default is; a ``--no_X`` switch (bool fields that default to
+    True) says what it turns off instead of repeating ``--X``'s help."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if isinstance(action, argparse._StoreFalseAction) and action.option_strings[0].startswith("--no_"):
+            return f"turn off --{action.dest} (on by default)"
+        if "default" in text.lower():
+            return text
+        return super()._get_help_string(action)
+
+
+def _usage(prog: str) -> str:
+    return f"{prog} [our options, grouped below] [any transformers.TrainingArguments option]"
+
+
+def training_parser(dataclass_types: tuple, prog: str, description: str | None = None):
+    """The live ``HfArgumentParser`` of (our dataclasses..., TrainingArguments) with our groups first in
+    ``--help`` (imports transformers)."""
+    from transformers import HfArgumentParser, TrainingArguments
+
+    grouped = grouped_training_arguments()
+    types = tuple(grouped if t is TrainingArguments else t for t in dataclass_types)
+    return HfArgumentParser(
+        types,
+        prog=prog,
+        usage=_usage(prog),
+        description=description,
+        formatter_class=TrainingHelpFormatter,
+    )
 
 
 def parse_training_cli(
@@ -175,16 +257,8 @@ def parse_training_cli(
     that does not set ``--logging_steps`` logs every ``DEFAULT_LOGGING_STEPS`` steps (the Trainer's 500
     would print nothing in a short run).
     """
-    import sys
-
     argv = list(sys.argv[1:] if argv is None else argv)
-    types = tuple(t if t is not TrainingArguments else GroupedTrainingArguments for t in dataclass_types)
-    parser = HfArgumentParser(
-        types,
-        prog=prog,
-        usage=f"{prog} [our options, grouped below] [any transformers.TrainingArguments option]",
-        description=description,
-    )
+    parser = training_parser(dataclass_types, prog, description)
     parsed = parser.parse_args_into_dataclasses(args=argv)
     training_args = parsed[-1]
     if not any(a == "--logging_steps" or a.startswith("--logging_steps=") for a in argv):
@@ -192,11 +266,101 @@ def parse_training_cli(
     return parsed
 
 
-@dataclass
-class GroupedTrainingArguments(TrainingArguments):
-    """``TrainingArguments`` under their own heading in ``--help`` (after ours); nothing else changes."""
+@lru_cache(maxsize=1)
+def grouped_training_arguments() -> type:
+    """``TrainingArguments`` under their own heading in ``--help`` (after ours), ``--resume_from_checkpoint``
+    documenting ``last``; nothing else changes (imports transformers)."""
+    from transformers import TrainingArguments
 
-    _argument_group_name = "Trainer (transformers.TrainingArguments)"
+    @dataclass
+    class GroupedTrainingArguments(TrainingArguments):
+        """``TrainingArguments`` under their own heading in ``--help`` (after ours); nothing else changes."""
+
+        _argument_group_name = "Trainer (transformers.TrainingArguments)"
+        resume_from_checkpoint: str | None = field(default=None, metadata={"help": RESUME_HELP})
+
+    GroupedTrainingArguments.__module__ = __name__
+    GroupedTrainingArguments.__qualname__ = "GroupedTrainingArguments"
+    return GroupedTrainingArguments
+
+
+def __getattr__(name: str):
+    if name == "GroupedTrainingArguments":  # built on first use: it imports transformers
+        return grouped_training_arguments()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+# ---------------------------------------------------------------------------------------------- help
+def help_versions() -> dict[str, str]:
+    """The versions the help text depends on: Python's (argparse's layout) and transformers' (its
+    TrainingArguments), read without importing transformers."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        transformers_version = version("transformers")
+    except PackageNotFoundError:
+        transformers_version = "missing"
+    return {"python": f"{sys.version_info[0]}.{sys.version_info[1]}", "transformers": transformers_version}
+
+
+def live_help(prog: str, columns: int = HELP_COLUMNS) -> str:
+    """The ``--help`` text of training command ``prog`` (a :data:`TRAINING_COMMANDS` key) from its live
+    parser, rendered ``columns`` wide (imports transformers)."""
+    module = import_module(TRAINING_COMMANDS[prog])
+    parser = training_parser(module.argument_types(), prog, module.DESCRIPTION)
+    old = os.environ.get("COLUMNS")
+    os.environ["COLUMNS"] = str(columns)
+    try:
+        return parser.format_help()
+    finally:
+        if old is None:
+            os.environ.pop("COLUMNS", None)
+        else:
+            os.environ["COLUMNS"] = old
+
+
+def stored_help(prog: str) -> str | None:
+    """The stored ``--help`` text of ``prog`` when it was generated for the installed versions, else None."""
+    from . import help_texts
+
+    if help_texts.GENERATED_FOR != {**help_versions(), "columns": HELP_COLUMNS}:
+        return None
+    return help_texts.HELP.get(prog)
+
+
+def print_stored_help(prog: str, argv: Sequence[str]) -> bool:
+    """When ``argv`` asks for ``--help`` and a current stored copy exists: print it and return True (the
+    command then exits 0 without importing transformers); else False (the live parser answers)."""
+    from ..cli_errors import wants_help
+
+    if not wants_help(argv):
+        return False
+    text = stored_help(prog)
+    if text is None:
+        return False
+    sys.stdout.write(text)
+    sys.stdout.flush()
+    return True
+
+
+def write_help_texts(path: Path | None = None) -> Path:
+    """Regenerate ``train/help_texts.py`` from the live parsers (imports transformers)."""
+    path = Path(path or Path(__file__).with_name("help_texts.py"))
+    lines = [
+        '"""Stored ``--help`` of the training commands, generated by ``python -m spatialvla.train.arguments',
+        '--write-help`` from their live parsers (do not edit: regenerate; a test compares the two)."""',
+        "",
+        f"GENERATED_FOR = {json.dumps({**help_versions(), 'columns': HELP_COLUMNS})}",
+        "",
+        "HELP = {",
+    ]
+    for prog in TRAINING_COMMANDS:
+        lines.append(f"    {json.dumps(prog)}: (")
+        lines += [f"        {json.dumps(line)}" for line in live_help(prog).splitlines(keepends=True)]
+        lines.append("    ),")
+    lines.append("}")
+    path.write_text("\n".join(lines) + "\n")
+    return path
 
 
 def finalize_training_args(args: TrainingArguments) -> TrainingArguments:
@@ -206,3 +370,23 @@ def finalize_training_args(args: TrainingArguments) -> TrainingArguments:
     if args.label_names is None:
         args.label_names = ["labels"]
     return args
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m spatialvla.train.arguments --write-help``: regenerate ``train/help_texts.py``."""
+    parser = argparse.ArgumentParser(
+        prog="python -m spatialvla.train.arguments",
+        description="Regenerate the stored --help of the training commands (train/help_texts.py).",
+    )
+    parser.add_argument("--write-help", action="store_true", help="write train/help_texts.py")
+    args = parser.parse_args(argv)
+    if not args.write_help:
+        parser.error("nothing to do: pass --write-help")
+    print(write_help_texts())
+    return 0
+
+
+if __name__ == "__main__":
+    from ..cli_errors import run_main
+
+    sys.exit(run_main(main, "python -m spatialvla.train.arguments"))

@@ -105,6 +105,7 @@ def build_frame_datasets(args: DataArguments, horizon: int, seed: int, train: bo
             augment=augment,
             seed=seed,
             preload_frames=args.preload_frames,
+            allow_implausible_depth=args.allow_implausible_depth,
         )
     _check_dropout_tasks(augment.depth_dropout_tasks, out)
     return out
@@ -126,8 +127,9 @@ def _require_camera(key: str, dataset: LeRobotDataset, allow_default: bool) -> N
     if allow_default:
         return
     features = dataset.features
-    k_like = [n for n, f in features.items() if list(f.get("shape", [])) == [3, 3]]
-    hint = f"its (3, 3) features: {k_like}" if k_like else "it has no (3, 3) feature"
+    # a K is stored as (3, 3) or flat [9] (row-major, the LeRobot-compatible default of lerobot_io)
+    k_like = [n for n, f in features.items() if list(f.get("shape", [])) in ([3, 3], [9])]
+    hint = f"its (3, 3) / [9] features: {k_like}" if k_like else "it has no (3, 3) or [9] feature"
     raise ValueError(
         f"dataset {key!r} has no camera intrinsics for Ego3D: give --intrinsic_feature NAME ({hint}; all features: "
         f"{sorted(features)}), or --intrinsics_json FILE with a {key!r} or 'default' entry, or --default_camera to "

@@ -259,9 +259,12 @@ class SpatialVLAFrameDataset(torch.utils.data.Dataset):
         statistics: released-format statistics of this dataset, or a {dataset_key: statistics} mapping
             (computed from the dataset when None).
         dataset_key: name of the dataset (statistics / un-normalisation key).
-        image_key: video/image feature of the primary camera (default: the first video feature).
-        depth_key: optional 2-D depth feature: uint16 millimetres (0 invalid) or float metres.
-        intrinsic_feature: optional per-frame (3,3) float32 feature with K in image pixels.
+        image_key: video/image feature of the primary camera (default: the first video / image feature
+            that is not a depth map; a LeRobot depth video is never the camera).
+        depth_key: optional depth feature: a LeRobot depth video (``is_depth_map``, dequantised to metres,
+            code 0 = invalid), or a 2-D column of uint16 millimetres (0 invalid) or float metres.
+        intrinsic_feature: optional per-frame K in image pixels: a (3,3) float feature or a flat (9,)
+            row-major one (``docs/LEROBOT_FORMAT.md``, "Intrinsics").
         intrinsic: fixed K: (3,3) in image pixels, an ``intrinsics.json`` entry (rescaled to the image) or
             the whole ``intrinsics.json`` table (entry ``intrinsics_key``, else "default").
         intrinsics_key: key of this dataset in the intrinsics table (default ``dataset_key``); also
@@ -270,6 +273,9 @@ class SpatialVLAFrameDataset(torch.utils.data.Dataset):
         train: apply ``augment`` (default ``AugmentConfig()``) when True. seed: augmentation seed.
         preload_frames: decode every episode of the camera once into memory (H*W*3 bytes per frame) so
             samples never touch the video decoder (shuffled access to a small dataset: several x faster).
+        allow_implausible_depth: accept a depth feature whose median valid depth (over 64 frames spread
+            over the dataset) lies outside 5 cm .. 20 m; refused by default as a unit mistake
+            (``LeRobotDataset.check_depth``).
     """
 
     def __init__(
@@ -288,12 +294,12 @@ class SpatialVLAFrameDataset(torch.utils.data.Dataset):
         augment: AugmentConfig | None = None,
         seed: int = 0,
         preload_frames: bool = False,
+        allow_implausible_depth: bool = False,
     ) -> None:
         self.ds = dataset if isinstance(dataset, LeRobotDataset) else LeRobotDataset(dataset)
         self.dataset_key = dataset_key or self.ds.root.name
         self.intrinsics_key = intrinsics_key or self.dataset_key
-        visual = [k for k, f in self.ds.features.items() if f["dtype"] in _VISUAL]
-        self.image_key = image_key or (visual[0] if visual else None)
+        self.image_key = image_key or (self.ds.camera_keys[0] if self.ds.camera_keys else None)
         if self.image_key is None:
             raise ValueError(
                 f"the dataset {self.ds.root} has no video/image feature; features: {list(self.ds.features)}"
@@ -328,10 +334,12 @@ class SpatialVLAFrameDataset(torch.utils.data.Dataset):
         self.ds.check_finite(action_key, self.actions)
         self.actions_norm = normalize_actions(self.actions, self.statistics["action"])
         for key in (depth_key, intrinsic_feature, "task_index", "episode_index"):
-            if key is not None:
+            if key is not None and key not in self.ds.depth_keys:
                 self.ds.column(key)
         if intrinsic_feature is not None:
             self._check_intrinsic_column(intrinsic_feature, image_hw)
+        if depth_key is not None:
+            self.ds.check_depth(depth_key, allow_implausible=allow_implausible_depth)
         if preload_frames:
             self._preload()
 
@@ -339,6 +347,11 @@ class SpatialVLAFrameDataset(torch.utils.data.Dataset):
         """Each configured feature exists with a usable dtype and shape (errors list the candidates)."""
         ds, features = self.ds, self.ds.features
         ds._check_key(image_key, kinds=_VISUAL, what="image_key")
+        if image_key in ds.depth_keys:
+            raise ValueError(
+                f"image_key {image_key!r} is a depth map video (is_depth_map); give it as --depth_key and choose "
+                f"a camera: {ds.camera_keys}"
+            )
         ds._check_key(action_key, kinds=_NUMERIC, what="action_key")
         shape = list(features[action_key]["shape"])
         if shape != [ACTION_DIM]:
@@ -346,20 +359,27 @@ class SpatialVLAFrameDataset(torch.utils.data.Dataset):
                 f"action_key {action_key!r} has shape {shape}; SpatialVLA needs {ACTION_DIM}-D actions "
                 f"({', '.join(ACTION_DIM_NAMES)})"
             )
-        if depth_key is not None:
-            ds._check_key(depth_key, kinds=_NUMERIC, what="depth_key")
+        if depth_key is not None and depth_key not in ds.depth_keys:
+            maps = ds.depth_keys + [
+                k for k, f in features.items() if f["dtype"] in _NUMERIC and len(f["shape"]) == 2
+            ]
+            if depth_key in features and features[depth_key]["dtype"] in _VISUAL:
+                raise ValueError(
+                    f"depth_key {depth_key!r} is a {features[depth_key]['dtype']} feature without is_depth_map (a "
+                    f"colour camera); depth features: {maps}"
+                )
+            ds._check_key(depth_key, kinds=(*_NUMERIC, "video"), what="depth_key")
             if len(features[depth_key]["shape"]) != 2:
-                maps = [k for k, f in features.items() if f["dtype"] in _NUMERIC and len(f["shape"]) == 2]
                 raise ValueError(
                     f"depth_key {depth_key!r} has shape {features[depth_key]['shape']}, expected a 2-D (H, W) "
-                    f"map; 2-D features: {maps}"
+                    f"map or a depth video; depth features: {maps}"
                 )
         if intrinsic_feature is not None:
             ds._check_key(intrinsic_feature, kinds=_NUMERIC, what="intrinsic_feature")
-            if list(features[intrinsic_feature]["shape"]) != [3, 3]:
+            if list(features[intrinsic_feature]["shape"]) not in ([3, 3], [9]):
                 raise ValueError(
                     f"intrinsic_feature {intrinsic_feature!r} has shape {features[intrinsic_feature]['shape']}, "
-                    "expected [3, 3]"
+                    "expected [3, 3] or a flat row-major [9]"
                 )
 
     def _check_intrinsic_column(self, key: str, image_hw: tuple[int, int]) -> None:
@@ -412,17 +432,11 @@ class SpatialVLAFrameDataset(torch.utils.data.Dataset):
             "intrinsics_key": self.intrinsics_key,
             "index": index,
         }
-        if self.depth_key is not None:
-            depth = self.ds.column(self.depth_key)[index]
-            scale = 1e-3 if np.issubdtype(depth.dtype, np.integer) else 1.0
-            out["depth_m"] = depth.astype(np.float32) * np.float32(scale)
-            if scale == 1.0 and not (out["depth_m"] >= 0).all():  # float metres: NaN / negative are errors
-                raise ValueError(
-                    f"depth feature {self.depth_key!r} holds NaN or negative values at {self.ds.locate(index)} of "
-                    f"{self.ds.root}; depth must be metres >= 0 with 0 = no reading"
-                )
+        if self.depth_key is not None:  # metres, 0 = invalid (depth video, uint16 mm or float metres)
+            out["depth_m"] = self.ds.depth_m(self.depth_key, index)
         if self.intrinsic_feature is not None:
-            out["intrinsic"] = np.array(self.ds.column(self.intrinsic_feature)[index], dtype=np.float32)
+            K = self.ds.column(self.intrinsic_feature)[index]
+            out["intrinsic"] = np.array(K, dtype=np.float32).reshape(3, 3)
         elif self.fixed_K is not None:
             out["intrinsic"] = self.fixed_K.copy()
         if self.train:

@@ -23,21 +23,15 @@ import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from transformers import TrainingArguments, set_seed
+from .arguments import DataArguments, parse_training_cli, print_stored_help
 
-from .arguments import DataArguments, parse_training_cli
-from .builders import (
-    build_frame_datasets,
-    build_train_dataset,
-    fit_grids,
-    load_grids_file,
-    load_model_and_processor,
-    pooled_actions_norm,
-    register_datasets,
-    set_processor_grids,
-)
-from .trainer import make_trainer, train_and_save
+if TYPE_CHECKING:
+    from transformers import TrainingArguments
+
+PROG = "python -m spatialvla.train.finetune"
+DESCRIPTION = __doc__.split("\n\n")[0]
 
 # Regex over module names: every Linear of these parts (peft matches it against the full name).
 LORA_TARGET_REGEX = (
@@ -101,6 +95,8 @@ def adapt_action_grids(model, processor, actions_norm, min_sigma: float = 0.0, n
 
     Returns the new tokenizer.
     """
+    from .builders import fit_grids, set_processor_grids
+
     old = processor.action_tokenizer
     if new is None:
         new = fit_grids(actions_norm, old.num_bins, min_sigma)
@@ -130,7 +126,27 @@ def count_parameters(model) -> dict[str, int]:
     return {"trainable": int(trainable), "total": int(total)}
 
 
+def argument_types() -> tuple:
+    """The dataclasses of this command's options (imports transformers)."""
+    from transformers import TrainingArguments
+
+    return (FinetuneArguments, DataArguments, TrainingArguments)
+
+
 def build(ft_args: FinetuneArguments, data_args: DataArguments, training_args: TrainingArguments):
+    """(trainer, processor) for a fine-tuning run."""
+    from transformers import set_seed
+
+    from .builders import (
+        build_frame_datasets,
+        build_train_dataset,
+        load_grids_file,
+        load_model_and_processor,
+        pooled_actions_norm,
+        register_datasets,
+    )
+    from .trainer import make_trainer
+
     model, processor = load_model_and_processor(ft_args.model)
     resolvable_base_reference(model, ft_args.model)  # before peft copies it into adapter_config.json
     chunk = processor.action_chunk_size
@@ -153,10 +169,12 @@ def build(ft_args: FinetuneArguments, data_args: DataArguments, training_args: T
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    ft_args, data_args, training_args = parse_training_cli(
-        (FinetuneArguments, DataArguments, TrainingArguments), argv, "python -m spatialvla.train.finetune",
-        description=__doc__.split("\n\n")[0],
-    )  # fmt: skip
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if print_stored_help(PROG, argv):  # --help without importing transformers / torch
+        return 0
+    from .trainer import train_and_save
+
+    ft_args, data_args, training_args = parse_training_cli(argument_types(), argv, PROG, DESCRIPTION)
     trainer, processor = build(ft_args, data_args, training_args)
     print({"parameters": count_parameters(trainer.model)}, flush=True)
     train_and_save(trainer, processor, training_args)
@@ -164,4 +182,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from ..cli_errors import run_main
+
+    sys.exit(run_main(main, PROG))

@@ -17,11 +17,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-import torch
-
-from ..hub import save_hub_folder
-from ..modeling_spatialvla import SpatialVLAForConditionalGeneration
-from ..processing_spatialvla import SpatialVLAProcessor
+PROG = "python -m spatialvla.train.merge_lora"
 
 
 def base_reference(adapter_dir: str | Path) -> str:
@@ -44,7 +40,11 @@ def load_lora_model(adapter_dir: str | Path, base_dir: str | Path | None = None)
     action rows are re-gridded first (``SpatialVLAForConditionalGeneration.adopt_adapter_grids``, the same
     code ``AutoModel.from_pretrained(adapter_dir)`` runs), exactly as ``finetune.py`` did before training.
     """
+    import torch
     from peft import PeftModel
+
+    from ..modeling_spatialvla import SpatialVLAForConditionalGeneration
+    from ..processing_spatialvla import SpatialVLAProcessor
 
     adapter_dir = Path(adapter_dir)
     base = SpatialVLAForConditionalGeneration.from_pretrained(
@@ -61,16 +61,28 @@ def merge(adapter_dir: str | Path, base_dir: str | Path | None = None):
     return peft_model.merge_and_unload(), processor
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+def build_parser() -> argparse.ArgumentParser:
+    """The options of ``python -m spatialvla.train.merge_lora``."""
+    from ..cli_errors import DefaultsHelpFormatter
+
+    parser = argparse.ArgumentParser(prog=PROG, description=__doc__, formatter_class=DefaultsHelpFormatter)
     parser.add_argument(
         "--adapter", required=True, help="finetune.py output folder (LoRA adapter + processor)"
     )
     parser.add_argument("--base", default=None, help="base checkpoint (default: from adapter_config.json)")
     parser.add_argument("--out", required=True, help="folder of the standalone checkpoint")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    adapter = Path(args.adapter)
+    if not (adapter / "adapter_config.json").is_file():
+        raise FileNotFoundError(
+            f"--adapter {adapter}: no adapter_config.json there; give a train/finetune.py LoRA output folder"
+        )
+    from ..hub import save_hub_folder
+
     model, processor = merge(args.adapter, args.base)
     save_hub_folder(model, processor, args.out, title="SpatialVLA (LoRA merged)")
     print(json.dumps({"merged": str(args.out)}))
@@ -78,4 +90,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from ..cli_errors import run_main
+
+    sys.exit(run_main(main, PROG))

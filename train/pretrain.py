@@ -18,26 +18,41 @@ from __future__ import annotations
 
 import sys
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
-from transformers import TrainingArguments, set_seed
+from .arguments import DataArguments, ModelArguments, parse_training_cli, print_stored_help
 
-from .arguments import DataArguments, ModelArguments, parse_training_cli
-from .builders import (
-    build_frame_datasets,
-    build_train_dataset,
-    load_grids_file,
-    load_model_and_processor,
-    pooled_actions_norm,
-    register_datasets,
-    run_action_tokenizer,
-    tiny_model_and_processor,
-)
-from .presets import get_preset
-from .trainer import make_trainer, train_and_save
+if TYPE_CHECKING:
+    from transformers import TrainingArguments
+
+PROG = "python -m spatialvla.train.pretrain"
+DESCRIPTION = __doc__.split("\n\n")[0]
+
+
+def argument_types() -> tuple:
+    """The dataclasses of this command's options (imports transformers)."""
+    from transformers import TrainingArguments
+
+    return (ModelArguments, DataArguments, TrainingArguments)
 
 
 def build(model_args: ModelArguments, data_args: DataArguments, training_args: TrainingArguments):
     """(trainer, processor) for a pre-training run."""
+    from transformers import set_seed
+
+    from .builders import (
+        build_frame_datasets,
+        build_train_dataset,
+        load_grids_file,
+        load_model_and_processor,
+        pooled_actions_norm,
+        register_datasets,
+        run_action_tokenizer,
+        tiny_model_and_processor,
+    )
+    from .presets import get_preset
+    from .trainer import make_trainer
+
     chunk = 4
     if model_args.tiny and model_args.preset not in (None, "tiny"):
         raise ValueError(f"give one of --tiny and --preset {model_args.preset}")
@@ -116,10 +131,12 @@ def build(model_args: ModelArguments, data_args: DataArguments, training_args: T
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    model_args, data_args, training_args = parse_training_cli(
-        (ModelArguments, DataArguments, TrainingArguments), argv, "python -m spatialvla.train.pretrain",
-        description=__doc__.split("\n\n")[0],
-    )  # fmt: skip
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if print_stored_help(PROG, argv):  # --help without importing transformers / torch
+        return 0
+    from .trainer import train_and_save
+
+    model_args, data_args, training_args = parse_training_cli(argument_types(), argv, PROG, DESCRIPTION)
     trainer, processor = build(model_args, data_args, training_args)
     print(trainer.model.trainable_parameter_summary(), flush=True)
     train_and_save(trainer, processor, training_args)
@@ -127,4 +144,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from ..cli_errors import run_main
+
+    sys.exit(run_main(main, PROG))

@@ -2,11 +2,13 @@
 
 CLI::
 
-    spatialvla-stats DATASET --out DIR [--key NAME] [--action-key action] [--proprio-key KEY]
+    spatialvla-stats DATASET --out DIR [--key NAME] [--action-key action] [--proprio-key KEY] [--no-plot]
 
 writes ``DIR/statistics.json`` ({key: statistics}), ``DIR/gaussians.json`` (x,y,z,theta,phi,r,roll,pitch,
 yaw -> {mu, sigma}, fitted on the normalised actions by ``spatialvla.train.grids.fit_gaussians``) and
-``DIR/action_distributions.png`` (histograms of the normalised actions with the fitted Gaussians).
+``DIR/action_distributions.png`` (histograms of the normalised actions with the fitted Gaussians; without
+matplotlib, the ``[plot]`` extra, the picture is skipped with a one-line note and the command still
+succeeds; ``--no-plot`` skips it always).
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -22,7 +25,17 @@ import numpy as np
 
 from ..conventions import ACTION_DIM_NAMES, default_action_mask
 from ..lerobot_io import LeRobotDataset, array_stats
-from ..normalization import normalize_actions  # the one implementation (the processor uses it too)
+
+
+def __getattr__(name: str):
+    """``normalize_actions``: the one implementation (``spatialvla.normalization``, the processor uses it
+    too), imported on first use because it imports torch (``spatialvla-stats --help`` stays fast)."""
+    if name == "normalize_actions":
+        from ..normalization import normalize_actions
+
+        return normalize_actions
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 
 STAT_NAMES = ("mean", "std", "min", "max", "q01", "q99")
 _NUMERIC = ("float32", "float64", "int64", "int32", "int16", "uint8", "uint16", "bool")
@@ -69,6 +82,7 @@ def compute_statistics(
 def fit_grid_gaussians(actions_raw: np.ndarray, stats: Mapping[str, Any]) -> dict[str, dict[str, float]]:
     """Normalise raw actions (N, 7) with ``stats`` (released format or its "action" entry) and fit the
     grid Gaussians with :func:`~spatialvla.train.grids.fit_gaussians` (polar conversion happens there)."""
+    from ..normalization import normalize_actions
     from .grids import fit_gaussians  # imports torch (the action tokenizer): only when fitting
 
     action_stats = stats["action"] if "action" in stats else stats
@@ -118,14 +132,33 @@ def plot_action_distributions(
     plt.close(fig)
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """``spatialvla-stats DATASET --out DIR [--key NAME]``."""
-    p = argparse.ArgumentParser(prog="spatialvla-stats", description=__doc__.splitlines()[0])
+def build_parser() -> argparse.ArgumentParser:
+    """The options of ``spatialvla-stats``."""
+    from ..cli_errors import DefaultsHelpFormatter
+
+    p = argparse.ArgumentParser(
+        prog="spatialvla-stats", description=__doc__.splitlines()[0], formatter_class=DefaultsHelpFormatter
+    )
     p.add_argument("dataset", help="LeRobot v3.0 dataset root")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--key", default=None, help="dataset key in statistics.json (default: folder name)")
-    p.add_argument("--action-key", default="action")
-    p.add_argument("--proprio-key", default="observation.state")
+    p.add_argument("--key", default=None, help="dataset key in statistics.json (default: the folder name)")
+    p.add_argument("--action-key", default="action", help="the 7-D action feature")
+    p.add_argument(
+        "--proprio-key", default="observation.state", help="proprioception feature (skipped when absent)"
+    )
+    p.add_argument(
+        "--no-plot",
+        action="store_true",
+        help="skip action_distributions.png (skipped with a note anyway when matplotlib is missing)",
+    )
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``spatialvla-stats DATASET --out DIR [--key NAME] [--no-plot]``."""
+    from ..extras import missing_modules
+
+    p = build_parser()
     args = p.parse_args(argv)
 
     from tqdm.auto import tqdm
@@ -141,6 +174,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             )
     except (FileNotFoundError, KeyError, ValueError, TypeError) as err:
         p.error(str(err.args[0]) if isinstance(err, KeyError) and err.args else str(err))
+    missing_plot = [] if args.no_plot else missing_modules("plot")
     steps = tqdm(total=4, desc="spatialvla-stats", disable=None)
     key = args.key or Path(args.dataset).resolve().name
     steps.update()
@@ -152,14 +186,26 @@ def main(argv: Sequence[str] | None = None) -> int:
     steps.update()
     (out / "gaussians.json").write_text(json.dumps(gs, indent=4))
     steps.update()
-    plot_action_distributions(
-        normalize_actions(actions, stats["action"]), gs, out / "action_distributions.png", key
-    )
+    plot = None
+    if not (args.no_plot or missing_plot):
+        from ..normalization import normalize_actions  # torch: only when plotting (--help stays fast)
+
+        plot = out / "action_distributions.png"
+        plot_action_distributions(normalize_actions(actions, stats["action"]), gs, plot, key)
     steps.update()
     steps.close()
-    print(json.dumps({"key": key, "out": str(out), "num_transitions": stats["num_transitions"]}))
+    if missing_plot:
+        print(
+            f"spatialvla-stats: note: action_distributions.png skipped: {', '.join(missing_plot)} is not "
+            "installed (pip install 'spatialvla[plot]'; --no-plot silences this)",
+            file=sys.stderr,
+        )
+    summary = {"key": key, "out": str(out), "num_transitions": stats["num_transitions"]}
+    print(json.dumps(summary | {"plot": None if plot is None else str(plot)}))
     return 0
 
 
 if __name__ == "__main__":  # pragma: no cover
-    raise SystemExit(main())
+    from ..cli_errors import run_main
+
+    raise SystemExit(run_main(main, "spatialvla-stats"))

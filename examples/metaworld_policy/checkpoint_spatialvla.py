@@ -55,6 +55,10 @@ RELEASED_PREFIX_RENAMES = (
         "^(vision_tower|multi_modal_projector|vision_zoe_model|position_embedding_3d|spatial_embed_tokens)",
         r"model.\1",
     ),
+    # the released SigLIP names keep the 4.x ``vision_model`` level that 5.x's SiglipVisionModel dropped (the
+    # library's own renaming loads them, but save_pretrained of a composite model does not put it back). After
+    # the line above, so that save (which reverses the list) adds the level before the ``model.`` prefix goes
+    ("^model.vision_tower.vision_model", "model.vision_tower"),
 )
 
 

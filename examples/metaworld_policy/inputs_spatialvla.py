@@ -9,8 +9,10 @@ converted, what raises) is docs/INPUTS.md, the geometry docs/DESIGN.md section 3
   normalise, crop or pad (:func:`check_image_processor`, :func:`image_processor_kwargs`); another rescale
   is honoured with a UserWarning (the pixels leave [0, 1], which the model's forward refuses).
 * Depth: one ``(H, W)`` map per image, registered to it, metres (or millimetres with ``depth_unit="mm"``),
-  finite and ``>= 0`` with 0 marking a missing reading (:func:`depth_metres`), resized to ``S x S`` by the
-  masked-area rule (:func:`resize_depths`, ``ego3d.masked_area_pool``).
+  finite and ``>= 0`` with 0 marking a missing reading (:func:`depth_metres`), with a plausible median over
+  the valid pixels (:func:`check_depth_plausible`: 5 cm to 20 m, else a unit mistake; the one check the
+  processor, the dataset converter, the reader, the collector and the server share), resized to ``S x S``
+  by the masked-area rule (:func:`resize_depths`, ``ego3d.masked_area_pool``).
 * Intrinsics: pinhole K at each image's own size, validated (``ego3d.validate_intrinsics``) and scaled by
   ``(S / W, S / H)`` in float32 exactly as released (:func:`given_intrinsics`, :func:`camera_intrinsics`).
 * Text batch: the call's text options (:func:`check_option_values`, :func:`check_text_options`: only those
@@ -41,15 +43,19 @@ from .ego3d import masked_area_pool, scale_intrinsics, validate_intrinsics
 from .validation import describe
 
 __all__ = [
+    "DEPTH_MEDIAN_SAMPLES",
+    "PLAUSIBLE_DEPTH_MEDIAN_M",
     "RGB_CONVERTIBLE_MODES",
     "as_list",
     "camera_intrinsics",
     "check_camera",
+    "check_depth_plausible",
     "check_image_option_names",
     "check_image_processor",
     "check_option_values",
     "check_text_options",
     "depth_batch",
+    "depth_median",
     "depth_metres",
     "given_intrinsics",
     "image_processor_kwargs",
@@ -269,8 +275,134 @@ def image_processor_kwargs(images_kwargs: dict, image_size: int, num_image_token
 
 
 # ----------------------------------------------------------------------------------------------- depth
-def depth_metres(depth_map, index: int, image_wh: tuple[int, int], unit: str) -> np.ndarray:
-    """One depth map as given -> (H, W) float32 metres, validated (see ``SpatialVLAProcessor.__call__``)."""
+#: plausible range (metres) of the median of a depth map's valid pixels; outside it the map is almost always
+#: in another unit than declared (docs/INPUTS.md, "Depth plausibility")
+PLAUSIBLE_DEPTH_MEDIAN_M = (0.05, 20.0)
+#: at most about this many pixels enter the median (an even subsample of larger maps / stacks of maps)
+DEPTH_MEDIAN_SAMPLES = 1 << 16
+_MAX_SAMPLED_FRAMES = 64
+
+
+def _depth_subsample(depth: np.ndarray, max_samples: int = DEPTH_MEDIAN_SAMPLES) -> np.ndarray:
+    """``(..., H, W)`` (or 1-D) values -> a flat subsample of at most about ``max_samples`` of them: up to 64
+    evenly spaced frames of the leading axes, each strided by the same step along H and W from a centred
+    offset, so that the sampled rows / columns are symmetric about the map's centre (no copy of the whole
+    array)."""
+    if depth.ndim < 2:
+        flat = depth.reshape(-1)
+        return flat[:: max(1, math.ceil(flat.size / max_samples))]
+    frames = depth.reshape(-1, *depth.shape[-2:])
+    n, h, w = frames.shape
+    per_frame = max(1, max_samples // max(1, min(n, _MAX_SAMPLED_FRAMES)))
+    step = max(1, math.ceil(math.sqrt(h * w / per_frame)))
+    top, left = ((h - 1) % step) // 2, ((w - 1) % step) // 2
+    strided = frames[:, top::step, left::step]  # a view: only the sampled pixels are copied below
+    if n > _MAX_SAMPLED_FRAMES:
+        strided = strided[np.linspace(0, n - 1, _MAX_SAMPLED_FRAMES).round().astype(np.int64)]
+    return strided.reshape(-1)
+
+
+def depth_median(depth, unit: str = "m", max_samples: int = DEPTH_MEDIAN_SAMPLES) -> dict:
+    """Median and range of the valid pixels (finite and > 0) of depth in ``unit`` ("m" or "mm"), from an even
+    subsample of at most about ``max_samples`` pixels (:func:`_depth_subsample`; exact for maps up to 256 x
+    256). Vectorised: one strided view, one mask, one ``np.median``.
+
+    Args:
+        depth: ``(H, W)``, ``(T, H, W)``, ``(B, 1, H, W)``, ... numpy / torch, float or integer.
+        unit: the unit the values are in (``DEPTH_UNITS``).
+
+    Returns:
+        ``{"median_m", "min_m", "max_m"}`` (floats, metres; NaN when no sampled pixel is valid) and
+        ``"valid_fraction"`` (share of sampled pixels that are valid, 0 for an empty subsample).
+    """
+    sample = _depth_subsample(to_numpy(depth), max_samples).astype(np.float64)
+    valid = sample[np.isfinite(sample) & (sample > 0)] * DEPTH_UNITS[unit]
+    if valid.size == 0:
+        nan = float("nan")
+        return {"median_m": nan, "min_m": nan, "max_m": nan, "valid_fraction": 0.0}
+    return {
+        "median_m": float(np.median(valid)),
+        "min_m": float(valid.min()),
+        "max_m": float(valid.max()),
+        "valid_fraction": valid.size / sample.size,
+    }
+
+
+def _unit_mistake(median_m: float, declared_unit: str, integer: bool) -> str:
+    """The likely unit mistake behind an implausible median (metres) of depth declared in ``declared_unit``."""
+    too_near = median_m < PLAUSIBLE_DEPTH_MEDIAN_M[0]
+    if declared_unit == "mm" and too_near and integer:
+        return (
+            "looks like metres stored as integer millimetres (metres cast to uint16 keep only 0, 1, 2, ...; "
+            "store np.round(depth_m * 1000).astype(np.uint16), or give float metres)"
+        )
+    if declared_unit == "mm" and too_near:
+        return "looks like metres given as millimetres (give them as metres, or multiply by 1000)"
+    if declared_unit == "mm":
+        return (
+            "looks like a finer unit than millimetres given as millimetres (e.g. 0.1 mm or micrometres; a "
+            "sensor depth scale other than 0.001 m): convert to millimetres or metres first"
+        )
+    if too_near:
+        return (
+            "looks like another unit than metres (metres divided by 1000 twice? a normalised or inverse "
+            "depth / disparity?): give metric depth in metres"
+        )
+    return (
+        "looks like millimetres given as metres (declare them as millimetres, or divide by 1000; "
+        "centimetres: divide by 100)"
+    )
+
+
+def check_depth_plausible(
+    depth,
+    *,
+    declared_unit: str = "m",
+    name: str = "depth",
+    allow_implausible: bool = False,
+    opt_out: str | None = "allow_implausible_depth=True",
+) -> float:
+    """Refuse depth whose valid median lies outside ``PLAUSIBLE_DEPTH_MEDIAN_M`` (a unit mistake).
+
+    Args:
+        depth: one map ``(H, W)`` or a stack ``(..., H, W)`` (an episode, a dataset column), numpy / torch,
+            in ``declared_unit``: ``"m"`` (metres) or ``"mm"`` (millimetres, integer or float). Invalid
+            pixels (0, NaN, inf, negative) are ignored.
+        name: how the message calls the depth (``"depth[0]"``, ``"ep003.npz: depth_mm"``, ...).
+        allow_implausible: skip the check (sensors that really see closer than 5 cm or farther than 20 m).
+        opt_out: how the caller's user sets ``allow_implausible`` (named in the message; None: no opt-out).
+
+    Returns:
+        The median of the valid pixels in metres (:func:`depth_median`, a subsample of at most
+        ``DEPTH_MEDIAN_SAMPLES`` pixels); NaN when no pixel is valid (an empty map is not an error here).
+
+    Raises:
+        ValueError: naming the median, the valid range, the declared unit and the likely mistake.
+    """
+    if declared_unit not in DEPTH_UNITS:
+        raise ValueError(f"declared_unit must be one of {list(DEPTH_UNITS)}, got {declared_unit!r}")
+    d = to_numpy(depth)
+    summary = depth_median(d, declared_unit)
+    median_m = summary["median_m"]
+    lo, hi = PLAUSIBLE_DEPTH_MEDIAN_M
+    if allow_implausible or not (median_m < lo or median_m > hi):  # NaN (no valid pixel) passes
+        return median_m
+    per_unit = DEPTH_UNITS[declared_unit]
+    unit_name = {"m": "metres", "mm": "millimetres"}.get(declared_unit, declared_unit)
+    escape = f"; if your sensor really sees this, pass {opt_out}" if opt_out else ""
+    raise ValueError(
+        f"{name}: median valid depth {median_m:.4g} m (valid pixels {summary['min_m'] / per_unit:.4g} to "
+        f"{summary['max_m'] / per_unit:.4g} in the declared {unit_name}) is outside the plausible "
+        f"{lo:g} m to {hi:g} m: {_unit_mistake(median_m, declared_unit, d.dtype.kind in 'iu')}{escape}"
+    )
+
+
+def depth_metres(
+    depth_map, index: int, image_wh: tuple[int, int], unit: str, allow_implausible: bool = False
+) -> np.ndarray:
+    """One depth map as given -> (H, W) float32 metres, validated (see ``SpatialVLAProcessor.__call__``):
+    numeric, finite, ``>= 0``, at most ``MAX_DEPTH_M``, a plausible valid median
+    (:func:`check_depth_plausible`, unless ``allow_implausible``) and registered to its image."""
     where = f"depth[{index}]"
     if not isinstance(depth_map, (np.ndarray, torch.Tensor, list, tuple)):
         raise TypeError(f"{where} must be an (H, W) array / tensor of depths, got {describe(depth_map)}")
@@ -286,6 +418,7 @@ def depth_metres(depth_map, index: int, image_wh: tuple[int, int], unit: str) ->
             f"{where} is {d.dtype}: integer depth is millimetres (LeRobot datasets, RGB-D drivers); pass "
             "depth_unit='mm' to convert it (0 = no reading), or float metres"
         )
+    given = d
     d = d.astype(np.float32, copy=False)
     if DEPTH_UNITS[unit] != 1.0:
         d = d * np.float32(DEPTH_UNITS[unit])
@@ -305,6 +438,7 @@ def depth_metres(depth_map, index: int, image_wh: tuple[int, int], unit: str) ->
             else ("millimetres? pass depth_unit='mm'")
         )
         raise ValueError(f"{where} reaches {deepest} m at row {r}, col {c} (limit {MAX_DEPTH_M:g} m): {hint}")
+    check_depth_plausible(given, declared_unit=unit, name=where, allow_implausible=allow_implausible)
     h, w = d.shape
     iw, ih = image_wh
     if (h, w) != (ih, iw):
@@ -360,11 +494,18 @@ def _depth_map(depth_m) -> np.ndarray:
     return d
 
 
-def depth_batch(depth, sizes_wh: np.ndarray, image_size: int, depth_unit: str = "m") -> torch.Tensor:
+def depth_batch(
+    depth,
+    sizes_wh: np.ndarray,
+    image_size: int,
+    depth_unit: str = "m",
+    allow_implausible_depth: bool = False,
+) -> torch.Tensor:
     """Per-image depth maps (metres, or millimetres with ``depth_unit="mm"``) -> (B,1,S,S) float32 metres.
 
     ``sizes_wh`` is the (B, 2) (width, height) of the images. Each map is validated (:func:`depth_metres`:
-    finite, >= 0, plausible, registered to its image) and then resized with :func:`resize_depths`.
+    finite, >= 0, a plausible valid median unless ``allow_implausible_depth``, registered to its image) and
+    then resized with :func:`resize_depths`.
     """
     if depth_unit not in DEPTH_UNITS:
         raise ValueError(f"depth_unit must be one of {list(DEPTH_UNITS)}, got {depth_unit!r}")
@@ -377,7 +518,10 @@ def depth_batch(depth, sizes_wh: np.ndarray, image_size: int, depth_unit: str = 
     batch_size = len(sizes_wh)
     if len(maps) != batch_size:
         raise ValueError(f"got {len(maps)} depth maps for {batch_size} images")
-    metres = [depth_metres(d, i, tuple(sizes_wh[i]), depth_unit) for i, d in enumerate(maps)]
+    metres = [
+        depth_metres(d, i, tuple(sizes_wh[i]), depth_unit, allow_implausible_depth)
+        for i, d in enumerate(maps)
+    ]
     return resize_depths(metres, image_size)
 
 
@@ -449,7 +593,8 @@ _PADDING = {True: "longest", None: "longest", "longest": "longest", False: "do_n
 
 
 def check_option_values(options: dict) -> None:
-    """``padding_side``, ``return_tensors``, ``lowercase`` and ``depth_unit`` of one keyword group."""
+    """``padding_side``, ``return_tensors``, ``lowercase``, ``depth_unit`` and ``allow_implausible_depth`` of
+    one keyword group."""
     if "padding_side" in options and options["padding_side"] not in ("left", "right"):
         raise ValueError(f"padding_side must be 'left' or 'right', got {options['padding_side']!r}")
     if "return_tensors" in options and options["return_tensors"] not in RETURN_TENSORS:
@@ -460,6 +605,10 @@ def check_option_values(options: dict) -> None:
         raise TypeError(f"lowercase must be True or False, got {describe(options['lowercase'])}")
     if "depth_unit" in options and options["depth_unit"] not in DEPTH_UNITS:
         raise ValueError(f"depth_unit must be one of {list(DEPTH_UNITS)}, got {options['depth_unit']!r}")
+    if "allow_implausible_depth" in options and not isinstance(options["allow_implausible_depth"], bool):
+        raise TypeError(
+            f"allow_implausible_depth must be True or False, got {describe(options['allow_implausible_depth'])}"
+        )
 
 
 def check_text_options(text_kw: dict, merged: dict) -> None:

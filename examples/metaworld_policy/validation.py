@@ -28,7 +28,9 @@ from .ego3d import intrinsics_valid, validate_intrinsics
 
 __all__ = [
     "ACTION_DIM_NAMES",
+    "PRINCIPAL_POINT_MAX_OFFSET",
     "check_finite",
+    "check_principal_point_centred",
     "check_image_inputs",
     "check_predict_arguments",
     "check_safetensors_file",
@@ -92,6 +94,55 @@ def check_finite(
     if dim_names is not None and idx and len(dim_names) == a.shape[-1]:
         where += f" ({dim_names[idx[-1]]})"
     raise ValueError(f"{name} holds {bad.size} NaN/inf value(s); the first is at {where}: {a[idx]}")
+
+
+#: how far (fraction of the image width / height) a principal point may lie from the image centre where
+#: intrinsics are checked against the image size (docs/INPUTS.md, ``spatialvla-dataset convert``)
+PRINCIPAL_POINT_MAX_OFFSET = 0.2
+
+
+def check_principal_point_centred(
+    K: Any,
+    height: float,
+    width: float,
+    *,
+    name: str = "intrinsic",
+    max_offset: float = PRINCIPAL_POINT_MAX_OFFSET,
+    opt_out: str | None = None,
+) -> None:
+    """Refuse intrinsics that belong to another image size than ``height x width`` (pixels).
+
+    Rule: the principal point of every K lies within ``max_offset`` of the image size from the image centre
+    (``|cx - W/2| <= max_offset * W`` and ``|cy - H/2| <= max_offset * H``). A real camera's principal point
+    is within a few percent of the centre, so a K calibrated at another resolution (e.g. 640 x 480 used on
+    128 x 96 images: cx = 320 outside the 128-pixel width; or 128 x 96 used on 640 x 480: cx = 64 far left of
+    320) fails, while the K of the same camera at this size passes. ``K`` is ``(3, 3)`` or ``(T, 3, 3)``.
+
+    Raises:
+        ValueError: naming the first bad K, its principal point, the image size, the image size it implies
+            (``2 cx x 2 cy``), the scale that maps it, and ``opt_out`` (how to accept an off-centre crop).
+    """
+    k = np.asarray(K, dtype=np.float64).reshape(-1, 3, 3)
+    cx, cy = k[:, 0, 2], k[:, 1, 2]
+    bad = (np.abs(cx - width / 2) > max_offset * width) | (np.abs(cy - height / 2) > max_offset * height)
+    if not bad.any():
+        return
+    i = int(np.argmax(bad))
+    implied_w, implied_h = 2 * cx[i], 2 * cy[i]
+    where = f" (frame {i}; {int(bad.sum())} of {len(k)} bad)" if np.ndim(K) == 3 else ""
+    hint = f"; an off-centre crop's K: pass {opt_out}" if opt_out else ""
+    implied = (
+        f"it is the centre of {implied_w:g} x {implied_h:g} images: intrinsics for another resolution? K at "
+        f"this size = K with fx, cx scaled by {width:g}/{implied_w:g} and fy, cy by {height:g}/{implied_h:g} "
+        f"(if it was calibrated at {implied_w:g} x {implied_h:g})"
+        if implied_w > 0 and implied_h > 0
+        else "it lies outside the image: intrinsics for another resolution or crop?"
+    )
+    raise ValueError(
+        f"{name}{where}: principal point (cx, cy) = ({cx[i]:g}, {cy[i]:g}) is not near the centre of the "
+        f"{width:g} x {height:g} (W x H) images (allowed: within {max_offset:.0%} of the width / height of "
+        f"({width / 2:g}, {height / 2:g})); {implied}{hint}"
+    )
 
 
 def positive_int(name: str, value: Any, minimum: int = 1) -> int:

@@ -31,7 +31,7 @@ def collect_dataset(
         sys.executable, "-m", "spatialvla.sim.collect", "--tasks", *tasks, "--episodes", *episodes,
         "--action-noise-m", str(noise_m), "--workers", str(c["workers"]), "--seed", str(c["seed"]),
         "--image-size", str(c["image_size"]), "--camera", camera, "--max-steps", str(c["max_steps"]),
-        "--out", str(out), "--overwrite",
+        "--depth-storage", c["depth_storage"], "--out", str(out), "--overwrite",
     ]  # fmt: skip
     if crop is not None:
         argv += ["--crop", ",".join(str(v) for v in crop)]

@@ -33,6 +33,9 @@ COLLECT = {
     "camera": "corner4",
     "crop": (0.14, 0.28, 0.68, 0.68),
     "max_steps": 200,
+    # the shipped weights were trained on lossless uint16 millimetres; LeRobot's depth video (the collect
+    # default) is within 1.4 mm but not bit-equal, so the reproduction keeps the old storage
+    "depth_storage": "uint16",
 }
 VISION_CHECK_TASKS = ["reach", "push"]
 #: held-out configurations: seed 1 chooses the shipped candidate (validation), seed 0 measures it (test)

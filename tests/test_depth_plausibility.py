@@ -1,0 +1,231 @@
+"""Depth plausibility: one check (``inputs_spatialvla.check_depth_plausible``) wherever depth enters.
+
+A depth map whose median over its valid pixels (finite, > 0) lies outside 5 cm .. 20 m is almost always in
+another unit than declared. The three common forms are each refused with the likely mistake named: metres
+cast to uint16 millimetres (values 0-2 mm), float millimetres given as metres (400-900 "m"), metres given
+with ``depth_unit="mm"`` (0.4-0.9 mm). The cases run through the check itself (analytic medians), the
+processor, the dataset reader and training dataset, and a real server over a loopback socket.
+``spatialvla-dataset convert`` / ``info`` are covered in tests/test_dataset_cli.py.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from spatialvla.action_tokenizer import SpatialActionTokenizer
+from spatialvla.inputs_spatialvla import (
+    DEPTH_MEDIAN_SAMPLES,
+    PLAUSIBLE_DEPTH_MEDIAN_M,
+    check_depth_plausible,
+    depth_median,
+)
+from spatialvla.tiny_tokenizer import build_tiny_processor
+
+BINS = {
+    "translation": {"theta_bins": 4, "phi_bins": 8, "r_bins": 2},
+    "rotation": {"roll_bins": 4, "pitch_bins": 4, "yaw_bins": 4},
+    "gripper": 2,
+}  # fmt: skip
+STATS = {"robot": {"action": {"q01": [-1.0] * 7, "q99": [1.0] * 7, "mask": [True] * 6 + [False]}}}
+RNG = np.random.default_rng(0)
+METRES = RNG.uniform(0.4, 0.9, (48, 64)).astype(np.float32)  # a tabletop scene, median ~0.65 m
+IMAGE = RNG.integers(0, 256, (48, 64, 3), dtype=np.uint8)
+
+#: the three unit mistakes: (depth as given, declared unit, words of the message)
+UNIT_MISTAKES = {
+    "metres_cast_to_uint16_mm": (
+        (METRES * 3).astype(np.uint16),
+        "mm",
+        "metres stored as integer millimetres",
+    ),
+    "float_millimetres_as_metres": (METRES * 1000, "m", "millimetres given as metres"),
+    "metres_as_millimetres": (METRES, "mm", "metres given as millimetres"),
+}
+
+
+@pytest.fixture(scope="module")
+def processor():
+    return build_tiny_processor(SpatialActionTokenizer.uniform(BINS), STATS)
+
+
+# ---------------------------------------------------------------------------------------------- the check
+@pytest.mark.parametrize("case", sorted(UNIT_MISTAKES))
+def test_each_unit_mistake_is_refused_naming_it(case):
+    depth, unit, words = UNIT_MISTAKES[case]
+    with pytest.raises(ValueError) as err:
+        check_depth_plausible(depth, declared_unit=unit, name="depth[0]")
+    text = str(err.value)
+    assert text.startswith("depth[0]: median valid depth") and words in text, text
+    assert "allow_implausible_depth=True" in text  # the opt-out is named
+    # the opt-out accepts it and returns the median in metres
+    median = check_depth_plausible(depth, declared_unit=unit, allow_implausible=True)
+    scale = {"m": 1.0, "mm": 1e-3}[unit]
+    assert median == pytest.approx(float(np.median(depth[depth > 0].astype(np.float64))) * scale)
+
+
+def test_plausible_range_edges_and_what_counts_as_valid():
+    lo, hi = PLAUSIBLE_DEPTH_MEDIAN_M
+    for median in (lo, 1.0, hi):  # the documented range is closed
+        assert check_depth_plausible(np.full((8, 8), median, np.float32)) == pytest.approx(median)
+    for median in (lo * 0.99, hi * 1.01):
+        with pytest.raises(ValueError, match="outside the plausible 0.05 m to 20 m"):
+            check_depth_plausible(np.full((8, 8), median, np.float32))
+    # invalid pixels (0, NaN, inf, negative) do not count: 90 % holes around a 1 m object is plausible
+    d = np.zeros((20, 20), np.float32)
+    d[:2] = 1.0
+    d[5, :4] = [np.nan, np.inf, -3.0, 0.0]
+    assert check_depth_plausible(d) == 1.0
+    # no valid pixel: an empty map, not an error (NaN median)
+    assert np.isnan(check_depth_plausible(np.zeros((4, 4), np.uint16), declared_unit="mm"))
+    with pytest.raises(ValueError, match=r"declared_unit must be one of \['m', 'mm'\]"):
+        check_depth_plausible(d, declared_unit="cm")
+
+
+def test_median_of_a_large_stack_uses_a_bounded_even_subsample():
+    """(200, 480, 640) depth: the subsample holds at most ~DEPTH_MEDIAN_SAMPLES pixels and its median is the
+    analytic one of a linear ramp (the ramp's median is its middle value)."""
+    ramp = np.linspace(0.5, 2.5, 480 * 640, dtype=np.float32).reshape(480, 640)  # median 1.5 m
+    stack = np.broadcast_to(ramp, (200, 480, 640))
+    summary = depth_median(stack)
+    assert summary["median_m"] == pytest.approx(1.5, abs=0.02)
+    assert summary["min_m"] >= 0.5 and summary["max_m"] <= 2.5 and summary["valid_fraction"] == 1.0
+    from spatialvla.inputs_spatialvla import _depth_subsample
+
+    assert _depth_subsample(stack).size <= 1.1 * DEPTH_MEDIAN_SAMPLES
+    assert _depth_subsample(ramp[:200, :300]).size == 200 * 300  # small maps: every pixel
+
+
+# ---------------------------------------------------------------------------------------------- processor
+@pytest.mark.parametrize("case", sorted(UNIT_MISTAKES))
+def test_processor_refuses_each_unit_mistake(processor, case):
+    depth, unit, words = UNIT_MISTAKES[case]
+    with pytest.raises(ValueError, match=words):
+        processor(images=[IMAGE], text=["put the cube"], depth=[depth], depth_unit=unit)
+    out = processor(
+        images=[IMAGE], text=["put the cube"], depth=[depth], depth_unit=unit, allow_implausible_depth=True
+    )
+    assert out["depth"].shape == (1, 1, processor.image_size, processor.image_size)
+
+
+def test_processor_check_does_not_change_valid_depth(processor):
+    """For a plausible map the check only reads: the output is bit-identical with and without the opt-out,
+    and a second map in the batch is checked on its own (the error names depth[1])."""
+    kw = dict(images=[IMAGE, IMAGE], text=["a", "b"], depth=[METRES, METRES * 2])
+    ref = processor(**kw)["depth"]
+    assert torch.equal(processor(**kw, allow_implausible_depth=True)["depth"], ref)
+    with pytest.raises(ValueError, match=r"^depth\[1\]: median valid depth 645"):
+        processor(images=[IMAGE, IMAGE], text=["a", "b"], depth=[METRES, METRES * 1000])
+    with pytest.raises(TypeError, match="allow_implausible_depth must be True or False"):
+        processor(**kw, allow_implausible_depth="yes")
+    # the option given in common_kwargs is the processor's (not a library error)
+    with pytest.raises(ValueError, match="metres given as millimetres"):
+        processor(**kw, common_kwargs={"depth_unit": "mm"})
+
+
+# ---------------------------------------------------------------------------------------------- datasets
+def _uint16_dataset(root, depth_mm: np.ndarray):
+    """A 2-episode LeRobot dataset whose depth column holds ``depth_mm`` (uint16) in every frame."""
+    from spatialvla.lerobot_io import LeRobotWriter
+
+    h, w = depth_mm.shape
+    features = {
+        "observation.images.image": {"dtype": "video", "shape": [h, w, 3], "names": None},
+        "action": {"dtype": "float32", "shape": [7], "names": None},
+        "observation.depth": {"dtype": "uint16", "shape": [h, w], "names": ["height", "width"]},
+    }
+    writer = LeRobotWriter(root, 10, features, depth_storage="uint16")
+    for _ in range(2):
+        writer.add_episode(
+            {
+                "observation.images.image": np.zeros((3, h, w, 3), np.uint8),
+                "action": np.zeros((3, 7), np.float32),
+                "observation.depth": np.broadcast_to(depth_mm, (3, h, w)),
+            },
+            "pick up the block",
+        )
+    return writer.finalize()
+
+
+def test_reader_and_training_dataset_refuse_metres_stored_as_millimetres(tmp_path):
+    from spatialvla.lerobot_io import LeRobotDataset
+    from spatialvla.train.data import SpatialVLAFrameDataset
+
+    bad = _uint16_dataset(tmp_path / "bad", (METRES * 3).astype(np.uint16))  # metres cast: 1-2 "mm"
+    ds = LeRobotDataset(bad)
+    with pytest.raises(
+        ValueError, match=r"depth feature 'observation.depth' of the dataset .*bad.*metres stored"
+    ):
+        ds.check_depth("observation.depth")
+    with pytest.raises(ValueError, match="--allow_implausible_depth True"):
+        SpatialVLAFrameDataset(bad, depth_key="observation.depth")
+    frames = SpatialVLAFrameDataset(bad, depth_key="observation.depth", allow_implausible_depth=True)
+    assert frames[0]["depth_m"].max() <= 0.002  # read as stored: the opt-out changes nothing
+    good = _uint16_dataset(tmp_path / "good", np.round(METRES * 1000).astype(np.uint16))
+    median = LeRobotDataset(good).check_depth("observation.depth")
+    assert median == pytest.approx(np.median(np.round(METRES * 1000)) / 1000)
+    SpatialVLAFrameDataset(good, depth_key="observation.depth")  # plausible: accepted
+
+
+# ---------------------------------------------------------------------------------------------- server
+def _tiny_checkpoint(folder):
+    from spatialvla import SpatialVLAConfig, SpatialVLAForConditionalGeneration
+    from spatialvla.examples import random_model_demo as demo
+    from spatialvla.hub import save_hub_folder
+    from spatialvla.train.grids import gaussian_grids
+
+    grids = gaussian_grids(demo.DEMO_GAUSSIANS, num_bins=demo.DEMO_NUM_BINS)
+    processor = build_tiny_processor(
+        grids, demo.DEMO_STATISTICS, words=demo.DEMO_WORDS, intrinsic_config=demo.DEMO_CAMERA
+    )
+    config = SpatialVLAConfig.tiny(
+        use_vision_zoe=False,
+        base_vocab_size=len(processor.tokenizer) - grids.vocab_size,
+        action_slot_sizes=tuple(b - a for a, b in grids.slot_ranges),
+    )
+    torch.manual_seed(0)
+    model = SpatialVLAForConditionalGeneration(config).eval()
+    return save_hub_folder(model, processor, folder, title="tiny depth test")
+
+
+def test_server_replies_with_the_unit_error_and_keeps_serving(tmp_path):
+    pytest.importorskip("websockets", reason="the [serve] extra is not installed")
+    pytest.importorskip("msgpack", reason="the [serve] extra is not installed")
+    from spatialvla.serve.client import PolicyClient, ServerError
+    from spatialvla.serve.engine import PolicyEngine
+    from spatialvla.serve.protocol import make_observation
+    from spatialvla.serve.server import PolicyServer
+
+    engine = PolicyEngine.from_checkpoint(_tiny_checkpoint(tmp_path / "tiny"))
+    with PolicyServer(engine, port=0, max_batch=2, max_wait_ms=10).start_in_thread() as running:
+        with PolicyClient(running.url, timeout=60) as client:
+            with pytest.raises(ServerError, match="millimetres given as metres") as err:
+                client.infer(make_observation(IMAGE, "put the cube", METRES * 1000))
+            assert "allow_implausible_depth" in str(err.value)
+            good = client.infer(make_observation(IMAGE, "put the cube", METRES))
+            assert np.isfinite(good["actions"]).all()
+
+
+# ---------------------------------------------------------------------------------------------- collect
+def test_collected_depth_is_checked_per_episode(monkeypatch):
+    """``spatialvla-collect``'s rollout: the simulator's real depth passes; a renderer that returned
+    kilometres (metres / 1000; injected below the renderer) is refused naming the task and configuration."""
+    pytest.importorskip("metaworld", reason="the [sim] extra is not installed")
+    import os
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from spatialvla.sim.collect import rollout_expert
+    from spatialvla.sim.metaworld_env import CameraSpec, MetaWorldEnv
+
+    env = MetaWorldEnv("reach", 0, "train", CameraSpec("corner4", 32), max_episode_steps=10)
+    frames, _ = rollout_expert(env, 0, 3)
+    median = check_depth_plausible(frames["observation.depth"], declared_unit="mm")
+    assert 0.3 < median < 3.0  # a table-top scene
+    render = env.renderer.render
+    monkeypatch.setattr(env.renderer, "render", lambda data: (lambda rgb, d: (rgb, d / 1000))(*render(data)))
+    with pytest.raises(
+        ValueError, match=r"^reach: simulator depth of configuration 0 \(camera 'corner4'\): median"
+    ):
+        rollout_expert(env, 0, 3)
+    env.close()
