@@ -630,7 +630,9 @@ def test_random_init_is_sane():
 
 _SUBPROCESS_PREDICT = """
 import sys
-sys.path = [p for p in sys.path if p not in ("", ".") and not p.startswith(sys.argv[2])]
+import os
+repo = sys.argv[2].rstrip(os.sep)
+sys.path = [p for p in sys.path if p not in ("", ".", repo) and not p.startswith(repo + os.sep)]
 sys.modules["spatialvla"] = None  # the package must not be needed
 import torch
 from transformers import AutoModel
