@@ -602,7 +602,11 @@ def _csv(text: str) -> list[str]:
 def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--json", action="store_true", help="print the JSON list of records (only)")
-    parser.add_argument("--quick", action="store_true", help="tiny + mid, batch 1 and 8, float32, 2 repeats")
+    parser.add_argument(
+        "--quick",
+        action="store_true",
+        help="tiny + mid at batch 1, float32, 2 timed rounds (under 2 minutes on 2 busy cores)",
+    )
     parser.add_argument("--configs", default="tiny,mid,released_width")
     parser.add_argument("--batches", default="1,8,32")
     parser.add_argument("--dtypes", default="float32,bfloat16")

@@ -428,6 +428,46 @@ def goal_tracking_table(root: Path) -> str:
     )
 
 
+SPEED_AB = "speed-ab-authors/results.json"
+
+
+def speed_ab_table(root: Path) -> str:
+    """The interleaved A/B against the authors' code (``bench/ab_authors.py``): one row per threads x case x
+    batch, ratios ours / authors (min and median over the rounds) of the 12-step chunk and of the prefill."""
+    raw = json.loads((root / "results" / "raw" / SPEED_AB).read_text())
+    rows = []
+    for r in sorted(raw["records"], key=lambda r: (r["threads"], r["case"], r["batch"])):
+        chunk, prefill = r["chunk"], r["prefill"]
+        same = r.get("unconstrained_tokens_equal_authors")
+        rows.append(
+            [
+                str(r["threads"]),
+                r["case"],
+                str(r["batch"]),
+                f"{chunk['ratio_min']:.2f} / {chunk['ratio_median']:.2f}",
+                f"{prefill['ratio_min']:.2f} / {prefill['ratio_median']:.2f}",
+                f"{chunk['ours_min_s']:.2f} / {chunk['authors_min_s']:.2f}",
+                "-" if same is None else ("yes" if same else "no"),
+            ]
+        )
+    head = (
+        f"{raw['date']}, code `{raw['code_commit']}`, {raw['machine']}; {raw['wall_s']:.0f} s "
+        f"([raw](../results/raw/{SPEED_AB})).\n\n"
+    )
+    return head + table(
+        [
+            "threads",
+            "case",
+            "batch",
+            "chunk ratio min / median",
+            "prefill ratio min / median",
+            "chunk s, ours / authors (min)",
+            "greedy tokens = authors'",
+        ],
+        rows,
+    )
+
+
 def media_files(root: Path) -> list[Path]:
     return sorted(p for p in (root / "results" / "media").rglob("*") if p.is_file())
 
@@ -455,6 +495,7 @@ def render(root: Path = ROOT) -> str:
         "DROPPED": dropped_section(runs),
         "GOAL_VISIBILITY": goal_visibility_table(root),
         "GOAL_TRACKING": goal_tracking_table(root),
+        "SPEED_AB": speed_ab_table(root),
         "ABLATION_POOLED": ablation_pooled(runs),
         "ABLATION_TABLE": ablation_table(runs),
         "RUN_SECTIONS": run_sections(runs),
