@@ -105,46 +105,17 @@ def column_to_numpy(col: pa.ChunkedArray, shape: Sequence[int]) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------------------- tasks
-def _pandas_metadata() -> bytes:
-    """The ``pandas`` schema metadata pyarrow writes for LeRobot's tasks frame (``task_index`` column,
-    string index named ``task``), as ``DataFrame.to_parquet`` does in LeRobot 0.6.1."""
-    try:
-        import pandas
-
-        pandas_version = pandas.__version__
-    except ImportError:  # pragma: no cover - pandas comes with datasets
-        pandas_version = "2.3.3"
-    meta = {
-        "index_columns": ["task"],
-        "column_indexes": [
-            {"name": None, "field_name": None, "pandas_type": "unicode", "numpy_type": "object",
-             "metadata": {"encoding": "UTF-8"}},
-        ],
-        "columns": [
-            {"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64",
-             "metadata": None},
-            {"name": "task", "field_name": "task", "pandas_type": "unicode", "numpy_type": "object",
-             "metadata": None},
-        ],
-        "attributes": {},
-        "creator": {"library": "pyarrow", "version": pa.__version__},
-        "pandas_version": pandas_version,
-    }  # fmt: skip
-    return json.dumps(meta).encode()
-
-
 def write_tasks(path: str | os.PathLike, tasks: Sequence[str]) -> None:
-    """Write ``meta/tasks.parquet`` in LeRobot 0.6.1's layout: columns ``task_index`` (int64) and ``task``
-    (string), ``task`` being the pandas index (LeRobot looks a task string up in that index).
-    ``tasks[i]`` is the task of ``task_index`` i."""
-    schema = pa.schema(
-        [("task_index", pa.int64()), ("task", pa.string())], metadata={b"pandas": _pandas_metadata()}
+    """Write ``meta/tasks.parquet`` as LeRobot 0.6.1 does (``DataFrame.to_parquet`` of a frame with column
+    ``task_index`` and the task strings as its index, named ``task``: LeRobot looks a task string up in that
+    index). ``tasks[i]`` is the task of ``task_index`` i. pandas comes with ``datasets``."""
+    import pandas as pd
+
+    frame = pd.DataFrame(
+        {"task_index": np.arange(len(tasks), dtype=np.int64)},
+        index=pd.Index([str(t) for t in tasks], name="task"),
     )
-    table = pa.table(
-        [pa.array(range(len(tasks)), pa.int64()), pa.array([str(t) for t in tasks], pa.string())],
-        schema=schema,
-    )
-    pq.write_table(table, path)
+    frame.to_parquet(path)
 
 
 def read_tasks(path: str | os.PathLike) -> list[str]:

@@ -274,6 +274,19 @@ class LeRobotWriter:
         self._num_frames += length
         return ep
 
+    def abort(self) -> None:
+        """Give up a write that failed: close the open video encoders (an encoder left open reports on stderr
+        when it is garbage collected) and accept nothing more. Errors of the failed write matter more than
+        these, so closing errors are ignored; removing the folder is the caller's choice."""
+        if self._finalized:
+            return
+        self._finalized = True
+        for enc in self._encoders.values():
+            try:
+                enc.close()
+            except Exception:  # noqa: BLE001 - best effort on the error path
+                pass
+
     def finalize(self) -> Path:
         """Write the remaining data, close the videos, write the metadata; returns the dataset root."""
         if self._finalized:

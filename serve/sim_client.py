@@ -25,6 +25,7 @@ import numpy as np
 from ..atomic import write_json
 from ..sim.evaluate import build_parser as build_eval_parser
 from ..sim.evaluate import evaluate as evaluate_policy
+from ..sim.evaluate import policy_options
 from ..sim.policies import ChunkBatchPolicy
 from .client import PolicyClient
 from .protocol import make_observation
@@ -178,17 +179,7 @@ def evaluate(args) -> dict:
         ServerUnavailableError: nothing answered at ``args.server``.
     """
     api_key = api_key_from_args(args)
-    policy = ServerBatchPolicy(
-        args.server,
-        api_key=api_key,
-        unnorm_key=args.unnorm_key,
-        execution=args.execution,
-        replan_every=args.replan_every,
-        ensemble_decay=args.ensemble_decay,
-        sticky_gripper=args.sticky_gripper,
-        blank_images=args.blank_image,
-        blank_depths=args.blank_depth,
-    )
+    policy = ServerBatchPolicy(args.server, api_key=api_key, **policy_options(args))
     try:
         report = evaluate_policy(args, policy=policy)
     finally:

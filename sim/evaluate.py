@@ -50,6 +50,7 @@ __all__ = [
     "evaluate",
     "TaskResult",
     "load_model_policy",
+    "policy_options",
     "print_report",
     "main",
 ]
@@ -251,16 +252,21 @@ def make_policy(args) -> object:
         raise FileNotFoundError(
             f"--policy must be 'expert', 'random' or a checkpoint folder; {args.policy!r} is none of these"
         )
-    return load_model_policy(
-        args.policy,
-        unnorm_key=args.unnorm_key,
-        execution=args.execution,
-        replan_every=args.replan_every,
-        ensemble_decay=args.ensemble_decay,
-        sticky_gripper=args.sticky_gripper,
-        blank_images=args.blank_image,
-        blank_depths=args.blank_depth,
-    )
+    return load_model_policy(args.policy, **policy_options(args))
+
+
+def policy_options(args) -> dict:
+    """The statistics key, chunk execution and blank-input options of parsed ``args``, as the keywords of
+    :func:`load_model_policy` and of the remote evaluation's ``ServerBatchPolicy``."""
+    return {
+        "unnorm_key": args.unnorm_key,
+        "execution": args.execution,
+        "replan_every": args.replan_every,
+        "ensemble_decay": args.ensemble_decay,
+        "sticky_gripper": args.sticky_gripper,
+        "blank_images": args.blank_image,
+        "blank_depths": args.blank_depth,
+    }
 
 
 def evaluate(args, policy=None) -> dict:

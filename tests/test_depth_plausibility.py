@@ -169,35 +169,16 @@ def test_reader_and_training_dataset_refuse_metres_stored_as_millimetres(tmp_pat
 
 
 # ---------------------------------------------------------------------------------------------- server
-def _tiny_checkpoint(folder):
-    from spatialvla import SpatialVLAConfig, SpatialVLAForConditionalGeneration
-    from spatialvla.examples import random_model_demo as demo
-    from spatialvla.hub import save_hub_folder
-    from spatialvla.train.grids import gaussian_grids
-
-    grids = gaussian_grids(demo.DEMO_GAUSSIANS, num_bins=demo.DEMO_NUM_BINS)
-    processor = build_tiny_processor(
-        grids, demo.DEMO_STATISTICS, words=demo.DEMO_WORDS, intrinsic_config=demo.DEMO_CAMERA
-    )
-    config = SpatialVLAConfig.tiny(
-        use_vision_zoe=False,
-        base_vocab_size=len(processor.tokenizer) - grids.vocab_size,
-        action_slot_sizes=tuple(b - a for a, b in grids.slot_ranges),
-    )
-    torch.manual_seed(0)
-    model = SpatialVLAForConditionalGeneration(config).eval()
-    return save_hub_folder(model, processor, folder, title="tiny depth test")
-
-
 def test_server_replies_with_the_unit_error_and_keeps_serving(tmp_path):
     pytest.importorskip("websockets", reason="the [serve] extra is not installed")
     pytest.importorskip("msgpack", reason="the [serve] extra is not installed")
+    from spatialvla.examples.random_model_demo import build_and_save
     from spatialvla.serve.client import PolicyClient, ServerError
     from spatialvla.serve.engine import PolicyEngine
     from spatialvla.serve.protocol import make_observation
     from spatialvla.serve.server import PolicyServer
 
-    engine = PolicyEngine.from_checkpoint(_tiny_checkpoint(tmp_path / "tiny"))
+    engine = PolicyEngine.from_checkpoint(build_and_save(tmp_path / "tiny"))
     with PolicyServer(engine, port=0, max_batch=2, max_wait_ms=10).start_in_thread() as running:
         with PolicyClient(running.url, timeout=60) as client:
             with pytest.raises(ServerError, match="millimetres given as metres") as err:

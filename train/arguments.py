@@ -28,6 +28,8 @@ from importlib import import_module
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from ..cli_errors import help_states_default
+
 if TYPE_CHECKING:
     from transformers import TrainingArguments
 
@@ -223,7 +225,7 @@ class TrainingHelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
         text = action.help or ""
         if isinstance(action, argparse._StoreFalseAction) and action.option_strings[0].startswith("--no_"):
             return f"turn off --{action.dest} (on by default)"
-        if "default" in text.lower():
+        if help_states_default(text):
             return text
         return super()._get_help_string(action)
 

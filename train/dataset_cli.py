@@ -439,6 +439,7 @@ def convert_npz_folder(
     )
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".partial", dir=target.parent))
+    writer = None
     try:
         writer = LeRobotWriter(tmp, fps, _features(first), robot_type=robot_type, depth_storage=depth_storage)
         for path in tqdm(files, desc="convert", unit="ep", disable=not progress):
@@ -447,20 +448,11 @@ def convert_npz_folder(
         writer.finalize()
         _move_into_place(tmp, target)
     except BaseException:
-        _close_encoders(locals().get("writer"))
+        if writer is not None:
+            writer.abort()
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return out
-
-
-def _close_encoders(writer: Any) -> None:
-    """Close the video encoders of an abandoned writer (an encoder left open reports on stderr when it is
-    garbage collected); errors of the failed write matter more than these, so they are ignored."""
-    for encoder in list(getattr(writer, "_encoders", {}).values()):
-        try:
-            encoder.close()
-        except Exception:  # noqa: BLE001 - best effort on the error path
-            pass
 
 
 # ------------------------------------------------------------------------------------------ info

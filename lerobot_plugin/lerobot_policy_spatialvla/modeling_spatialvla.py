@@ -187,18 +187,9 @@ def build_model_and_processor(config: SpatialVLAConfig, meta):
 
 
 def _load_folder(folder: Path):
-    """(model, processor) of a transformers SpatialVLA checkpoint folder.
-
-    The installed config class is registered with ``AutoConfig`` first: transformers 5.24's processor
-    loading reads the folder's ``config.json`` through ``AutoConfig``, which would otherwise ask whether to
-    run the folder's remote code (the same code as the installed package)."""
-    from transformers import AutoConfig
-
-    from spatialvla.configuration_spatialvla import SpatialVLAConfig as ModelConfig
+    """(model, processor) of a transformers SpatialVLA checkpoint folder."""
     from spatialvla.modeling_spatialvla import SpatialVLAForConditionalGeneration
     from spatialvla.processing_spatialvla import SpatialVLAProcessor
-
-    AutoConfig.register(ModelConfig.model_type, ModelConfig, exist_ok=True)
 
     model = SpatialVLAForConditionalGeneration.from_pretrained(folder, dtype=torch.float32)
     return model, SpatialVLAProcessor.from_pretrained(folder)
