@@ -135,8 +135,8 @@ def adopt_folder_layout(config, folder: str | os.PathLike, subfolder: str = "") 
 
 
 def _check_folder_processor_config(config, path: Path, saved: dict) -> None:
-    """``processor_config.json`` next to the weights vs ``config.json``: chunk size, image size and the
-    number of ``<image>`` tokens (the legacy ``preprocessor_config.json`` holds the image processor)."""
+    """``processor_config.json`` next to the weights vs ``config.json``: chunk size, image size, the
+    number of ``<image>`` tokens, camera views and the robot-state dimension (the legacy ``preprocessor_config.json`` holds the image processor)."""
     image = saved.get("image_processor")
     if not isinstance(image, dict):
         image = _read_json(path.with_name("preprocessor_config.json"))
@@ -152,7 +152,10 @@ def _check_folder_processor_config(config, path: Path, saved: dict) -> None:
             _image_tokens(config),
             "(image_size / patch_size)^2",
         ),
-    ]
+        ("camera views", len(saved["camera_names"]) if saved.get("camera_names") else None,
+         getattr(config, "num_views", 1), "num_views"),
+        ("robot-state dimension", saved.get("state_dim"), getattr(config, "state_dim", 0), "state_dim"),
+    ]  # fmt: skip
     problems = [
         f"{what}: {path.name} {mine} vs config.json {theirs} ({field})"
         for what, mine, theirs, field in checks
@@ -253,7 +256,7 @@ def regrid_action_rows(model, old_tokenizer, new_tokenizer) -> None:
 def check_processor(config, processor) -> None:
     """Raise ``ValueError`` listing every disagreement between ``processor`` and a model ``config``: number
     of action tokens, first action-token id, action chunk size T, image size, number of ``<image>`` tokens,
-    the ``<image>`` id, and a tokenizer larger than the vocabulary (each naming both sides)."""
+    camera views, robot-state dimension, the ``<image>`` id, and a tokenizer larger than the vocabulary (each naming both sides)."""
     vision = config.vision_config
     checks = [
         ("action tokens", getattr(getattr(processor, "action_tokenizer", None), "vocab_size", None),
@@ -265,6 +268,9 @@ def check_processor(config, processor) -> None:
         ("image size", getattr(processor, "image_size", None), int(vision.image_size), "vision_config.image_size"),
         ("<image> tokens per image", getattr(processor, "num_image_tokens", None), _image_tokens(config),
          "(image_size / patch_size)^2"),
+        ("camera views", getattr(processor, "num_views", None), getattr(config, "num_views", 1), "num_views"),
+        ("robot-state dimension", getattr(processor, "state_dim", None), getattr(config, "state_dim", 0),
+         "state_dim"),
     ]  # fmt: skip
     tokenizer = getattr(processor, "tokenizer", None)
     if tokenizer is not None:

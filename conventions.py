@@ -23,6 +23,8 @@ __all__ = [
     "CROP_BOX_ORDER",
     "DEFAULT_NORMALIZATION_MASK",
     "DEPTH_UNITS",
+    "EGO3D_NORM_CENTER_M",
+    "EGO3D_NORM_SCALE_M",
     "EOS_TOKEN",
     "GRIPPER_INDEX",
     "GRIPPER_OPEN_THRESHOLD",
@@ -64,6 +66,11 @@ MAX_DEPTH_M = 1000.0
 INVALID_DEPTH_M = 0.0
 #: accepted depth units -> metres per unit
 DEPTH_UNITS = {"m": 1.0, "mm": 1e-3}
+
+# Normalisation of the Ego3D points: c_n = (c - centre) / scale, so camera-frame x, y in [-2, 2] m and z in
+# [0, 4] m map to [-1, 1] (the released model; a robot-frame model sets its own, config.ego3d_center_m / _scale_m).
+EGO3D_NORM_CENTER_M = (0.0, 0.0, 2.0)
+EGO3D_NORM_SCALE_M = 2.0
 
 # ------------------------------------------------------------------------------------------------ images
 #: the field order of every crop box

@@ -169,6 +169,8 @@ class SpatialVLADecodingMixin:
         unconstrained: bool = False,
         max_new_tokens: int | None = None,
         compile: bool | dict = False,
+        extrinsic: torch.FloatTensor | None = None,
+        state: torch.FloatTensor | None = None,
         **unexpected,
     ) -> SpatialVLAActionOutput:
         """Greedy, constrained, batched action decoding (the fast path).
@@ -183,6 +185,8 @@ class SpatialVLADecodingMixin:
             input_ids, attention_mask, token_type_ids: ``(B, L)`` processor outputs.
             pixel_values: ``(B, 3, 224, 224)`` in [0, 1]; intrinsic: ``(B, 3, 3)`` (float32 geometry in
                 any model dtype); depth: ``(B, 1, 224, 224)`` metres (sensor; ZoeDepth is skipped).
+                Several cameras: ``(B, V, ...)`` of each, ``extrinsic`` ``(B, V, 4, 4)``; ``state`` ``(B, D)``
+                normalised (``SpatialVLAModel.forward``).
             processor: a ``SpatialVLAProcessor``: its layout is used (checked against the config,
                 ``checkpoint_spatialvla.processor_layout``) and, when it holds statistics, the tokens are
                 decoded into ``actions`` / ``actions_norm`` (on the ids' device).
@@ -216,8 +220,9 @@ class SpatialVLADecodingMixin:
         decode = processor is not None and not unconstrained and bool(getattr(processor, "statistics", None))
         keys = processor.resolve_unnorm_keys(unnorm_key, input_ids.shape[0]) if decode else None
         mask = left_padded_prompt_mask(input_ids, attention_mask)
-        check_image_inputs(self.config, pixel_values, intrinsic, depth, input_ids)
-        image_features = self.model.encode_images(pixel_values, intrinsic, depth).pooler_output
+        check_image_inputs(self.config, pixel_values, intrinsic, depth, input_ids, extrinsic, state)
+        image_outputs = self.model.encode_images(pixel_values, intrinsic, depth, extrinsic=extrinsic)
+        image_features = self.model.prefix_features(image_outputs, state)
         embeds = self.model.embed_inputs(input_ids, image_features)
         pick = self._full_vocab_argmax if unconstrained else self._slot_picker(layout)
         action_ids = self._greedy_tokens(embeds, mask, token_type_ids, n_new, pick, compile)

@@ -28,6 +28,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .conventions import EGO3D_NORM_CENTER_M, EGO3D_NORM_SCALE_M
+
 __all__ = [
     "EGO3D_NORM_CENTER_M",
     "EGO3D_NORM_SCALE_M",
@@ -39,6 +41,7 @@ __all__ = [
     "intrinsics_valid",
     "masked_area_pool",
     "plot_depth_and_points",
+    "points_to_frame",
     "random_resized_crop_intrinsics",
     "scale_intrinsics",
     "sub_patch_centers",
@@ -46,10 +49,6 @@ __all__ = [
     "validate_intrinsics",
 ]
 
-# Normalisation of camera-frame points: c_n = (c - centre) / scale, so x, y in [-2, 2] m and z in
-# [0, 4] m map to [-1, 1] (released model).
-EGO3D_NORM_CENTER_M = (0.0, 0.0, 2.0)
-EGO3D_NORM_SCALE_M = 2.0
 # Depth used for a sub-patch when its whole image has no valid depth pixel: the z of the normalisation
 # centre, i.e. the encoding's neutral value.
 EMPTY_IMAGE_FILL_DEPTH_M = EGO3D_NORM_CENTER_M[2]
@@ -404,11 +403,35 @@ def backproject_patches(
 # ----------------------------------------------------------------------------------------------------
 
 
-def frequency_encoding(points: torch.Tensor, n_freqs: int = 8) -> torch.Tensor:
+def points_to_frame(points_cam: torch.Tensor, T_frame_from_cam: torch.Tensor) -> torch.Tensor:
+    """Camera-frame points into another frame (e.g. the robot's), in float32.
+
+    points_cam: ``(B, N, 3 * P)`` metres (the layout of :func:`backproject_patches`); T_frame_from_cam:
+    ``(B, 4, 4)`` rigid transforms (camera axes as K's: x right, y down, z forward). Returns ``(B, N, 3 * P)``
+    with every ``(x, y, z)`` replaced by ``R p + t``.
+    """
+    b, n, c = points_cam.shape
+    T = T_frame_from_cam.to(device=points_cam.device, dtype=torch.float32)
+    if T.shape != (b, 4, 4):
+        raise ValueError(
+            f"T_frame_from_cam must be ({b}, 4, 4) for points {tuple(points_cam.shape)}, got {tuple(T.shape)}"
+        )
+    p = points_cam.to(torch.float32).reshape(b, n * (c // 3), 3)
+    out = torch.baddbmm(T[:, None, :3, 3], p, T[:, :3, :3].transpose(1, 2))
+    return out.reshape(b, n, c)
+
+
+def frequency_encoding(
+    points: torch.Tensor,
+    n_freqs: int = 8,
+    center_m: Sequence[float] = EGO3D_NORM_CENTER_M,
+    scale_m: float = EGO3D_NORM_SCALE_M,
+) -> torch.Tensor:
     """Normalise and sinusoidally encode points, in float32.
 
-    points: ``(..., 3 * P)`` camera-frame points in metres (P points of (x, y, z) each).
-    Returns ``(..., 3 * P * (2 * n_freqs + 1))``: per coordinate ``c_n = (c - [0, 0, 2]) / 2`` then
+    points: ``(..., 3 * P)`` points in metres (P points of (x, y, z) each), camera frame (released) or a
+    common frame (several cameras with extrinsics). Returns ``(..., 3 * P * (2 * n_freqs + 1))``: per
+    coordinate ``c_n = (c - center_m) / scale_m`` (released ``[0, 0, 2]`` / ``2``) then
     ``[c_n, sin(2^k c_n) for k < n_freqs, cos(2^k c_n) for k < n_freqs]``, coordinate-major.
     """
     if points.shape[-1] % 3:
@@ -417,8 +440,8 @@ def frequency_encoding(points: torch.Tensor, n_freqs: int = 8) -> torch.Tensor:
         )
     pts = points.to(torch.float32)
     lead = pts.shape[:-1]
-    center = torch.tensor(EGO3D_NORM_CENTER_M, dtype=torch.float32, device=pts.device)
-    c = ((pts.reshape(*lead, -1, 3) - center) / EGO3D_NORM_SCALE_M).reshape(*lead, -1, 1)
+    center = torch.tensor(tuple(center_m), dtype=torch.float32, device=pts.device)
+    c = ((pts.reshape(*lead, -1, 3) - center) / float(scale_m)).reshape(*lead, -1, 1)
     freqs = 2.0 ** torch.arange(n_freqs, dtype=torch.float32, device=pts.device)
     scaled = c * freqs  # (..., 3P, n_freqs)
     feats = torch.cat([c, torch.sin(scaled), torch.cos(scaled)], dim=-1)  # (..., 3P, 2n+1)
@@ -433,10 +456,19 @@ class Ego3DPositionEncoding(nn.Module):
     The frequency features are computed in float32 and cast to the head's dtype.
     """
 
-    def __init__(self, reso: int = 2, hidden_size: int = 1152, n_freqs: int = 8):
+    def __init__(
+        self,
+        reso: int = 2,
+        hidden_size: int = 1152,
+        n_freqs: int = 8,
+        center_m: Sequence[float] = EGO3D_NORM_CENTER_M,
+        scale_m: float = EGO3D_NORM_SCALE_M,
+    ):
         super().__init__()
         self.reso = reso
         self.n_freqs = n_freqs
+        self.center_m = tuple(float(c) for c in center_m)
+        self.scale_m = float(scale_m)
         self.hidden_size = hidden_size
         self.in_features = 3 * reso * reso * (2 * n_freqs + 1)
         self.position_embedding_head = nn.Sequential(
@@ -462,10 +494,11 @@ class Ego3DPositionEncoding(nn.Module):
             raise ValueError(
                 f"points last dimension must be 3 * reso^2 = {3 * self.reso**2}; got {tuple(points.shape)}"
             )
-        return frequency_encoding(points, self.n_freqs)
+        return frequency_encoding(points, self.n_freqs, self.center_m, self.scale_m)
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
-        """``(B, N, 3 reso^2)`` camera-frame points (metres) -> ``(B, N, hidden_size)`` in the head's dtype."""
+        """``(B, N, 3 reso^2)`` points (metres; camera or common frame) -> ``(B, N, hidden_size)`` in the head's
+        dtype."""
         feats = self.frequency_encoding(points)
         return self.position_embedding_head(feats.to(self.position_embedding_head[0].weight.dtype))
 

@@ -57,6 +57,10 @@ __all__ = [
     "depth_batch",
     "depth_median",
     "depth_metres",
+    "extrinsic_batch",
+    "flatten_views",
+    "normalize_state",
+    "views_per_sample",
     "given_intrinsics",
     "image_processor_kwargs",
     "padded_length",
@@ -703,3 +707,103 @@ def place_rows(
     if suffix is not None:
         out[suffix_mask] = suffix.reshape(-1)
     return out, prompt_mask, suffix_mask
+
+
+# ----------------------------------------------------------------------------------------------- several cameras
+def _is_view_item(x, name: str) -> bool:
+    """Whether ``x`` is one view's item (an image, a depth map, a K, a T) rather than a list of them."""
+    if isinstance(x, (str, bytes, Image.Image)):
+        return True
+    if isinstance(x, (np.ndarray, torch.Tensor)):
+        return x.ndim <= (3 if name == "images" else 2)
+    return False
+
+
+def views_per_sample(x, name: str, camera_names: Sequence[str]) -> list[list]:
+    """Several cameras' inputs -> B lists of V items in ``camera_names`` order.
+
+    Accepted: ``[[view_0, ..., view_{V-1}], ...]`` (B x V, camera order), an array / tensor with the views on
+    axis 1 (``(B, V, ...)``), or the named form ``{camera: B items or one array (B, ...)}`` (any key order).
+    A sample with another number of views, a missing or unknown camera, or camera lists of different lengths
+    raise ``ValueError`` naming them and the valid cameras.
+    """
+    names = list(camera_names)
+    v = len(names)
+    if isinstance(x, dict):
+        unknown, missing = sorted(set(x) - set(names)), [c for c in names if c not in x]
+        if unknown or missing:
+            raise ValueError(
+                f"`{name}` by camera: unknown camera(s) {unknown}, missing {missing}; this processor's cameras "
+                f"are {names} (in this order)"
+            )
+        per_camera = [as_list(x[c], f"{name}[{c!r}]") for c in names]
+        lengths = {c: len(items) for c, items in zip(names, per_camera)}
+        if len(set(lengths.values())) != 1:
+            raise ValueError(f"`{name}` by camera: the cameras hold different numbers of samples {lengths}")
+        return [list(views) for views in zip(*per_camera)]
+    if isinstance(x, (np.ndarray, torch.Tensor)) and not _is_view_item(x, name):
+        samples = [list(sample) for sample in x]
+    else:
+        samples = as_list(x, name)
+        if all(_is_view_item(s, name) for s in samples):
+            raise ValueError(
+                f"`{name}`: this processor takes {v} camera views per sample ({names}); pass "
+                f"[[{', '.join(names)}], ...] per sample, or {{camera: [...]}}"
+            )
+        samples = [list(s) if not _is_view_item(s, name) else [s] for s in samples]
+    counts = [len(s) for s in samples]
+    bad = [i for i, c in enumerate(counts) if c != v]
+    if bad:
+        raise ValueError(
+            f"`{name}`: sample {bad[0]} has {counts[bad[0]]} view(s) but this processor takes {v} ({names}) in "
+            f"every sample (view counts per sample: {counts}); a batch cannot mix view counts"
+        )
+    return samples
+
+
+def flatten_views(per_sample: list[list]) -> list:
+    """B lists of V items -> the B * V items, sample-major (sample 0's views, then sample 1's, ...)."""
+    return [item for views in per_sample for item in views]
+
+
+def extrinsic_batch(extrinsic: list, views: int) -> np.ndarray:
+    """B * V ``T_robot_from_cam`` (4, 4) -> ``(B, V, 4, 4)`` float32 (``(B, 4, 4)`` for one view), each a
+    finite rigid transform (``validation.rigid_problems``; ``ValueError`` naming the sample and view)."""
+    from .validation import rigid_problems
+
+    try:
+        T = np.stack([np.asarray(to_numpy(t), dtype=np.float64) for t in extrinsic])
+    except (TypeError, ValueError):
+        raise TypeError("extrinsic must be numeric (4, 4) T_robot_from_cam per view") from None
+    if T.shape[1:] != (4, 4):
+        raise ValueError(f"extrinsic must be (4, 4) T_robot_from_cam per view, got {T.shape[1:]}")
+    problem = rigid_problems(torch.from_numpy(T))
+    if problem is not None:
+        raise ValueError(f"extrinsic (samples x views, sample-major): {problem}")
+    T = T.astype(np.float32)
+    return T.reshape(-1, views, 4, 4) if views > 1 else T
+
+
+def normalize_state(state, state_stats: list[dict], state_dim: int) -> np.ndarray:
+    """Raw robot states ``(B, D)`` -> float32 ``2 (s - q01) / (q99 - q01) - 1`` per sample's statistics
+    (``state_stats`` B ``"state"`` entries; a zero range maps to 0). Not clipped: a state outside the
+    training range stays outside [-1, 1]. Wrong dimension or NaN / inf raise ``ValueError``."""
+    from .validation import check_finite
+
+    s = np.asarray(
+        to_numpy(state) if not isinstance(state, list) else [to_numpy(x) for x in state], np.float64
+    )
+    b = len(state_stats)
+    if s.ndim == 1 and b == 1:
+        s = s[None]
+    if s.shape != (b, state_dim):
+        raise ValueError(
+            f"state must be ({b}, {state_dim}) (one {state_dim}-D robot state per sample), got {s.shape}"
+        )
+    check_finite("state", s, axis_names=("sample", "dim"))
+    q01 = np.array([st["q01"] for st in state_stats], np.float64)
+    q99 = np.array([st["q99"] for st in state_stats], np.float64)
+    span = q99 - q01
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = np.where(span > 0, 2.0 * (s - q01) / np.where(span > 0, span, 1.0) - 1.0, 0.0)
+    return out.astype(np.float32)

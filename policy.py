@@ -12,11 +12,15 @@ per chunk) plus :class:`spatialvla.executor.ChunkExecutor` (docs/DESIGN.md secti
   used such an ensemble with a = 0.8, i.e. the newest chunk weighs most). The gripper of the mean is
   binarised again (>= 0.5 -> 1);
 - ``sticky_gripper=n``: hold a gripper change for n steps.
+
+An observation is either the single-camera arguments (``image``, ``instruction``, ``depth``,
+``intrinsic``) or one observation dict of :mod:`spatialvla.observations` (several ``cameras``, a
+``state``); both reach the processor through ``observations.processor_inputs``.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -24,6 +28,7 @@ import torch
 
 from .checkpoint_spatialvla import processor_layout
 from .executor import ChunkExecutor, check_decay, default_execution, ensemble_actions
+from .observations import processor_inputs
 
 __all__ = ["SpatialVLAPolicy", "PolicyObservation", "ensemble_actions"]
 
@@ -119,41 +124,64 @@ class SpatialVLAPolicy:
     _queue = queued_actions
 
     @torch.no_grad()
-    def predict_chunks(self, observations: Sequence[PolicyObservation]) -> np.ndarray:
-        """One model call: (B, T, 7) un-normalised actions (float64) for B :class:`PolicyObservation`;
-        depth and intrinsics are given for all of them or for none (one ``depth_unit``). Inputs are
-        validated by the processor (docs/INPUTS.md). The tokens are decoded once, inside ``predict_action``."""
-        depths = [o.depth for o in observations]
-        ks = [_intrinsic_3x3(o.intrinsic) for o in observations]
-        units = {o.depth_unit for o in observations}
-        for name, values in (("depth", depths), ("intrinsic", ks)):
-            if len({v is None for v in values}) > 1:
-                raise ValueError(f"{name} must be given for every observation of a batch or for none")
+    def predict_chunks(self, observations: Sequence[PolicyObservation | Mapping]) -> np.ndarray:
+        """One model call: (B, T, 7) un-normalised actions (float64) for B observations, each a
+        :class:`PolicyObservation` or an observation dict of :mod:`spatialvla.observations` (``instruction``,
+        ``image`` ... or ``cameras``, ``state``; depth in metres; the cameras' ``extrinsic`` is read only by a
+        model with ``config.use_extrinsics``); depth and intrinsics are given for all of them or for none (one
+        ``depth_unit``). Inputs are validated by the processor (docs/INPUTS.md). The
+        tokens are decoded once, inside ``predict_action``."""
+        units = {o.depth_unit if isinstance(o, PolicyObservation) else "m" for o in observations}
         if len(units) > 1:
             raise ValueError(f"one depth_unit per batch, got {sorted(units)}")
-        inputs = self.processor(
-            images=[o.image for o in observations],
-            text=[o.instruction for o in observations],
-            unnorm_key=self.unnorm_key,
-            depth=None if depths[0] is None else depths,
-            intrinsic=None if ks[0] is None else np.stack(ks),
-            depth_unit=units.pop(),
-        )
+        use_extrinsics = bool(getattr(self.model.config, "use_extrinsics", False))
+        observation_dicts = [_observation_dict(o) for o in observations]
+        kwargs = processor_inputs(self.processor, observation_dicts, use_extrinsics=use_extrinsics)
+        inputs = self.processor(**kwargs, unnorm_key=self.unnorm_key, depth_unit=units.pop())
         device = next(self.model.parameters()).device
         inputs = {k: v.to(device) for k, v in inputs.items()}
         out = self.model.predict_action(**inputs, processor=self.processor, unnorm_key=self.unnorm_key)
         return out.actions.cpu().numpy().astype(np.float64)
 
     def predict_chunk(
-        self, image, instruction: str, depth=None, intrinsic=None, depth_unit: str = "m"
+        self, image, instruction: str | None = None, depth=None, intrinsic=None, depth_unit: str = "m"
     ) -> np.ndarray:
         """One model call: (T, 7) un-normalised actions (float64) for ``image`` (PIL or HxWx3 uint8) and
         ``instruction``; ``depth`` (H,W) metres (``depth_unit="mm"``: millimetres) and ``intrinsic`` (3,3) at
-        the image size are optional (with depth the depth model is not run)."""
-        return self.predict_chunks([PolicyObservation(image, instruction, depth, intrinsic, depth_unit)])[0]
+        the image size are optional (with depth the depth model is not run). ``image`` may instead be one
+        observation dict (several cameras, a state; the other arguments then stay unset)."""
+        return self.predict_chunks([_step_observation(image, instruction, depth, intrinsic, depth_unit)])[0]
 
     def select_action(
-        self, image, instruction: str, depth=None, intrinsic=None, depth_unit: str = "m"
+        self, image, instruction: str | None = None, depth=None, intrinsic=None, depth_unit: str = "m"
     ) -> np.ndarray:
-        """The (7,) float64 action to execute now."""
-        return self.executor.act([PolicyObservation(image, instruction, depth, intrinsic, depth_unit)])[0]
+        """The (7,) float64 action to execute now (arguments as :meth:`predict_chunk`)."""
+        return self.executor.act([_step_observation(image, instruction, depth, intrinsic, depth_unit)])[0]
+
+
+def _step_observation(image, instruction, depth, intrinsic, depth_unit: str) -> PolicyObservation | Mapping:
+    """One step's observation: the observation dict ``image`` as it is, else a :class:`PolicyObservation`."""
+    if isinstance(image, Mapping):
+        if instruction is not None or depth is not None or intrinsic is not None or depth_unit != "m":
+            raise ValueError(
+                "an observation dict carries its own instruction, depth (metres) and intrinsics: pass it alone"
+            )
+        return image
+    if instruction is None:
+        raise ValueError("instruction is required with an image (or pass one observation dict)")
+    return PolicyObservation(image, instruction, depth, intrinsic, depth_unit)
+
+
+def _observation_dict(o: PolicyObservation | Mapping) -> Mapping:
+    """The observation dict of :mod:`spatialvla.observations` for one observation. A
+    :class:`PolicyObservation`'s depth goes in as given, in its ``depth_unit`` (the processor converts
+    millimetres and checks the unit), its intrinsics as one (3, 3) matrix."""
+    if isinstance(o, Mapping):
+        return o
+    obs = {"instruction": o.instruction, "image": o.image}
+    if o.depth is not None:
+        obs["depth_m"] = o.depth  # in o.depth_unit: passed to the processor with it
+    k = _intrinsic_3x3(o.intrinsic)
+    if k is not None:
+        obs["intrinsic"] = k
+    return obs

@@ -68,8 +68,29 @@ DEMO_NUM_BINS = {
 DEMO_WORDS = "put pick place the a an red blue green cube block plate bowl on in into of to up open close drawer".split()
 
 
-def build_and_save(out: Path, seed: int = 0) -> Path:
-    """Build the tiny random model + processor and save them as a Hub folder; returns the folder."""
+#: robot-state statistics of the demo robot with a state (hand xyz in metres, gripper opening in [0, 1])
+DEMO_STATE_STATISTICS = {
+    "q01": [-0.3, 0.4, 0.05, 0.0],
+    "q99": [0.3, 0.9, 0.3, 1.0],
+    "mean": [0.0, 0.65, 0.15, 0.6],
+    "std": [0.15, 0.12, 0.06, 0.4],
+    "min": [-0.4, 0.3, 0.0, 0.0],
+    "max": [0.4, 1.0, 0.4, 1.0],
+}
+
+
+def build_and_save(
+    out: Path,
+    seed: int = 0,
+    camera_names: tuple[str, ...] | None = None,
+    state_dim: int = 0,
+    use_extrinsics: bool = False,
+) -> Path:
+    """Build the tiny random model + processor and save them as a Hub folder; returns the folder.
+
+    ``camera_names`` (several cameras), ``state_dim`` (a robot state; 4 uses :data:`DEMO_STATE_STATISTICS`,
+    another size a symmetric [-1, 1] range) and ``use_extrinsics`` (robot-frame Ego3D) make the multi-view
+    / proprioception variant; the defaults are the released single-camera layout."""
     from spatialvla import SpatialVLAConfig, SpatialVLAForConditionalGeneration
     from spatialvla.hub import save_hub_folder
     from spatialvla.tiny_tokenizer import build_tiny_processor
@@ -77,10 +98,27 @@ def build_and_save(out: Path, seed: int = 0) -> Path:
 
     torch.manual_seed(seed)
     grids = gaussian_grids(DEMO_GAUSSIANS, num_bins=DEMO_NUM_BINS)
-    processor = build_tiny_processor(grids, DEMO_STATISTICS, words=DEMO_WORDS, intrinsic_config=DEMO_CAMERA)
+    statistics = json.loads(json.dumps(DEMO_STATISTICS))
+    if state_dim:
+        statistics["demo_robot"]["state"] = (
+            DEMO_STATE_STATISTICS if state_dim == 4 else {"q01": [-1.0] * state_dim, "q99": [1.0] * state_dim}
+        )
+    processor = build_tiny_processor(
+        grids,
+        statistics,
+        words=DEMO_WORDS,
+        intrinsic_config=DEMO_CAMERA,
+        camera_names=camera_names,
+        state_dim=state_dim,
+    )
+    views = {} if camera_names is None else {"num_views": len(camera_names)}
+    robot_frame = {"use_extrinsics": True, "ego3d_center_m": [0.0, 0.6, 0.15], "ego3d_scale_m": 0.5}
     config = SpatialVLAConfig.tiny(
         base_vocab_size=len(processor.tokenizer) - grids.vocab_size,
         action_slot_sizes=tuple(stop - start for start, stop in grids.slot_ranges),
+        state_dim=state_dim,
+        **views,
+        **(robot_frame if use_extrinsics else {}),
     )
     model = SpatialVLAForConditionalGeneration(config).eval()
     return save_hub_folder(model, processor, out, title="SpatialVLA tiny random demo")

@@ -11,6 +11,11 @@
   next chunk while the current one is still executing).
 - :func:`make_observation` (from :mod:`.protocol`): a request dict from numpy inputs.
 
+A server whose model takes several cameras or a robot state announces them in its metadata (``cameras``,
+``state_dim``, ``use_extrinsics``); :class:`RemotePolicy` then takes observation dicts
+(``{"instruction", "cameras": {name: {"image", "depth_m", "intrinsic", "extrinsic"}}, "state"}``) and sends
+what the server asks for (:func:`~.protocol.request_from_observation`).
+
 The client speaks the protocol (:mod:`.protocol`, :mod:`.codec`); it never imports the server's engine.
 """
 
@@ -24,7 +29,13 @@ import numpy as np
 from ..conventions import ACTION_DIM
 from ..executor import ChunkExecutor, default_execution
 from .codec import packb, unpackb
-from .protocol import ObservationKeys, keys_from_metadata, make_observation
+from .protocol import (
+    ObservationKeys,
+    RequestLayout,
+    keys_from_metadata,
+    make_observation,
+    request_from_observation,
+)
 
 __all__ = [
     "ServerError",
@@ -287,6 +298,7 @@ class RemotePolicy:
             raise ValueError(f"the server's metadata has no 'action_chunk_size' (got keys {sorted(meta)})")
         self.chunk_size = int(meta["action_chunk_size"])
         self.keys = keys or keys_from_metadata(meta)
+        self.layout = RequestLayout.from_metadata(meta)
         self.unnorm_key, self.ensemble_decay = unnorm_key, ensemble_decay
         self.requests = 0  # chunks asked for
         self.last_reply: dict | None = None
@@ -328,11 +340,22 @@ class RemotePolicy:
         """Forget queued actions, past chunks and any request still on its way (start of an episode)."""
         self.executor.reset(1)
 
-    def request_chunk(self, image, instruction: str, depth=None, intrinsic=None) -> np.ndarray:
-        """One blocking request: the (T, 7) float64 chunk for this observation."""
+    def request_chunk(self, image, instruction: str | None = None, depth=None, intrinsic=None) -> np.ndarray:
+        """One blocking request: the (T, 7) float64 chunk for this observation (arguments as
+        :meth:`select_action`)."""
         return self._infer(self._observation(image, instruction, depth, intrinsic))
 
     def _observation(self, image, instruction, depth, intrinsic) -> dict:
+        """The request for one step: from an observation dict (``image`` is a Mapping; the layout the
+        server announced picks its cameras and state), else from the single-camera arguments."""
+        if isinstance(image, Mapping):
+            if instruction is not None or depth is not None or intrinsic is not None:
+                raise ValueError(
+                    "an observation dict carries its own instruction, depth and intrinsics: pass it alone"
+                )
+            return request_from_observation(image, self.layout, self.unnorm_key, self.keys)
+        if instruction is None:
+            raise ValueError("instruction is required with an image (or pass one observation dict)")
         return make_observation(image, instruction, depth, intrinsic, self.unnorm_key, self.keys)
 
     def _infer(self, obs: dict) -> np.ndarray:
@@ -351,9 +374,11 @@ class RemotePolicy:
         (obs,) = observations
         return self._infer(obs)[None]
 
-    def select_action(self, image, instruction: str, depth=None, intrinsic=None) -> np.ndarray:
+    def select_action(self, image, instruction: str | None = None, depth=None, intrinsic=None) -> np.ndarray:
         """The (7,) float64 action to execute now; ``image`` (H, W, 3) uint8, ``depth`` (H, W) metres,
-        ``intrinsic`` (3, 3) at the image's size."""
+        ``intrinsic`` (3, 3) at the image's size; or ``image`` an observation dict (several cameras,
+        ``state``: ``{"instruction", "cameras": {name: {"image", "depth_m", "intrinsic", "extrinsic"}},
+        "state"}``, the cameras and state the server's metadata names are sent)."""
         return self.executor.act([self._observation(image, instruction, depth, intrinsic)])[0]
 
     def close(self) -> None:

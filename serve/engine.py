@@ -1,17 +1,19 @@
 """The model side of the server: request validation and one batched ``predict_action`` call.
 
 :class:`PolicyEngine` turns a decoded request dict (the keys of :mod:`.protocol`) into a
-:class:`PolicyRequest` and runs lists of them through the processor and the model's fast path. Requests
-that carry the same optional inputs (depth given or not, intrinsics given or not) share one model call;
-the model is batch-invariant (left padding, per-sample statistics keys), so every request gets exactly
-the chunk it would get alone.
+:class:`PolicyRequest` holding an observation dict of :mod:`spatialvla.observations` (one camera, or
+``cameras`` by name, and ``state``), and runs lists of them through ``observations.processor_inputs``, the
+processor and the model's fast path. Requests that carry the same optional inputs (depth given or not,
+intrinsics given or not) share one model call; the model is batch-invariant (left padding, per-sample
+statistics keys), so every request gets exactly the chunk it would get alone.
 
-The engine checks only what the wire decides: the keys (missing, misspelt, required by this checkpoint),
-the types and sizes of their values (uint8 (H, W, 3) image within ``max_image_side``, str prompt within
-``max_prompt_chars``, float depth of the image's size, (3, 3) numeric intrinsics, str statistics key).
-Everything about the values themselves (statistics key, intrinsics validity, depth range, ...) is the
-processor's check; its ``ValueError`` / ``TypeError`` becomes a :class:`RequestError` with its message, for
-the request that caused it only.
+The engine checks only what the wire decides: the keys (missing, misspelt, required by this checkpoint,
+cameras the model does not have, a state for a model without one), the types and sizes of their values
+(uint8 (H, W, 3) images within ``max_image_side``, str prompt within ``max_prompt_chars``, float depth of
+its image's size, (3, 3) intrinsics, (4, 4) extrinsics, a (state_dim,) state, str statistics key), and that
+depth and intrinsics come for every camera or for none. Everything about the values themselves
+(statistics key, intrinsics validity, depth range, ...) is the processor's check; its ``ValueError`` /
+``TypeError`` becomes a :class:`RequestError` with its message, for the request that caused it only.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from .codec import brief
-from .protocol import ACTION_NAMES, ObservationKeys, RequestError
+from .protocol import ACTION_NAMES, CAMERA_FIELDS, ObservationKeys, RequestError, RequestLayout
 
 __all__ = [
     "DEFAULT_TORCH_THREADS",
@@ -75,23 +77,29 @@ class PolicyRequest:
     """One checked observation.
 
     Attributes:
-        image: (H, W, 3) uint8 RGB.
-        prompt: the instruction.
+        observation: the observation dict of ``spatialvla.observations`` (what ``processor_inputs`` takes):
+            ``instruction``; one camera without extrinsics: ``image`` (H, W, 3) uint8, optional ``depth_m``
+            (H, W) float32 metres (0 / NaN = invalid) and ``intrinsic`` (3, 3) float32 at the image's size;
+            otherwise ``cameras``: ``{name: {"image", "depth_m"?, "intrinsic"?, "extrinsic"? (4, 4)
+            T_robot_from_cam}}`` in camera order; ``state`` (D,) float64 when the model takes one.
         unnorm_key: the statistics key (resolved: always one of the processor's keys).
-        depth: (H, W) float32 metres (0 / NaN = invalid), or None (the model's own depth estimate).
-        intrinsic: (3, 3) float32 at the image's size, or None (the key's camera from the checkpoint).
+        has_depth: every camera has a depth map (else none has: the model's own depth estimate).
+        has_intrinsic: every camera has intrinsics (else none has: the key's camera from the checkpoint).
     """
 
-    image: np.ndarray
-    prompt: str
+    observation: dict
     unnorm_key: str
-    depth: np.ndarray | None = None
-    intrinsic: np.ndarray | None = None
+    has_depth: bool = False
+    has_intrinsic: bool = False
+
+    @property
+    def prompt(self) -> str:
+        return self.observation["instruction"]
 
     @property
     def group(self) -> tuple[bool, bool]:
         """Requests with the same group share one model call: (has depth, has intrinsic)."""
-        return (self.depth is not None, self.intrinsic is not None)
+        return (self.has_depth, self.has_intrinsic)
 
 
 @dataclass
@@ -149,6 +157,7 @@ class PolicyEngine:
         self.chunk_size = int(processor.action_chunk_size)
         self.depth_required = getattr(model, "vision_zoe_model", None) is None
         self.device = next(model.parameters()).device
+        self.layout = request_layout(model, processor, self.depth_required)
 
     # ------------------------------------------------------------------ loading
     @classmethod
@@ -180,12 +189,11 @@ class PolicyEngine:
 
     # ------------------------------------------------------------------ metadata
     def metadata(self) -> dict:
-        """The metadata frame sent on connect (msgpack-able)."""
-        k = self.keys
-        required = [k.image, k.prompt] + ([k.depth] if self.depth_required else [])
-        if self.default_unnorm_key is None:
-            required.append(k.unnorm_key)
-        optional = [x for x in k.known() if x not in required]
+        """The metadata frame sent on connect (msgpack-able): the model, its chunk, its statistics keys and
+        what a request must carry (``cameras`` in camera order, ``state_dim``, ``use_extrinsics``,
+        ``depth_required``, ``required_keys`` / ``optional_keys``)."""
+        k, layout = self.keys, self.layout
+        required, optional = self._request_keys()
         return {
             "server": "spatialvla-serve",
             "protocol": "openpi-websocket-msgpack-numpy",
@@ -197,6 +205,10 @@ class PolicyEngine:
             "unnorm_keys": self.unnorm_keys,
             "default_unnorm_key": self.default_unnorm_key,
             "image_size": int(self.processor.image_size),
+            "cameras": list(layout.cameras),
+            "num_views": len(layout.cameras),
+            "state_dim": layout.state_dim,
+            "use_extrinsics": layout.use_extrinsics,
             "depth_required": self.depth_required,
             "device": str(self.device),
             "dtype": str(next(self.model.parameters()).dtype).removeprefix("torch."),
@@ -207,48 +219,179 @@ class PolicyEngine:
             "ignored_keys": list(k.ignored),
         }
 
+    def _request_keys(self) -> tuple[list[str], list[str]]:
+        """(required, optional) request keys of this model (the single-camera keys for one camera without
+        extrinsics, else the per-camera keys)."""
+        k, layout = self.keys, self.layout
+        if layout.per_camera:
+            per = {e: [k.camera_key(e, c) for c in layout.cameras] for e in CAMERA_FIELDS}
+            required = per["image"] + [k.prompt]
+            required += per["depth_m"] if self.depth_required else []
+            required += per["extrinsic"] if layout.use_extrinsics else []
+            several = len(layout.cameras) > 1  # one K per view: no fallback to the checkpoint's camera
+            required += per["intrinsic"] if several else []
+            optional = ([] if self.depth_required else per["depth_m"]) + ([] if several else per["intrinsic"])
+        else:
+            required = [k.image, k.prompt] + ([k.depth] if self.depth_required else [])
+            optional = ([] if self.depth_required else [k.depth]) + [k.intrinsic]
+        required += [k.state] if layout.state_dim else []
+        if self.default_unnorm_key is None:
+            required.append(k.unnorm_key)
+        else:
+            optional.append(k.unnorm_key)
+        return required, optional
+
     # ------------------------------------------------------------------ validation
     def parse_request(self, obs: Any) -> PolicyRequest:
         """A decoded message -> :class:`PolicyRequest`; :class:`RequestError` naming the problem."""
         if not isinstance(obs, Mapping):
             raise RequestError(
                 f"a request must be a msgpack map of observation keys, got {type(obs).__name__}; "
-                f"expected keys: {self.metadata()['required_keys']}"
+                f"expected keys: {self._request_keys()[0]}"
             )
         self._check_unknown_keys(obs)
-        k = self.keys
-        image = self._image(obs)
+        cameras = self._cameras(obs)
         prompt = self._prompt(obs)
-        key = self._unnorm_key(obs.get(k.unnorm_key))
-        depth = self._depth(obs.get(k.depth), image.shape[:2])
-        intrinsic = self._intrinsic(obs.get(k.intrinsic))
-        if intrinsic is None and not self._has_camera(key):
-            raise RequestError(
-                f"the checkpoint has no camera intrinsics for unnorm_key {key!r}: send {k.intrinsic!r} "
-                "as a (3, 3) float32 array at the image's size"
+        key = self._unnorm_key(obs.get(self.keys.unnorm_key))
+        has_depth = self._check_depths(cameras)
+        has_k = self._all_or_none(cameras, "intrinsic")
+        if not has_k and (len(cameras) > 1 or not self._has_camera(key)):
+            why = (
+                f"a model with several cameras {list(cameras)} needs every camera's intrinsics"
+                if len(cameras) > 1
+                else f"the checkpoint has no camera intrinsics for unnorm_key {key!r}"
             )
-        return PolicyRequest(image=image, prompt=prompt, unnorm_key=key, depth=depth, intrinsic=intrinsic)
+            raise RequestError(
+                f"{why}: send {self._entry_keys(cameras, 'intrinsic')} as (3, 3) float32 arrays at each "
+                "image's size"
+            )
+        observation: dict[str, Any] = {"instruction": prompt}
+        if self.layout.per_camera:
+            observation["cameras"] = cameras
+        else:
+            observation.update(next(iter(cameras.values())))
+        state = self._state(obs)
+        if state is not None:
+            observation["state"] = state
+        return PolicyRequest(observation, key, has_depth=has_depth, has_intrinsic=has_k)
+
+    def _camera_of(self, name: str) -> tuple[str, str] | None:
+        """``(entry, camera)`` of a per-camera key (``observation/images/wrist`` -> ``("image", "wrist")``),
+        None for any other key."""
+        for entry, field in CAMERA_FIELDS.items():
+            prefix = getattr(self.keys, field) + "/"
+            if name.startswith(prefix):
+                return entry, name[len(prefix) :]
+        return None
 
     def _check_unknown_keys(self, obs: Mapping) -> None:
-        """Keys that look like typos of ours are errors; other unknown keys are ignored (openpi extras)."""
+        """Per-camera keys must name one of the model's cameras; keys that look like typos of ours are
+        errors; other unknown keys are ignored (openpi extras)."""
         known = self.keys.known()
+        cameras = list(self.layout.cameras)
+        per_camera = [self.keys.camera_key(e, c) for e in CAMERA_FIELDS for c in cameras]
         for name in obs:
             if not isinstance(name, str):
                 raise RequestError(f"request keys must be strings, got {brief(name)}; expected keys: {known}")
             if name in known or name in self.keys.ignored:
                 continue
-            close = difflib.get_close_matches(name, known, n=1, cutoff=0.9)
+            entry_camera = self._camera_of(name)
+            if entry_camera is not None:
+                if entry_camera[1] not in cameras:
+                    raise RequestError(
+                        f"unknown camera {entry_camera[1]!r} in key {name!r}; this model's cameras: {cameras}"
+                    )
+                continue
+            close = difflib.get_close_matches(name, known + per_camera, n=1, cutoff=0.9)
             if close:
                 raise RequestError(f"unknown key {name!r} (did you mean {close[0]!r}?); keys read: {known}")
 
-    def _image(self, obs: Mapping) -> np.ndarray:
-        """The (H, W, 3) uint8 image."""
-        name = self.keys.image
-        if name not in obs:
+    def _cameras(self, obs: Mapping) -> dict[str, dict[str, np.ndarray]]:
+        """The request's cameras in camera order: ``{name: {"image", "depth_m"?, "intrinsic"?,
+        "extrinsic"?}}``, each entry checked (shape, dtype; values are the processor's check)."""
+        k, cameras = self.keys, list(self.layout.cameras)
+        flat = [x for x in (k.image, k.depth, k.intrinsic) if x in obs]
+        per = [x for x in obs if isinstance(x, str) and self._camera_of(x) is not None]
+        if flat and per:
             raise RequestError(
-                f"missing key {name!r}: an (H, W, 3) uint8 RGB image; keys sent: {brief(list(obs))}"
+                f"send either the single-camera keys {flat} or the per-camera keys {per}, not both"
             )
-        x = obs[name]
+        if flat and self.layout.per_camera:
+            why = f"{len(cameras)} cameras {cameras}" if len(cameras) > 1 else "extrinsics (use_extrinsics)"
+            raise RequestError(
+                f"this model takes {why}: send {[k.camera_key('image', c) for c in cameras]} (and the "
+                f"matching {k.depths}/..., {k.intrinsics}/..., {k.extrinsics}/... keys) instead of the "
+                f"single-camera keys {flat}"
+            )
+        if not per and not self.layout.per_camera:
+            return {cameras[0]: self._camera_entries(obs, cameras[0], flat=True)}
+        missing = [c for c in cameras if k.camera_key("image", c) not in obs]
+        if missing:
+            raise RequestError(
+                f"missing camera(s) {missing}: send {[k.camera_key('image', c) for c in missing]} as (H, W, 3) "
+                f"uint8 RGB; this model's cameras: {cameras}"
+            )
+        return {c: self._camera_entries(obs, c, flat=False) for c in cameras}
+
+    def _camera_entries(self, obs: Mapping, camera: str, flat: bool) -> dict[str, np.ndarray]:
+        """One camera's checked entries, from the single-camera keys (``flat``) or its per-camera keys."""
+        k = self.keys
+        name = {e: (k.flat_key(e) if flat else None) or k.camera_key(e, camera) for e in CAMERA_FIELDS}
+        if name["image"] not in obs:
+            raise RequestError(
+                f"missing key {name['image']!r}: an (H, W, 3) uint8 RGB image; keys sent: {brief(list(obs))}"
+            )
+        image = self._image(obs[name["image"]], name["image"])
+        out = {"image": image}
+        if obs.get(name["depth_m"]) is not None:
+            out["depth_m"] = self._depth(obs[name["depth_m"]], image.shape[:2], name["depth_m"])
+        if obs.get(name["intrinsic"]) is not None:
+            out["intrinsic"] = self._matrix(obs[name["intrinsic"]], (3, 3), name["intrinsic"])
+        extrinsic = None if flat else obs.get(name["extrinsic"])
+        if extrinsic is not None and not self.layout.use_extrinsics:
+            raise RequestError(
+                f"this model takes no extrinsics (use_extrinsics=False: each camera's points stay in its own "
+                f"frame); remove {name['extrinsic']!r}"
+            )
+        if self.layout.use_extrinsics:
+            if extrinsic is None:
+                raise RequestError(
+                    f"missing key {name['extrinsic']!r}: this model needs every camera's (4, 4) "
+                    "T_robot_from_cam (OpenCV camera axes, metres)"
+                )
+            out["extrinsic"] = self._matrix(extrinsic, (4, 4), name["extrinsic"])
+        return out
+
+    def _entry_keys(self, cameras: Mapping, entry: str) -> list[str]:
+        """The request keys of ``entry`` for ``cameras`` (single-camera or per-camera names)."""
+        if not self.layout.per_camera:
+            return [self.keys.flat_key(entry)]
+        return [self.keys.camera_key(entry, c) for c in cameras]
+
+    def _all_or_none(self, cameras: Mapping[str, Mapping], entry: str) -> bool:
+        """True when every camera has ``entry``, False when none has; RequestError when only some have."""
+        given = [c for c, cam in cameras.items() if entry in cam]
+        if given and len(given) < len(cameras):
+            missing = [c for c in cameras if c not in given]
+            raise RequestError(
+                f"send {entry!r} for every camera or for none: given for {given}, missing for {missing} "
+                f"(keys {[self.keys.camera_key(entry, c) for c in missing]})"
+            )
+        return bool(given)
+
+    def _check_depths(self, cameras: Mapping[str, Mapping]) -> bool:
+        """Whether the request has depth maps (all cameras or none); required without a depth model."""
+        if self.depth_required and any("depth_m" not in cam for cam in cameras.values()):
+            missing = [c for c, cam in cameras.items() if "depth_m" not in cam]
+            raise RequestError(
+                f"this checkpoint has no depth model (use_vision_zoe=False): send "
+                f"{self._entry_keys(missing, 'depth_m')} as (H, W) float32 depth maps in metres, each of its "
+                "image's size"
+            )
+        return self._all_or_none(cameras, "depth_m")
+
+    def _image(self, x: Any, name: str) -> np.ndarray:
+        """The (H, W, 3) uint8 image sent as ``name``."""
         if not _is_array(x):
             raise RequestError(f"{name!r} must be an (H, W, 3) uint8 numpy array, got {type(x).__name__}")
         if x.ndim == 3 and x.shape[0] == 3 and x.shape[-1] != 3:
@@ -296,16 +439,8 @@ class PolicyEngine:
         with processor_errors():
             return self.processor.resolve_unnorm_keys(value, 1)[0]
 
-    def _depth(self, x: Any, hw: tuple[int, int]) -> np.ndarray | None:
-        """(H, W) float32 metres at the image's size, or None."""
-        name = self.keys.depth
-        if x is None:
-            if self.depth_required:
-                raise RequestError(
-                    f"this checkpoint has no depth model (use_vision_zoe=False): send {name!r} as an "
-                    f"(H, W) = {tuple(hw)} float32 depth map in metres"
-                )
-            return None
+    def _depth(self, x: Any, hw: tuple[int, int], name: str) -> np.ndarray:
+        """(H, W) float32 metres at the image's size, sent as ``name``."""
         if not _is_array(x) or x.dtype.kind != "f":
             what = f"dtype {x.dtype}" if _is_array(x) else type(x).__name__
             raise RequestError(f"{name!r} must be a float32 numpy array (metres), got {what}")
@@ -315,21 +450,45 @@ class PolicyEngine:
             raise RequestError(f"{name!r} must be (H, W) = {tuple(hw)} like the image, got shape {x.shape}")
         return x.astype(np.float32)
 
-    def _intrinsic(self, x: Any) -> np.ndarray | None:
-        """(3, 3) float32 matrix at the image's size, or None (a valid pinhole K: checked by the processor)."""
-        name = self.keys.intrinsic
-        if x is None:
-            return None
+    def _matrix(self, x: Any, shape: tuple[int, int], name: str) -> np.ndarray:
+        """A numeric matrix of ``shape`` sent as ``name`` (intrinsics (3, 3) at the image's size, extrinsics
+        (4, 4) T_robot_from_cam), as float32; its values are the processor's check."""
         if isinstance(x, (list, tuple)):
             try:
                 x = np.asarray(x, dtype=np.float64)
             except (TypeError, ValueError):
-                raise RequestError(f"{name!r} must be a (3, 3) float array, got {brief(x)}") from None
+                raise RequestError(f"{name!r} must be a {shape} float array, got {brief(x)}") from None
         if not _is_array(x) or x.dtype.kind not in "iuf":
-            raise RequestError(f"{name!r} must be a (3, 3) float array, got {type(x).__name__}")
-        if x.shape != (3, 3):
-            raise RequestError(f"{name!r} must be (3, 3), got shape {x.shape}")
-        return x.astype(np.float32)  # its values: the processor's check (validate_intrinsics)
+            raise RequestError(f"{name!r} must be a {shape} float array, got {type(x).__name__}")
+        if x.shape != shape:
+            raise RequestError(f"{name!r} must be {shape}, got shape {x.shape}")
+        return x.astype(np.float32)
+
+    def _state(self, obs: Mapping) -> np.ndarray | None:
+        """The (D,) float64 robot state (raw: the processor normalises it), or None for a model without
+        a state input (which refuses one)."""
+        name, dim = self.keys.state, self.layout.state_dim
+        x = obs.get(name)
+        if dim == 0:
+            if x is not None:
+                raise RequestError(
+                    f"this model takes no robot state (state_dim 0): remove {name!r}; keys read: "
+                    f"{sum(self._request_keys(), [])}"
+                )
+            return None
+        if x is None:
+            raise RequestError(f"missing key {name!r}: the robot state, a ({dim},) float32 array")
+        if isinstance(x, (list, tuple)):
+            try:
+                x = np.asarray(x, dtype=np.float64)
+            except (TypeError, ValueError):
+                raise RequestError(f"{name!r} must be a ({dim},) float array, got {brief(x)}") from None
+        if not _is_array(x) or x.dtype.kind not in "iuf":
+            what = f"dtype {x.dtype}" if _is_array(x) else type(x).__name__
+            raise RequestError(f"{name!r} must be a ({dim},) float array, got {what}")
+        if x.shape != (dim,):
+            raise RequestError(f"{name!r} must have shape ({dim},) (this model's state_dim), got {x.shape}")
+        return x.astype(np.float64)  # as processor_inputs takes it: a float64 state is not rounded
 
     def _has_camera(self, key: str) -> bool:
         cams = getattr(self.processor, "intrinsic_config", {}) or {}
@@ -337,19 +496,17 @@ class PolicyEngine:
 
     # ------------------------------------------------------------------ inference
     def encode(self, requests: Sequence[PolicyRequest]) -> dict:
-        """The processor's inputs for requests of one group (its checks raise ``RequestError``)."""
+        """The processor's inputs for requests of one group (``observations.processor_inputs`` of their
+        observation dicts; its and the processor's checks raise ``RequestError``)."""
+        from ..observations import processor_inputs
+
         group = {r.group for r in requests}
         if len(group) != 1:
             raise ValueError(f"encode() needs requests of one group (depth, intrinsic given), got {group}")
-        has_depth, has_k = group.pop()
         with processor_errors():
-            inputs = self.processor(
-                images=[r.image for r in requests],
-                text=[r.prompt for r in requests],
-                unnorm_key=[r.unnorm_key for r in requests],
-                depth=[r.depth for r in requests] if has_depth else None,
-                intrinsic=np.stack([r.intrinsic for r in requests]) if has_k else None,
-            )
+            observations = [r.observation for r in requests]
+            kwargs = processor_inputs(self.processor, observations, use_extrinsics=self.layout.use_extrinsics)
+            inputs = self.processor(**kwargs, unnorm_key=[r.unnorm_key for r in requests])
         return {k: v.to(self.device) if hasattr(v, "to") else v for k, v in inputs.items()}
 
     def run(self, inputs: dict, unnorm_keys: list[str]) -> np.ndarray:
@@ -414,6 +571,19 @@ class PolicyEngine:
             for i, outcome in zip(good, self._run_group([requests[i] for i in good])):
                 outcomes[i] = outcome
         return outcomes  # type: ignore[return-value]
+
+
+def request_layout(model, processor, depth_required: bool) -> RequestLayout:
+    """What requests to this model must carry: the processor's ``camera_names`` (camera order) and
+    ``state_dim``, the model config's ``use_extrinsics`` (a model or processor from before several cameras:
+    one camera ``image``, no state, no extrinsics)."""
+    cameras = tuple(str(c) for c in (getattr(processor, "camera_names", None) or ["image"]))
+    return RequestLayout(
+        cameras=cameras,
+        state_dim=int(getattr(processor, "state_dim", 0) or 0),
+        use_extrinsics=bool(getattr(getattr(model, "config", None), "use_extrinsics", False)),
+        depth_required=bool(depth_required),
+    )
 
 
 def _torch_threads() -> int:

@@ -5,11 +5,15 @@
 Protocol (openpi's, so ``openpi_client.websocket_client_policy.WebsocketClientPolicy`` works unchanged):
 
 - ``ws://host:port`` (any path); on connect the server sends one binary msgpack frame with the metadata
-  (model, ``action_chunk_size``, ``action_dim``, ``unnorm_keys``, ``image_size``, the observation keys);
+  (model, ``action_chunk_size``, ``action_dim``, ``unnorm_keys``, ``image_size``, ``cameras``,
+  ``state_dim``, the observation keys);
 - then, per request, one binary msgpack-numpy map in (``observation/image`` (H, W, 3) uint8, ``prompt``
   str, optional ``observation/depth`` (H, W) float32 metres, ``observation/intrinsic`` (3, 3),
-  ``unnorm_key`` str) and one out: ``{"actions": (T, 7) float32, "unnorm_key": str, "server_timing":
-  {"infer_ms", "batch_size", "queue_ms", "total_ms", "prev_total_ms"}, "policy_timing": {"infer_ms"}}``;
+  ``unnorm_key`` str; a model with several cameras: ``observation/images/<camera>``, ``.../depths/<camera>``,
+  ``.../intrinsics/<camera>``, ``.../extrinsics/<camera>`` (4, 4) for each camera the metadata's
+  ``cameras`` names; a model with a state input: ``observation/state`` (state_dim,)) and one out:
+  ``{"actions": (T, 7) float32, "unnorm_key": str, "server_timing": {"infer_ms", "batch_size",
+  "queue_ms", "total_ms", "prev_total_ms"}, "policy_timing": {"infer_ms"}}``;
 - a bad request is answered with a text frame naming the problem, then the connection is closed with
   code 1011 (openpi's convention); a message over ``--max-message-mb`` is closed with 1009. Every other
   connection keeps being served;
@@ -53,6 +57,9 @@ __all__ = ["PolicyServer", "RunningServer", "build_parser", "main", "DEFAULT_POR
 logger = logging.getLogger("spatialvla.serve")
 
 DEFAULT_PORT = 8000
+#: request keys (and per-camera key prefixes) that ``--<name>-key`` renames
+PREFIX_OPTIONS = ("images", "depths", "intrinsics", "extrinsics")
+KEY_OPTIONS = ("image", "prompt", "depth", "intrinsic", "unnorm_key", "state", *PREFIX_OPTIONS)
 MIB = 1 << 20
 _LOOPBACK = {"127.0.0.1", "localhost", "::1"}
 
@@ -421,9 +428,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--compile", action="store_true", help="torch.compile the decode step")
     keys = ObservationKeys()
-    for name in ("image", "prompt", "depth", "intrinsic", "unnorm_key"):
+    for name in KEY_OPTIONS:
+        what = (
+            f"key prefix of the per-camera {name} (+ '/<camera>')"
+            if name in PREFIX_OPTIONS
+            else f"key of the {name}"
+        )
         p.add_argument(f"--{name.replace('_', '-')}-key", default=getattr(keys, name),
-                       help=f"request key of the {name} (default {getattr(keys, name)!r})")  # fmt: skip
+                       help=f"request {what} (default {getattr(keys, name)!r})")  # fmt: skip
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"),
                    help="server log verbosity")  # fmt: skip
     return p
@@ -450,13 +462,7 @@ def server_from_args(args: argparse.Namespace) -> PolicyServer:
     threads first, once)."""
     threads = set_torch_threads(args.threads)
     logger.info("torch threads: %d intra-op, %d inter-op", threads["intra_op"], threads["inter_op"])
-    keys = ObservationKeys(
-        image=args.image_key,
-        prompt=args.prompt_key,
-        depth=args.depth_key,
-        intrinsic=args.intrinsic_key,
-        unnorm_key=args.unnorm_key_key,
-    )
+    keys = ObservationKeys(**{name: getattr(args, f"{name}_key") for name in KEY_OPTIONS})
     engine = PolicyEngine.from_checkpoint(
         args.checkpoint,
         device=args.device,

@@ -28,7 +28,7 @@ from ..sim.evaluate import evaluate as evaluate_policy
 from ..sim.evaluate import policy_options
 from ..sim.policies import ChunkBatchPolicy
 from .client import PolicyClient
-from .protocol import make_observation
+from .protocol import RequestLayout, keys_from_metadata, request_from_observation
 
 __all__ = [
     "ServerChunkPredictor",
@@ -43,8 +43,8 @@ __all__ = [
 #: metadata entries of a spatialvla-serve server copied into the report
 REPORTED_METADATA = (
     "server", "protocol", "model", "model_class", "action_chunk_size", "unnorm_keys", "default_unnorm_key",
-    "image_size", "depth_required", "device", "dtype", "torch_threads", "max_batch", "max_wait_ms",
-    "api_key_required",
+    "image_size", "cameras", "state_dim", "use_extrinsics", "depth_required", "device", "dtype",
+    "torch_threads", "max_batch", "max_wait_ms", "api_key_required",
 )  # fmt: skip
 
 
@@ -56,6 +56,11 @@ def _close_all(clients: list[PolicyClient]) -> None:
 class ServerChunkPredictor:
     """``predictor(observations) -> (B, T, 7)`` float64 un-normalised actions from a policy server, one
     connection per observation of a batch (opened on first use).
+
+    Each request carries what the server's metadata asks for (:class:`~.protocol.RequestLayout`): one
+    camera: the observation's ``image`` / ``depth_m`` / ``intrinsic``; several cameras (or extrinsics):
+    every camera the server names from the observation's ``cameras`` (image, depth, intrinsics, and the
+    extrinsic when the model uses them); the observation's ``state`` when the model takes one.
 
     Args:
         url: ``ws://host:port`` of ``spatialvla-serve``.
@@ -71,6 +76,7 @@ class ServerChunkPredictor:
         if "action_chunk_size" not in meta:
             raise ValueError(f"{url} is not a SpatialVLA server: its metadata has no 'action_chunk_size'")
         self.server_metadata = meta
+        self.layout, self.keys = RequestLayout.from_metadata(meta), keys_from_metadata(meta)
         self.chunk_size = int(meta["action_chunk_size"])
         self.server_batch_sizes: list[int] = []  # batch size of the model call behind each reply
 
@@ -81,9 +87,7 @@ class ServerChunkPredictor:
 
     def __call__(self, observations: Sequence[dict]) -> np.ndarray:
         for i, o in enumerate(observations):  # one request per connection, all sent before any reply
-            request = make_observation(
-                o["image"], o["instruction"], o["depth_m"], o["intrinsic"], self.unnorm_key
-            )
+            request = request_from_observation(o, self.layout, self.unnorm_key, self.keys)
             self._client(i).send(request)
         replies = [self._client(i).receive() for i in range(len(observations))]
         self.server_batch_sizes.extend(int(r["server_timing"]["batch_size"]) for r in replies)

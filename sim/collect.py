@@ -2,13 +2,26 @@
 
     spatialvla-collect --tasks reach push --episodes 50 push=80 --seed 0 --image-size 224 --camera corner4 \
         --workers 2 --action-noise-m 0.002 --out data/mw
+    spatialvla-collect --tasks push --episodes 50 --cameras corner4 gripperPOV --image-size 128 \
+        --crop 0.14,0.28,0.68,0.68 none --out data/mw2
 
-Features (one dataset frame per environment step, no action repeat):
+Features (one dataset frame per environment step, no action repeat). One camera (``--camera``):
 
 - ``observation.images.image``: video, upright RGB (H, W, 3)
-- ``observation.depth``: uint16 millimetres (H, W), 0 = invalid (background)
-- ``observation.intrinsic``: float32 (3, 3) K of the stored image
-- ``observation.state``: float32 (39,) MetaWorld observation vector (hand xyz first)
+- ``observation.depth``: depth in millimetres (H, W), 0 = invalid (background); LeRobot's depth video or
+  uint16 (``--depth-storage``)
+- ``observation.intrinsic``: float32 K of the stored image, [9] row-major (read back as (3, 3))
+
+Several cameras (``--cameras A B ...``, any number, also one), per camera ``<cam>``:
+
+- ``observation.images.<cam>``, ``observation.depth.<cam>``, ``observation.intrinsic.<cam>`` as above
+- ``observation.extrinsic.<cam>``: float32 [16] row-major ``T_robot_from_cam`` of the frame (OpenCV camera
+  axes, metres; MetaWorld's world frame is the robot frame; a hand camera's moves every step)
+
+Both layouts:
+
+- ``observation.state``: float32 (4,) robot state ``[hand_x, hand_y, hand_z, gripper_opening]`` (hand
+  position in metres, robot frame; MetaWorld's normalised finger distance); no object or goal positions
 - ``action``: float32 (7,) our action (``sim.metaworld_env.from_metaworld_action`` of the expert's clipped
   action): xyz metres per step, zero rotation, gripper 1 = open
 - the episode's task is the instruction.
@@ -16,7 +29,7 @@ Features (one dataset frame per environment step, no action repeat):
 Configurations come from the ``train`` split of ``--seed`` (``spatialvla-eval`` uses the held-out split).
 An episode that does not reach ``info["success"]`` within ``--max-steps`` is dropped (counted in the
 summary) and the next configuration is tried, so every task gets ``--episodes`` successful demos (up to
-``--max-attempts`` configurations). ``meta/collect.json`` records the command, counts and timing.
+``--max-attempts`` configurations). ``meta/collect.json`` records the settings (cameras included), counts and timing.
 """
 
 from __future__ import annotations
@@ -35,29 +48,104 @@ import numpy as np
 from ..atomic import write_json
 from ..conventions import ACTION_DIM_NAMES
 from ..lerobot_io import depth_to_mm
-from .metaworld_env import ACTION_SCALE_M, CameraSpec, MetaWorldEnv
+from .metaworld_env import ACTION_SCALE_M, STATE_NAMES, CameraSpec, MetaWorldEnv, check_camera_names
 
-__all__ = ["collect", "main", "dataset_features", "rollout_expert", "parse_crop", "parse_episodes"]
+__all__ = [
+    "collect",
+    "main",
+    "dataset_features",
+    "camera_feature_keys",
+    "camera_specs",
+    "rollout_expert",
+    "parse_crop",
+    "parse_episodes",
+    "EXTRINSIC_NAMES",
+    "LAYOUTS",
+]
+
+#: "single": today's one-camera names (``observation.images.image`` ...); "cameras": per-camera names
+LAYOUTS = ("single", "cameras")
+#: names of a flat (16,) extrinsic feature: T_robot_from_cam row-major
+EXTRINSIC_NAMES = [f"t{row}{col}" for row in range(4) for col in range(4)]
+Crop = tuple[float, float, float, float]
 
 
-def dataset_features(image_size: int) -> dict[str, dict]:
-    """The LeRobot feature table of a collected dataset."""
-    s = int(image_size)
-    return {
-        "observation.images.image": {
+def camera_feature_keys(camera: str, layout: str) -> dict[str, str]:
+    """{"image", "depth", "intrinsic"[, "extrinsic"]} -> the feature names of camera ``camera``."""
+    if layout == "single":
+        return {
+            "image": "observation.images.image",
+            "depth": "observation.depth",
+            "intrinsic": "observation.intrinsic",
+        }
+    if layout == "cameras":
+        return {
+            role: f"observation.{prefix}.{camera}"
+            for role, prefix in (
+                ("image", "images"),
+                ("depth", "depth"),
+                ("intrinsic", "intrinsic"),
+                ("extrinsic", "extrinsic"),
+            )
+        }
+    raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
+
+
+def _layout_of(specs: Sequence[CameraSpec], layout: str | None) -> str:
+    layout = layout or ("single" if len(specs) == 1 else "cameras")
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
+    if layout == "single" and len(specs) != 1:
+        raise ValueError(f"the single-camera layout holds one camera, got {[s.name for s in specs]}")
+    return layout
+
+
+def dataset_features(
+    cameras: int | CameraSpec | Sequence[CameraSpec], layout: str | None = None
+) -> dict[str, dict]:
+    """The LeRobot feature table of a collected dataset.
+
+    ``cameras``: the cameras in order (an int: one ``corner4`` camera of that image size). ``layout``:
+    ``"single"`` (today's names; one camera) or ``"cameras"`` (per-camera names with extrinsics); default
+    ``"single"`` for one camera, else ``"cameras"``.
+    """
+    if isinstance(cameras, int):
+        cameras = CameraSpec(image_size=int(cameras))
+    specs = [cameras] if isinstance(cameras, CameraSpec) else list(cameras)
+    layout = _layout_of(specs, layout)
+    features: dict[str, dict] = {}
+    for spec in specs:
+        s = int(spec.image_size)
+        keys = camera_feature_keys(spec.name, layout)
+        features[keys["image"]] = {
             "dtype": "video",
             "shape": [s, s, 3],
             "names": ["height", "width", "channels"],
-        },
-        "observation.depth": {"dtype": "uint16", "shape": [s, s], "names": ["height", "width"]},
-        "observation.intrinsic": {"dtype": "float32", "shape": [3, 3], "names": None},
-        "observation.state": {"dtype": "float32", "shape": [39], "names": None},
-        "action": {
-            "dtype": "float32",
-            "shape": [7],
-            "names": list(ACTION_DIM_NAMES),
-        },
+        }
+        features[keys["depth"]] = {"dtype": "uint16", "shape": [s, s], "names": ["height", "width"]}
+        features[keys["intrinsic"]] = {"dtype": "float32", "shape": [3, 3], "names": None}
+        if "extrinsic" in keys:
+            features[keys["extrinsic"]] = {"dtype": "float32", "shape": [16], "names": list(EXTRINSIC_NAMES)}
+    features["observation.state"] = {
+        "dtype": "float32",
+        "shape": [len(STATE_NAMES)],
+        "names": list(STATE_NAMES),
     }
+    features["action"] = {"dtype": "float32", "shape": [7], "names": list(ACTION_DIM_NAMES)}
+    return features
+
+
+def _frame(obs: dict, camera_names: Sequence[str], layout: str) -> dict[str, np.ndarray]:
+    """One observation -> {feature: value} (depth as uint16 millimetres, extrinsic flat row-major)."""
+    out = {"observation.state": obs["state"]}
+    for name in camera_names:
+        cam, keys = obs["cameras"][name], camera_feature_keys(name, layout)
+        out[keys["image"]] = cam["image"]
+        out[keys["depth"]] = depth_to_mm(cam["depth_m"])
+        out[keys["intrinsic"]] = cam["intrinsic"]
+        if "extrinsic" in keys:
+            out[keys["extrinsic"]] = cam["extrinsic"].reshape(16)
+    return out
 
 
 def rollout_expert(
@@ -66,8 +154,13 @@ def rollout_expert(
     max_steps: int,
     action_noise_m: float = 0.0,
     rng: np.random.Generator | None = None,
+    layout: str | None = None,
 ) -> tuple[dict[str, np.ndarray], bool]:
     """One expert episode from configuration ``config_index``: (frames by feature, success).
+
+    The frames hold every feature of ``dataset_features(env.camera_specs, layout)`` (L, *shape) and
+    ``metaworld_obs`` (L, 39) float32, the MetaWorld vector the expert read (not a dataset feature: it
+    holds object and goal positions).
 
     ``action_noise_m`` > 0 executes the expert's action plus N(0, action_noise_m^2) metres per step on xyz
     (clipped to the action box) while recording the expert's clean action (DART-style noise injection: the
@@ -77,15 +170,15 @@ def rollout_expert(
         raise ValueError(f"action_noise_m must be >= 0 metres, got {action_noise_m}")
     if action_noise_m > 0 and rng is None:
         raise ValueError("action_noise_m > 0 needs an rng (seeded per episode for reproducible demos)")
+    layout = _layout_of(env.camera_specs, layout)
     obs, _ = env.reset(options={"config_index": config_index})
-    frames: dict[str, list] = {k: [] for k in dataset_features(env.renderer.spec.image_size)}
+    frames: dict[str, list] = {k: [] for k in [*dataset_features(env.camera_specs, layout), "metaworld_obs"]}
     success = False
     for _ in range(max_steps):
         action = env.expert_action()
-        frames["observation.images.image"].append(obs["image"])
-        frames["observation.depth"].append(depth_to_mm(obs["depth_m"]))
-        frames["observation.intrinsic"].append(obs["intrinsic"])
-        frames["observation.state"].append(obs["state"])
+        for key, value in _frame(obs, env.camera_names, layout).items():
+            frames[key].append(value)
+        frames["metaworld_obs"].append(obs["metaworld_obs"])
         frames["action"].append(action)
         executed = action
         if action_noise_m > 0:
@@ -98,14 +191,20 @@ def rollout_expert(
             break
         if terminated or truncated:
             break
+    episode = {k: np.stack(v) for k, v in frames.items()}
+    _check_depth(episode, env, config_index, layout)
+    return episode, success
+
+
+def _check_depth(episode: dict[str, np.ndarray], env: MetaWorldEnv, config_index: int, layout: str) -> None:
+    """The renderer's metres -> millimetres, once per episode and camera (a frame subsample)."""
     from ..inputs_spatialvla import check_depth_plausible  # imports torch: not at module level
 
-    episode = {k: np.stack(v) for k, v in frames.items()}
-    check_depth_plausible(  # the renderer's metres -> millimetres, once per episode (a frame subsample)
-        episode["observation.depth"], declared_unit="mm", opt_out=None,
-        name=f"{env.task}: simulator depth of configuration {config_index} (camera {env.renderer.spec.name!r})",
-    )  # fmt: skip
-    return episode, success
+    for name in env.camera_names:
+        check_depth_plausible(
+            episode[camera_feature_keys(name, layout)["depth"]], declared_unit="mm", opt_out=None,
+            name=f"{env.task}: simulator depth of configuration {config_index} (camera {name!r})",
+        )  # fmt: skip
 
 
 def _collect_task(job: dict) -> tuple[list[dict[str, np.ndarray]], dict]:
@@ -121,11 +220,12 @@ def _collect_task(job: dict) -> tuple[list[dict[str, np.ndarray]], dict]:
         task,
         job["seed"],
         "train",
-        CameraSpec(**job["spec"]),
+        [CameraSpec(**spec) for spec in job["specs"]],
         max_episode_steps=job["max_steps"],
         num_configurations=attempts,
         action_scale_m=job["action_scale_m"],
     )
+    features = dataset_features(env.camera_specs, job["layout"])
     kept: list[dict[str, np.ndarray]] = []
     dropped: list[int] = []
     task_key = zlib.crc32(task.encode())
@@ -135,9 +235,11 @@ def _collect_task(job: dict) -> tuple[list[dict[str, np.ndarray]], dict]:
         rng = np.random.default_rng([job["seed"], task_key, i])
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the experts warn that their gains exceed the action box
-            frames, success = rollout_expert(env, i, job["max_steps"], job["action_noise_m"], rng)
+            frames, success = rollout_expert(
+                env, i, job["max_steps"], job["action_noise_m"], rng, layout=job["layout"]
+            )
         if success:
-            kept.append(frames)
+            kept.append({k: frames[k] for k in features})
         else:
             dropped.append(i)
     instruction = env.instruction
@@ -183,16 +285,56 @@ def parse_episodes(items: Sequence[str] | int, tasks: Sequence[str]) -> dict[str
     return {t: per_task.get(t, default) for t in tasks}  # type: ignore[misc]
 
 
-def parse_crop(text: str | None) -> tuple[float, float, float, float] | None:
+def parse_crop(text: str | None) -> Crop | None:
     """``"top,left,height,width"`` fractions -> tuple (None for None / "none")."""
     if text is None or text.lower() == "none":
         return None
-    parts = [float(v) for v in text.split(",")]
+    try:
+        parts = [float(v) for v in text.split(",")]
+    except ValueError:
+        parts = []
     if len(parts) != 4:
         raise argparse.ArgumentTypeError(
-            f"--crop needs 4 comma-separated fractions top,left,height,width; got {text!r}"
+            f"--crop needs 4 comma-separated fractions top,left,height,width (or none); got {text!r}"
         )
     return tuple(parts)  # type: ignore[return-value]
+
+
+def _is_crop(value) -> bool:
+    return value is None or (
+        isinstance(value, Sequence) and len(value) == 4 and all(isinstance(v, (int, float)) for v in value)
+    )
+
+
+def _per_camera_crops(crop: Crop | None | Sequence[Crop | None], n: int) -> list[Crop | None]:
+    """One crop for every camera, or one per camera (``None``: the whole frame)."""
+    if _is_crop(crop):
+        return [None if crop is None else tuple(float(v) for v in crop)] * n  # type: ignore[union-attr]
+    crops = list(crop)  # type: ignore[arg-type]
+    if not all(_is_crop(c) for c in crops) or len(crops) not in (1, n):
+        raise ValueError(
+            f"crop: give one (top, left, height, width) crop or None for every camera, or one per camera "
+            f"({n}); got {crop!r}"
+        )
+    return [None if c is None else tuple(float(v) for v in c) for c in crops] * (n // len(crops))
+
+
+def camera_specs(
+    camera: str | None,
+    cameras: Sequence[str] | None,
+    image_size: int,
+    crop: Crop | None | Sequence[Crop | None] = None,
+) -> tuple[list[CameraSpec], str]:
+    """(the cameras to render, the dataset layout) of ``collect``'s camera arguments: ``camera`` (one,
+    today's ``single`` layout; default corner4) or ``cameras`` (any number, the ``cameras`` layout), each
+    at ``image_size`` with ``crop`` (one for all, or one per camera)."""
+    if camera is not None and cameras is not None:
+        raise ValueError(f"give camera ({camera!r}) or cameras ({list(cameras)}), not both")
+    if cameras is not None and (isinstance(cameras, str) or len(cameras) == 0):
+        raise ValueError(f"cameras must be a non-empty list of camera names, got {cameras!r}")
+    names, layout = ([camera or "corner4"], "single") if cameras is None else (list(cameras), "cameras")
+    crops = _per_camera_crops(crop, len(names))
+    return [CameraSpec(name=n, image_size=int(image_size), crop=c) for n, c in zip(names, crops)], layout
 
 
 def collect(
@@ -201,8 +343,8 @@ def collect(
     out: str | Path,
     seed: int = 0,
     image_size: int = 224,
-    camera: str = "corner4",
-    crop: tuple[float, float, float, float] | None = None,
+    camera: str | None = None,
+    crop: Crop | None | Sequence[Crop | None] = None,
     max_steps: int = 200,
     max_attempts: int | None = None,
     overwrite: bool = False,
@@ -211,16 +353,20 @@ def collect(
     workers: int = 1,
     action_scale_m: float = ACTION_SCALE_M,
     depth_storage: str = "video",
+    cameras: Sequence[str] | None = None,
 ) -> dict:
     """Collect successful expert demos per task into a LeRobot v3 dataset at ``out``.
 
     ``episodes``: one count for every task, {task: count}, or ``--episodes`` strings (see
-    ``parse_episodes``). ``workers`` > 1 rolls tasks out in that many processes (rendering and the expert
-    run there; the writer, video encoding included, stays here), the dataset identical to ``workers=1``.
-    ``action_scale_m``: the robot's largest step in metres (``MetaWorldEnv``; another value = another robot).
-    ``depth_storage``: ``"video"`` (LeRobot's native depth video, 12-bit log codes, <= 1.4 mm off between
-    0.2 and 5 m) or ``"uint16"`` (lossless millimetres, the layout the shipped policy was trained on).
-    Returns the summary written to ``meta/collect.json`` (kept / dropped per task, frames, seconds).
+    ``parse_episodes``). ``camera``: one camera (default corner4), today's feature names; ``cameras``:
+    several (or one) with per-camera names and extrinsics (module docstring); ``crop``: one crop for every
+    camera or one per camera. ``workers`` > 1 rolls tasks out in that many processes (rendering and the
+    expert run there; the writer, video encoding included, stays here), the dataset identical to
+    ``workers=1``. ``action_scale_m``: the robot's largest step in metres (``MetaWorldEnv``; another value =
+    another robot). ``depth_storage``: ``"video"`` (LeRobot's native depth video, 12-bit log codes,
+    <= 1.4 mm off between 0.2 and 5 m) or ``"uint16"`` (lossless millimetres, the layout the shipped policy
+    was trained on), for every camera. Returns the summary written to ``meta/collect.json`` (kept / dropped
+    per task, frames, seconds).
     """
     from tqdm.auto import tqdm
 
@@ -229,19 +375,23 @@ def collect(
     counts = dict(episodes) if isinstance(episodes, Mapping) else parse_episodes(episodes, tasks)
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
+    specs, layout = camera_specs(camera, cameras, image_size, crop)
+    for task in tasks:
+        check_camera_names(task, [s.name for s in specs])
     out = Path(out)
     if (out / "meta" / "info.json").exists() and not overwrite:
         raise FileExistsError(f"{out} already holds a dataset; pass --overwrite to replace it")
     if out.exists():
         shutil.rmtree(out)
-    spec = CameraSpec(name=camera, image_size=int(image_size), crop=crop)
+    spec_dicts = [{"name": s.name, "image_size": s.image_size, "crop": s.crop} for s in specs]
     jobs = [
         {
             "task": task,
             "episodes": counts[task],
             "attempts": int(max_attempts or 2 * counts[task]),
             "seed": seed,
-            "spec": {"name": spec.name, "image_size": spec.image_size, "crop": spec.crop},
+            "specs": spec_dicts,
+            "layout": layout,
             "max_steps": max_steps,
             "action_noise_m": float(action_noise_m),
             "action_scale_m": float(action_scale_m),
@@ -251,21 +401,21 @@ def collect(
     writer = LeRobotWriter(
         out,
         fps=80,
-        features=dataset_features(image_size),
+        features=dataset_features(specs, layout),
         robot_type="sawyer_metaworld",
         depth_storage=depth_storage,
     )
-    summary: dict = {
-        "tasks": {},
-        "seed": seed,
-        "image_size": image_size,
-        "camera": camera,
-        "crop": crop,
-        "max_steps": max_steps,
-        "action_noise_m": float(action_noise_m),
-        "action_scale_m": float(action_scale_m),
-        "split": "train",
-    }
+    summary: dict = {"tasks": {}, "seed": seed, "image_size": image_size}
+    if layout == "single":  # the keys of a single-camera collection, as before
+        summary.update(camera=specs[0].name, crop=specs[0].crop)
+    summary.update(
+        cameras=spec_dicts,
+        camera_layout=layout,
+        max_steps=max_steps,
+        action_noise_m=float(action_noise_m),
+        action_scale_m=float(action_scale_m),
+        split="train",
+    )
     t0 = time.perf_counter()
     bar = tqdm(total=len(tasks), desc="collect", unit="task", disable=not progress)
     pool = None
@@ -318,13 +468,29 @@ def build_parser() -> argparse.ArgumentParser:
         help="successful demos per task: N for every task and/or TASK=N overrides (150 reach=300)",
     )
     p.add_argument("--seed", type=int, default=0, help="configuration seed (train split)")
-    p.add_argument("--image-size", type=int, default=224, help="stored image side in pixels")
-    p.add_argument("--camera", default="corner4", help="MetaWorld camera name")
+    p.add_argument("--image-size", type=int, default=224, help="stored image side in pixels (every camera)")
+    views = p.add_mutually_exclusive_group()
+    views.add_argument(
+        "--camera",
+        default="corner4",
+        help="one MetaWorld camera, single-camera feature names (observation.images.image ...)",
+    )
+    views.add_argument(
+        "--cameras",
+        nargs="+",
+        default=None,
+        metavar="CAMERA",
+        help="MetaWorld cameras in order (corner4 gripperPOV ...): per-camera features observation.images.<cam>, "
+        "observation.depth.<cam>, observation.intrinsic.<cam>, observation.extrinsic.<cam>",
+    )
     p.add_argument(
         "--crop",
         type=parse_crop,
+        nargs="+",
         default=None,
-        help="crop of the rendered frame before resizing: top,left,height,width fractions",
+        metavar="CROP",
+        help="crop of the rendered frame before resizing: top,left,height,width fractions or none; one for "
+        "every camera or one per camera of --cameras",
     )
     p.add_argument("--max-steps", type=int, default=200, help="an episode longer than this is dropped")
     p.add_argument(
@@ -362,7 +528,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.out,
         seed=args.seed,
         image_size=args.image_size,
-        camera=args.camera,
+        camera=None if args.cameras else args.camera,  # --camera and --cameras exclude each other
+        cameras=args.cameras,
         crop=args.crop,
         max_steps=args.max_steps,
         max_attempts=args.max_attempts,

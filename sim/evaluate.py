@@ -105,7 +105,7 @@ def evaluate_task(
     episodes: int,
     seed: int = 0,
     num_envs: int = 1,
-    camera: CameraSpec | None = None,
+    camera: CameraSpec | Sequence[CameraSpec] | None = None,
     max_steps: int = 200,
     videos: int = 0,
     video_dir: Path | None = None,
@@ -115,7 +115,8 @@ def evaluate_task(
 ) -> TaskResult:
     """Run ``episodes`` held-out episodes of ``task`` with a batch policy (``reset(n, ids)`` / ``act``);
     ``action_scale_m``: the robot's largest step (``MetaWorldEnv``); ``video_marks``: lines on every video
-    frame's amber band (:func:`input_check_marks`: what the policy was given instead of the scene)."""
+    frame's amber band (:func:`input_check_marks`: what the policy was given instead of the scene).
+    ``camera``: one camera or several (the policy's view order; videos show the first)."""
     from .video import annotate, write_gif, write_mp4
 
     camera = camera or CameraSpec()
@@ -221,6 +222,36 @@ def camera_for_policy(
     return CameraSpec(**{**trained, **changed})
 
 
+def cameras_for_policy(
+    policy: str, camera: str | None, image_size: int | None, crop: tuple[float, float, float, float] | None
+) -> list[CameraSpec]:
+    """The cameras to render, in the policy's view order: a several-camera checkpoint's ``metaworld.json``
+    ``camera_specs`` (``cameras`` names them in order; ``--camera`` / ``--image-size`` / ``--crop`` then
+    raise: they describe one camera), else the one camera of :func:`camera_for_policy`."""
+    meta = policy_metaworld_json(policy) or {}
+    specs = meta.get("camera_specs")
+    if not specs or len(specs) == 1:
+        return [camera_for_policy(policy, camera, image_size, crop)]
+    given = {"--camera": camera, "--image-size": image_size, "--crop": crop}
+    if any(v is not None for v in given.values()):
+        raise ValueError(
+            f"{sorted(k for k, v in given.items() if v is not None)} describe one camera, but {policy} takes "
+            f"{len(specs)}: {meta.get('cameras')} (its metaworld.json); leave them out"
+        )
+    return [
+        CameraSpec(
+            name=c["name"], image_size=int(c["image_size"]), crop=tuple(c["crop"]) if c.get("crop") else None
+        )
+        for c in specs
+    ]
+
+
+def camera_record(cameras: list[CameraSpec]) -> dict:
+    """The report's camera fields: ``camera`` (the first, as before) and ``cameras`` (all, in order)."""
+    specs = [{"name": c.name, "image_size": c.image_size, "crop": c.crop} for c in cameras]
+    return {"camera": specs[0], "cameras": specs}
+
+
 def action_scale_for_policy(policy: str, action_scale_m: float | None) -> float:
     """``--action-scale-m`` when given, else the checkpoint's ``metaworld.json`` value, else MetaWorld's; a
     given value other than the checkpoint's warns (the policy's actions were learned at its own scale)."""
@@ -274,7 +305,8 @@ def evaluate(args, policy=None) -> dict:
     policy to evaluate instead of the one ``args.policy`` names (which then only picks the camera)."""
     from tqdm.auto import tqdm
 
-    camera = camera_for_policy(args.policy, args.camera, args.image_size, args.crop)
+    cameras = cameras_for_policy(args.policy, args.camera, args.image_size, args.crop)
+    camera = cameras[0] if len(cameras) == 1 else cameras
     scale_m = action_scale_for_policy(args.policy, args.action_scale_m)
     policy = make_policy(args) if policy is None else policy  # a bad --policy fails before --out is made
     out = Path(args.out)
@@ -320,7 +352,7 @@ def evaluate(args, policy=None) -> dict:
         blank_depth=bool(args.blank_depth),
         num_envs=args.num_envs,
         max_steps=args.max_steps,
-        camera={"name": camera.name, "image_size": camera.image_size, "crop": camera.crop},
+        **camera_record(cameras),
         action_scale_m=scale_m,
         mean_success_rate=float(np.mean(rates)) if rates else 0.0,
         seconds=round(seconds, 2),

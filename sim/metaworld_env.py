@@ -2,16 +2,25 @@
 
 Observation (a dict, one environment step = one control step at 80 Hz):
 
-- ``image``: (H, W, 3) uint8 upright RGB from a fixed third-person camera (``corner4`` by default). The
-  MetaWorld corner cameras render upside-down; the image is rotated by 180 degrees (K is unchanged by a
-  rotation about the principal point).
+- ``image``: (H, W, 3) uint8 upright RGB of the first camera (``corner4`` by default). The MetaWorld corner
+  cameras render upside-down; their image is rotated by 180 degrees (K is unchanged by a rotation about
+  the principal point). The hand cameras (``gripperPOV`` looking down between the fingers,
+  ``behindGripper`` 0.5 m behind the hand) are mounted upright and move with the hand.
 - ``depth_m``: (H, W) float32 metric z-depth (distance along the optical axis) in metres; background
   (no geometry within ``max_depth_m``) is 0 = invalid, the convention of ``ego3d.backproject_patches``.
 - ``intrinsic``: (3, 3) float32 K of *that* image (after the optional crop and resize), square pixels,
   continuous pixel convention (pixel (0, 0) covers [0, 1) x [0, 1)).
+- ``cameras``: {camera name: {"image", "depth_m", "intrinsic", "extrinsic"}} for every camera, in the order
+  given (one entry with a single camera; its arrays are the ones above). ``extrinsic`` is the (4, 4)
+  float32 ``T_world_from_cam`` of that frame, camera axes OpenCV (x right, y down, z forward), metres;
+  MetaWorld's world frame is the robot frame. It is read every step: a hand camera moves.
 - ``instruction``: the task's instruction (LeRobot's MetaWorld wording).
-- ``state``: (39,) float32 MetaWorld observation vector (hand xyz first, then gripper opening, object
-  poses, previous step, goal).
+- ``state``: (4,) float32 robot state ``[hand_x, hand_y, hand_z, gripper_opening]`` (``STATE_NAMES``):
+  the hand's position in metres, world frame, and MetaWorld's normalised finger distance (the fingers'
+  distance / 0.1 m clipped to [0, 1]; 1 = fully open), i.e. the first four entries of MetaWorld's
+  observation. No object or goal positions.
+- ``metaworld_obs``: (39,) float32 MetaWorld observation vector (hand xyz, gripper opening, object
+  poses, previous step, goal): what the scripted experts read.
 
 Action: our 7-D ``[dx, dy, dz, droll, dpitch, dyaw, gripper]`` (DESIGN.md section 4 convention) mapped to MetaWorld's
 4-D ``[dx, dy, dz, grab_effort]`` by :func:`to_metaworld_action` (:mod:`spatialvla.sim.actions`, re-exported here):
@@ -31,15 +40,16 @@ configurations come from *even* MT1 seeds and held-out configurations from *odd*
 (:func:`task_configurations`), so an evaluation (``split="heldout"``) never replays a configuration that a
 collection (``split="train"``) with any seed used.
 
-Rendering: one OpenGL pass per step reads colour and depth together, with shadows, reflections and
-multi-sampling off (~6x faster than MetaWorld's default renderer on a CPU). Set ``MUJOCO_GL=egl``
-(default here) or ``osmesa``.
+Rendering: one OpenGL pass per camera and step reads colour and depth together, with shadows, reflections
+and multi-sampling off (~6x faster than MetaWorld's default renderer on a CPU); each camera has its own
+renderer (GL context) at its own size. Set ``MUJOCO_GL=egl`` (default here) or ``osmesa``.
 """
 
 from __future__ import annotations
 
 import atexit
 import os
+import string
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
@@ -65,9 +75,19 @@ __all__ = [
     "metaworld_env_name",
     "pinhole_intrinsics",
     "ACTION_SCALE_M",
+    "HAND_CAMERAS",
+    "STATE_NAMES",
+    "make_envs",
+    "robot_state",
+    "model_camera_names",
+    "check_camera_names",
 ]
 
 CORNER_CAMERAS = ("corner", "corner2", "corner3", "corner4")
+#: cameras of the Sawyer model that move with the hand (MuJoCo ``track`` mode on the ``hand`` body)
+HAND_CAMERAS = ("gripperPOV", "behindGripper")
+#: the entries of the observation's ``state`` (metres, world frame; MetaWorld's normalised finger distance)
+STATE_NAMES = ("hand_x", "hand_y", "hand_z", "gripper_opening")
 
 
 # ---------------------------------------------------------------------------------------- configurations
@@ -98,6 +118,29 @@ def task_configurations(task: str, n: int, seed: int = 0, split: str = "train") 
 
 
 # --------------------------------------------------------------------------------------------- rendering
+@lru_cache(maxsize=64)
+def model_camera_names(task: str) -> tuple[str, ...]:
+    """The camera names of ``task``'s MuJoCo model (the Sawyer tasks share ``corner``..``corner4``,
+    ``topview`` and the hand cameras ``HAND_CAMERAS``)."""
+    _require_metaworld()
+    from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
+    env = ALL_V3_ENVIRONMENTS[metaworld_env_name(task)]()
+    try:
+        return tuple(env.model.camera(i).name for i in range(env.model.ncam))
+    finally:
+        env.close()
+
+
+def check_camera_names(task: str, names: Sequence[str]) -> None:
+    """ValueError naming the unknown cameras and the valid ones, when ``names`` are not all cameras of
+    ``task``'s model."""
+    valid = model_camera_names(task)
+    unknown = [n for n in names if n not in valid]
+    if unknown:
+        raise ValueError(f"unknown camera(s) {unknown} for {task}; this model has {list(valid)}")
+
+
 def pinhole_intrinsics(fovy_deg: float, height: int, width: int) -> np.ndarray:
     """(3, 3) float32 K of a MuJoCo camera (vertical field of view, square pixels, centred)."""
     f = (height / 2.0) / np.tan(np.deg2rad(fovy_deg) / 2.0)
@@ -142,10 +185,12 @@ class CameraSpec:
 
 
 class RGBDRenderer:
-    """Single-pass RGB + metric depth rendering of one fixed camera of a MuJoCo model.
+    """Single-pass RGB + metric depth rendering of one camera of a MuJoCo model, in its own GL context.
 
     ``render(data) -> (rgb (H, W, 3) uint8, depth_m (H, W) float32)`` in the upright orientation and at the
-    spec's output size; ``K`` is the matching (3, 3) float32 intrinsics.
+    spec's output size; ``K`` is the matching (3, 3) float32 intrinsics; ``camera_pose(data)`` the
+    frame's ``T_world_from_cam`` (a camera attached to a moving body, e.g. ``gripperPOV``, moves with it).
+    Renderers of several cameras (of different sizes) coexist in one process.
     """
 
     def __init__(self, model, spec: CameraSpec) -> None:
@@ -270,8 +315,64 @@ def _gym():
     return gymnasium
 
 
+def _camera_specs(
+    camera: CameraSpec | str | Sequence[CameraSpec | str], image_size: int
+) -> tuple[CameraSpec, ...]:
+    """The cameras to render, in order: specs as given, names at ``image_size``; names must be distinct."""
+    items = [camera] if isinstance(camera, (CameraSpec, str)) else list(camera)
+    if not items:
+        raise ValueError("camera: give a CameraSpec, a camera name, or a non-empty sequence of them")
+    specs = []
+    for item in items:
+        if isinstance(item, CameraSpec):
+            specs.append(item)
+        elif isinstance(item, str):
+            specs.append(CameraSpec(name=item, image_size=image_size))
+        else:
+            raise TypeError(
+                f"camera: each camera is a CameraSpec or a camera name, got {type(item).__name__}"
+            )
+    names = [s.name for s in specs]
+    repeated = sorted({n for n in names if names.count(n) > 1})
+    if repeated:
+        raise ValueError(f"camera: each camera may appear once, {repeated} repeat in {names}")
+    return tuple(specs)
+
+
+def _camera_space(gym, spec: CameraSpec):
+    size = spec.image_size
+    return gym.spaces.Dict(
+        {
+            "image": gym.spaces.Box(0, 255, (size, size, 3), np.uint8),
+            "depth_m": gym.spaces.Box(0.0, np.inf, (size, size), np.float32),
+            "intrinsic": gym.spaces.Box(-np.inf, np.inf, (3, 3), np.float32),
+            "extrinsic": gym.spaces.Box(-np.inf, np.inf, (4, 4), np.float32),
+        }
+    )
+
+
+def robot_state(metaworld_obs: np.ndarray) -> np.ndarray:
+    """(4,) float32 ``[hand_x, hand_y, hand_z, gripper_opening]`` from MetaWorld's (39,) observation (its
+    first four entries: the hand's position in metres, world frame, and the normalised finger distance)."""
+    obs = np.asarray(metaworld_obs)
+    if obs.ndim != 1 or obs.shape[0] < len(STATE_NAMES):
+        raise ValueError(f"expected MetaWorld's (39,) observation vector, got shape {obs.shape}")
+    return obs[: len(STATE_NAMES)].astype(np.float32)
+
+
+def _camera_observation(renderer: RGBDRenderer, data) -> dict[str, np.ndarray]:
+    """One camera's frame: image, depth_m, intrinsic (3, 3) and extrinsic (4, 4) ``T_world_from_cam``."""
+    rgb, depth_m = renderer.render(data)
+    return {
+        "image": rgb,
+        "depth_m": depth_m,
+        "intrinsic": renderer.K.copy(),
+        "extrinsic": renderer.camera_pose(data).astype(np.float32),
+    }
+
+
 class MetaWorldEnv(_gym().Env):
-    """One MetaWorld MT1 task with RGB-D observations and our 7-D actions.
+    """One MetaWorld MT1 task with RGB-D observations from one or several cameras and our 7-D actions.
 
     Args:
         task: short name (``reach``, ``push``, ...; see ``metaworld.env_dict``) or MetaWorld's ``*-v3``.
@@ -279,9 +380,14 @@ class MetaWorldEnv(_gym().Env):
             :func:`task_configurations`): ``split="heldout"`` is for evaluation and never meets the
             configurations a ``split="train"`` collection used.
         split: ``train`` or ``heldout``.
-        camera: a :class:`CameraSpec` or a camera name (then ``image_size`` applies).
+        camera: a :class:`CameraSpec` or a camera name (then ``image_size`` applies), or a sequence of them
+            (distinct names): every camera fills ``observation["cameras"][name]``, the first also the
+            single-camera keys ``image`` / ``depth_m`` / ``intrinsic``.
         max_episode_steps: truncation (MetaWorld's own is 500; its experts succeed in 48-96 steps).
         terminate_on_success: end the episode at the first ``info["success"]``.
+        renderer: renderer(s) to draw with instead of new ones, one per camera in ``camera``'s order and
+            with the same specs (envs of one task share the model structure, so one renderer per camera
+            can draw them all: :func:`make_envs`).
         action_scale_m: metres the hand moves per unit MetaWorld action, i.e. the largest step (MetaWorld's
             0.01). Another value is another robot: e.g. 0.015 moves up to 1.5 cm per step, and the scripted
             expert's actions (P-controllers clipped to the box) change their distribution, not only their unit.
@@ -296,12 +402,12 @@ class MetaWorldEnv(_gym().Env):
         task: str,
         seed: int = 0,
         split: str = "train",
-        camera: CameraSpec | str = "corner4",
+        camera: CameraSpec | str | Sequence[CameraSpec | str] = "corner4",
         image_size: int = 224,
         max_episode_steps: int = 200,
         terminate_on_success: bool = True,
         num_configurations: int = 50,
-        renderer: RGBDRenderer | None = None,
+        renderer: RGBDRenderer | Sequence[RGBDRenderer] | None = None,
         action_scale_m: float = ACTION_SCALE_M,
     ) -> None:
         gym = _gym()
@@ -313,6 +419,8 @@ class MetaWorldEnv(_gym().Env):
         self.instruction = task_instruction(self.task)
         self.seed_value, self.split = int(seed), split
         self.configurations = task_configurations(self.task, num_configurations, seed, split)
+        self.camera_specs = _camera_specs(camera, image_size)
+        self.camera_names = [spec.name for spec in self.camera_specs]
         _require_metaworld()
         from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 
@@ -320,20 +428,21 @@ class MetaWorldEnv(_gym().Env):
         self._env.max_path_length = max(int(max_episode_steps), 1)
         self._env.action_scale = self.action_scale_m
         self._env.set_task(self.configurations[0])
-        spec = camera if isinstance(camera, CameraSpec) else CameraSpec(name=camera, image_size=image_size)
-        # envs of one task share the model structure, so one renderer (one GL context) can draw them all
-        self.renderer = renderer if renderer is not None else RGBDRenderer(self._env.model, spec)
+        self.renderers = self._renderers(renderer)
         self._owns_renderer = renderer is None
         self.max_episode_steps = int(max_episode_steps)
         self.terminate_on_success = bool(terminate_on_success)
-        size = spec.image_size
+        first = self.camera_specs[0]
+        size = first.image_size
         self.observation_space = gym.spaces.Dict(
             {
                 "image": gym.spaces.Box(0, 255, (size, size, 3), np.uint8),
                 "depth_m": gym.spaces.Box(0.0, np.inf, (size, size), np.float32),
                 "intrinsic": gym.spaces.Box(-np.inf, np.inf, (3, 3), np.float32),
-                "state": gym.spaces.Box(-np.inf, np.inf, (39,), np.float32),
-                "instruction": gym.spaces.Text(max_length=256),
+                "cameras": gym.spaces.Dict({s.name: _camera_space(gym, s) for s in self.camera_specs}),
+                "state": gym.spaces.Box(-np.inf, np.inf, (len(STATE_NAMES),), np.float32),
+                "metaworld_obs": gym.spaces.Box(-np.inf, np.inf, (39,), np.float32),
+                "instruction": gym.spaces.Text(max_length=256, charset=string.printable),
             }
         )
         # our 7-D action: metres per step, radians per step (ignored), gripper in [0, 1] (1 = open)
@@ -345,6 +454,24 @@ class MetaWorldEnv(_gym().Env):
         self.steps = 0
         self._raw_obs: np.ndarray | None = None
 
+    def _renderers(self, given: RGBDRenderer | Sequence[RGBDRenderer] | None) -> list[RGBDRenderer]:
+        """New renderers for ``camera_specs``, or the given ones after checking they draw those cameras."""
+        if given is None:
+            return [RGBDRenderer(self._env.model, spec) for spec in self.camera_specs]
+        renderers = [given] if isinstance(given, RGBDRenderer) else list(given)
+        specs = tuple(r.spec for r in renderers)
+        if specs != self.camera_specs:
+            raise ValueError(
+                f"renderer: the given renderers draw {list(specs)}, but camera asks for "
+                f"{list(self.camera_specs)}; pass one renderer per camera, in order"
+            )
+        return renderers
+
+    @property
+    def renderer(self) -> RGBDRenderer:
+        """The first camera's renderer (the single-camera keys of the observation)."""
+        return self.renderers[0]
+
     @property
     def unwrapped_metaworld(self):
         """The MetaWorld ``SawyerXYZEnv`` (for experts and geometry)."""
@@ -352,15 +479,20 @@ class MetaWorldEnv(_gym().Env):
 
     @property
     def K(self) -> np.ndarray:
+        """(3, 3) float32 K of the first camera."""
         return self.renderer.K.copy()
 
     def _observation(self, raw_obs: np.ndarray) -> dict[str, Any]:
-        rgb, depth_m = self.renderer.render(self._env.data)
+        data = self._env.data
+        cameras = {r.spec.name: _camera_observation(r, data) for r in self.renderers}
+        first = cameras[self.camera_names[0]]
         return {
-            "image": rgb,
-            "depth_m": depth_m,
-            "intrinsic": self.renderer.K.copy(),
-            "state": np.asarray(raw_obs, np.float32),
+            "image": first["image"],
+            "depth_m": first["depth_m"],
+            "intrinsic": first["intrinsic"].copy(),
+            "cameras": cameras,
+            "state": robot_state(raw_obs),
+            "metaworld_obs": np.asarray(raw_obs, np.float32),
             "instruction": self.instruction,
         }
 
@@ -399,15 +531,17 @@ class MetaWorldEnv(_gym().Env):
         """The scripted expert's action for the current state, as our 7-D action (clipped to the box)."""
         if not hasattr(self, "_expert"):
             self._expert = ExpertPolicy(self.task, action_scale_m=self.action_scale_m)
-        return self._expert.select_action({"state": self._raw_obs})  # the full-precision state
+        return self._expert.select_action({"metaworld_obs": self._raw_obs})  # the full-precision vector
 
     def render(self) -> np.ndarray:
+        """(H, W, 3) uint8 RGB of the first camera."""
         rgb, _ = self.renderer.render(self._env.data)
         return rgb
 
     def close(self) -> None:
         if self._owns_renderer:
-            self.renderer.close()
+            for r in self.renderers:
+                r.close()
         self._env.close()
 
 
@@ -416,13 +550,14 @@ def make_envs(
     n: int,
     seed: int,
     split: str,
-    camera: CameraSpec,
+    camera: CameraSpec | str | Sequence[CameraSpec | str],
     max_episode_steps: int,
     num_configurations: int,
     action_scale_m: float = ACTION_SCALE_M,
     terminate_on_success: bool = True,
 ) -> Sequence[MetaWorldEnv]:
-    """``n`` independent environments of one task sharing one renderer (lockstep batched evaluation)."""
+    """``n`` independent environments of one task sharing one renderer per camera (lockstep batched
+    evaluation); ``camera`` as for :class:`MetaWorldEnv`."""
     options = {
         "max_episode_steps": max_episode_steps,
         "num_configurations": num_configurations,
@@ -430,5 +565,6 @@ def make_envs(
         "terminate_on_success": terminate_on_success,
     }
     first = MetaWorldEnv(task, seed, split, camera, **options)
-    rest = [MetaWorldEnv(task, seed, split, camera, renderer=first.renderer, **options) for _ in range(n - 1)]
+    specs, renderers = first.camera_specs, first.renderers
+    rest = [MetaWorldEnv(task, seed, split, specs, renderer=renderers, **options) for _ in range(n - 1)]
     return [first, *rest]

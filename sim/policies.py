@@ -90,8 +90,9 @@ def blank_depth(depth_m: np.ndarray) -> np.ndarray:
 
 class ModelChunkPredictor:
     """Chunks from a SpatialVLA in this process: ``predictor(observations) -> (B, T, 7)`` float64
-    un-normalised actions, one batched ``predict_action`` call for B observation dicts (``image``,
-    ``instruction``, ``depth_m``, ``intrinsic``).
+    un-normalised actions, one batched ``predict_action`` call for B observation dicts
+    (:mod:`spatialvla.observations`: one camera's ``image`` / ``depth_m`` / ``intrinsic`` or several
+    ``cameras``, ``instruction``, ``state``).
 
     Args:
         model / processor: e.g. from ``AutoModel`` / ``AutoProcessor.from_pretrained(..., trust_remote_code=True)``.
@@ -105,12 +106,11 @@ class ModelChunkPredictor:
     def __call__(self, observations: Sequence[dict]) -> np.ndarray:
         import torch
 
+        from ..observations import processor_inputs
+
+        robot_frame = bool(getattr(self.model.config, "use_extrinsics", False))
         inputs = self.processor(
-            images=[o["image"] for o in observations],
-            text=[o["instruction"] for o in observations],
-            unnorm_key=self.unnorm_key,
-            depth=[o["depth_m"] for o in observations],
-            intrinsic=np.stack([np.asarray(o["intrinsic"], np.float32) for o in observations]),
+            **processor_inputs(self.processor, observations, robot_frame), unnorm_key=self.unnorm_key
         )
         device = next(self.model.parameters()).device
         inputs = {k: v.to(device) if hasattr(v, "to") else v for k, v in inputs.items()}
@@ -204,12 +204,19 @@ class ChunkBatchPolicy:
         """The depth map (metres) the predictor is given (blanked for the depth check)."""
         return blank_depth(observation["depth_m"]) if self.blank_depths else observation["depth_m"]
 
+    def observed(self, observation: dict) -> dict:
+        """The observation the predictor is given: every camera's image and depth blanked as configured
+        (the single-camera keys and each ``cameras`` entry alike)."""
+        out = {**observation, "image": self.observed_image(observation)}
+        if observation.get("depth_m") is not None:
+            out["depth_m"] = self.observed_depth(observation)
+        if observation.get("cameras") is not None:
+            out["cameras"] = {name: self.observed(view) for name, view in observation["cameras"].items()}
+        return out
+
     def predict_chunks(self, observations: Sequence[dict]) -> np.ndarray:
         """One prediction: (B, T, 7) float64 un-normalised actions for B observations."""
-        observed = [
-            {**o, "image": self.observed_image(o), "depth_m": self.observed_depth(o)} for o in observations
-        ]
-        return np.asarray(self.predictor(observed), np.float64)
+        return np.asarray(self.predictor([self.observed(o) for o in observations]), np.float64)
 
     # ------------------------------------------------------------------ acting
     def reset(self, num_envs: int, episode_ids: Sequence[int] | None = None) -> None:

@@ -259,7 +259,7 @@ def test_openpi_client_gets_predict_action_chunks(server, reference):
     assert policy.get_server_metadata()["action_chunk_size"] == 4
     for i, key in enumerate(["demo_robot", "robot_b", "demo_robot"]):
         obs = _obs(i, key=key, with_k=i == 2)
-        obs["observation/state"] = np.zeros(8, np.float32)  # an openpi extra: ignored
+        obs["observation/wrist_image"] = BASE_IMAGE  # an openpi extra: ignored
         reply = policy.infer(obs)
         assert reply["actions"].shape == (4, 7) and reply["actions"].dtype == np.float32
         np.testing.assert_array_equal(reply["actions"], reference(obs))
@@ -378,6 +378,12 @@ def _bad_messages(good: dict) -> list[tuple[str, object, str]]:
         ("unknown key", with_(unnorm_key="robot_c"), "valid keys"),
         ("key int", with_(unnorm_key=3), "must be a str"),
         ("no camera", with_(unnorm_key="robot_b"), "no camera intrinsics"),
+        (
+            "state, no state input",
+            with_(**{"observation/state": np.zeros(8, np.float32)}),
+            "takes no robot state",
+        ),
+        ("unknown camera", with_(**{"observation/images/wrist": img}), "unknown camera 'wrist'"),
         ("ext type", msgpack.packb(msgpack.ExtType(1, b"x")), "extension"),
         ("deep", b"\x91" * 50_000 + b"\xc0", "nested too deeply"),
         ("oversized", b"\x00" * (MAX_MESSAGE_MB * (1 << 20) + 10_000), "1009"),

@@ -305,9 +305,11 @@ def test_noisy_rollout_labels_each_visited_state_with_the_clean_expert_action():
     clean, _ = rollout_expert(env, 0, 40)
     env.close()
     expert = ExpertPolicy("reach")
-    relabelled = np.stack([expert.select_action({"state": s}) for s in noisy["observation.state"]])
-    # the stored state is float32, the expert acted on the simulator's float64 one: ~1e-9 m apart
+    relabelled = np.stack([expert.select_action({"metaworld_obs": s}) for s in noisy["metaworld_obs"]])
+    # the recorded vector is float32, the expert acted on the simulator's float64 one: ~1e-9 m apart
     np.testing.assert_allclose(noisy["action"], relabelled, rtol=0, atol=1e-8)
+    # the stored robot state is the hand position and finger opening the expert saw, nothing more
+    np.testing.assert_array_equal(noisy["observation.state"], noisy["metaworld_obs"][:, :4])
     n = min(len(noisy["action"]), len(clean["action"]))
     assert np.abs(noisy["observation.state"][1:n, :3] - clean["observation.state"][1:n, :3]).max() > 1e-3
     assert np.abs(noisy["action"][:, :3]).max() <= ACTION_SCALE_M

@@ -80,7 +80,8 @@ def test_collected_dataset_layout(mw_dataset):
     ]
     assert ds.depth_keys == ["observation.depth"] and ds.column("observation.intrinsic").shape[1:] == (3, 3)
     assert feats["observation.intrinsic"]["shape"] == [9] and feats["action"]["shape"] == [7]
-    assert feats["observation.state"]["shape"] == [39]
+    assert feats["observation.state"]["shape"] == [4]
+    assert feats["observation.state"]["names"] == ["hand_x", "hand_y", "hand_z", "gripper_opening"]
     assert ds.num_episodes == 4 and sorted(set(ds.tasks)) == sorted(
         ["Reach a goal position", "Press a button from the top"]
     )

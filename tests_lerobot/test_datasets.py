@@ -176,14 +176,14 @@ def _synthetic(root: Path, seed: int) -> Path:
 
 def _collect_layout(root: Path) -> Path:
     """What ``spatialvla-collect`` writes (its features and writer call; MetaWorld frames replaced by
-    synthetic ones, 39-D state), 2 episodes at 16 px."""
+    synthetic ones, 4-D robot state), 2 episodes at 16 px."""
     from spatialvla.sim.collect import dataset_features
 
     rng = np.random.default_rng(4)
     writer = LeRobotWriter(root, fps=80, features=dataset_features(16), robot_type="sawyer_metaworld")
     for e, task in enumerate(["Reach a goal position", "Press a button from the top"]):
         ep = synthetic_episode(4 + e, 16, 16, rng)
-        ep["observation.state"] = rng.normal(size=(4 + e, 39)).astype(np.float32)
+        ep["observation.state"] = rng.normal(size=(4 + e, 4)).astype(np.float32)
         writer.add_episode(ep, task)
     return writer.finalize()
 

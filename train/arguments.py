@@ -83,6 +83,39 @@ class DataArguments:
         },
     )
     intrinsic_feature: str | None = field(default=None, metadata={"help": "per-frame (3,3) K feature"})
+    camera_keys: str | None = field(
+        default=None,
+        metadata={
+            "help": "several cameras instead of --image_key: image features in camera order, comma separated "
+            "(K1,K2); a camera's name is the part after `observation.images.`; the new model gets one view each"
+        },
+    )
+    depth_keys: str | None = field(
+        default=None,
+        metadata={
+            "help": "with --camera_keys: one depth feature per camera, comma separated, in camera order"
+        },
+    )
+    intrinsic_features: str | None = field(
+        default=None,
+        metadata={
+            "help": "with --camera_keys: one per-frame K feature ([9] or (3,3)) per camera, comma separated"
+        },
+    )
+    extrinsic_features: str | None = field(
+        default=None,
+        metadata={
+            "help": "with --camera_keys: one per-frame T_robot_from_cam feature ([16] row-major or (4,4)) per "
+            "camera, comma separated; the new model then encodes Ego3D points in the robot frame"
+        },
+    )
+    state_key: str | None = field(
+        default=None,
+        metadata={
+            "help": "robot-state feature (e.g. observation.state) the model takes as input, normalised by its "
+            "q01/q99 statistics (default: no state input)"
+        },
+    )
     intrinsics_json: str | None = field(
         default=None,
         metadata={"help": "intrinsics.json ({KEY: {intrinsic, height, width}}) for fixed cameras"},
@@ -167,6 +200,19 @@ class ModelArguments:
         metadata={
             "help": "with --preset: Ego3D sub-patch resolution r (r x r block-mean depths per patch; "
             "patch_size must be a multiple of r; default: the preset's)"
+        },
+    )
+    ego3d_center_m: str | None = field(
+        default=None,
+        metadata={
+            "help": "with --preset / --base_vlm: Ego3D normalisation centre x,y,z in metres (a robot-frame model, "
+            "--extrinsic_features: the workspace centre; default: the released 0,0,2, camera frame)"
+        },
+    )
+    ego3d_scale_m: float | None = field(
+        default=None,
+        metadata={
+            "help": "with --preset / --base_vlm: Ego3D normalisation half-extent in metres (default: the released 2)"
         },
     )
     min_sigma: float = field(default=0.5, metadata={"help": "Gaussian sigma floor of the fitted grids"})

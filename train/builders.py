@@ -35,18 +35,25 @@ __all__ = [
     "build_action_grids",
     "build_frame_datasets",
     "build_train_dataset",
+    "check_model_views",
     "dataset_camera",
     "fit_grids",
     "instruction_words",
     "load_grids_file",
     "load_model_and_processor",
     "load_statistics_file",
+    "model_view_fields",
+    "parse_center_m",
     "parse_dataset_spec",
+    "parse_feature_list",
     "pooled_actions_norm",
     "register_datasets",
+    "processor_view_fields",
     "run_action_tokenizer",
     "set_processor_grids",
+    "set_processor_views",
     "tiny_model_and_processor",
+    "view_layout",
 ]
 
 
@@ -58,10 +65,73 @@ def parse_dataset_spec(spec: str) -> tuple[str, Path]:
     return key, Path(root)
 
 
+def parse_feature_list(value: str | Sequence[str] | None, option: str) -> list[str] | None:
+    """``"K1,K2"`` (a command-line list; a sequence passes through) -> ["K1", "K2"]; None stays None. Empty
+    entries raise naming the option."""
+    if value is None:
+        return None
+    items = [v.strip() for v in (value.split(",") if isinstance(value, str) else value)]
+    if not items or any(not v for v in items):
+        raise ValueError(f"{option} is a comma-separated list of feature names (K1,K2), got {value!r}")
+    return items
+
+
+def parse_center_m(value: str | Sequence[float] | None) -> list[float] | None:
+    """``--ego3d_center_m "x,y,z"`` -> three finite floats (metres); None stays None."""
+    if value is None:
+        return None
+    items = value.split(",") if isinstance(value, str) else list(value)
+    try:
+        center = [float(v) for v in items]
+    except (TypeError, ValueError):
+        center = []
+    if len(center) != 3 or not all(np.isfinite(center)):
+        raise ValueError(
+            f"--ego3d_center_m is three finite numbers x,y,z in metres (0,0.6,0.15), got {value!r}"
+        )
+    return center
+
+
+def _view_options(args: DataArguments) -> dict[str, list[str] | None]:
+    """The several-camera options of ``args`` as lists, checked against the one-camera options."""
+    names = ("camera_keys", "depth_keys", "intrinsic_features", "extrinsic_features")
+    views = {name: parse_feature_list(getattr(args, name, None), f"--{name}") for name in names}
+    cameras = views["camera_keys"]
+    per_camera = {f"--{k}": v for k, v in views.items() if k != "camera_keys" and v is not None}
+    if cameras is None:
+        if per_camera:
+            raise ValueError(
+                f"{', '.join(per_camera)} list one feature per camera of --camera_keys, which is not given; "
+                "for one camera use --image_key, --depth_key, --intrinsic_feature"
+            )
+        return views
+    single = {"--image_key": args.image_key, "--depth_key": args.depth_key,
+              "--intrinsic_feature": args.intrinsic_feature, "--intrinsics_json": args.intrinsics_json}  # fmt: skip
+    mixed = [name for name, v in single.items() if v is not None]
+    if mixed:
+        raise ValueError(
+            f"--camera_keys {','.join(cameras)} takes its cameras' features as --depth_keys, --intrinsic_features, "
+            f"--extrinsic_features (one per camera); drop the one-camera options {mixed}"
+        )
+    for name, values in per_camera.items():
+        if len(values) != len(cameras):
+            raise ValueError(
+                f"{name} has {len(values)} entries {values} for the {len(cameras)} --camera_keys {cameras}: give "
+                "one per camera, in camera order"
+            )
+    if len(cameras) > 1 and views["intrinsic_features"] is None:
+        raise ValueError(
+            f"--camera_keys {','.join(cameras)}: several cameras need --intrinsic_features (one per-frame K "
+            "feature per camera, in camera order); there is no default camera for several views"
+        )
+    return views
+
+
 def build_frame_datasets(args: DataArguments, horizon: int, seed: int, train: bool = True):
     """{key: SpatialVLAFrameDataset} for every ``--dataset`` (statistics computed per dataset)."""
     if not args.dataset:
         raise ValueError("give at least one --dataset ROOT (or KEY=ROOT)")
+    views = _view_options(args)
     cameras = _read_json(args.intrinsics_json, "--intrinsics_json") if args.intrinsics_json else {}
     keys = [parse_dataset_spec(spec)[0] for spec in args.dataset]
     repeated = sorted({k for k in keys if keys.count(k) > 1})
@@ -74,8 +144,11 @@ def build_frame_datasets(args: DataArguments, horizon: int, seed: int, train: bo
         raise ValueError(
             f"--depth_dropout {args.depth_dropout} is an augmentation: it needs --augment True (given False)"
         )
-    if args.depth_dropout and args.depth_key is None:
-        raise ValueError(f"--depth_dropout {args.depth_dropout} needs a depth map: give --depth_key")
+    if args.depth_dropout and args.depth_key is None and views["depth_keys"] is None:
+        raise ValueError(
+            f"--depth_dropout {args.depth_dropout} needs a depth map: give --depth_key (--depth_keys with "
+            "--camera_keys)"
+        )
     augment = AugmentConfig(
         crop=args.augment_crop, depth_dropout=args.depth_dropout, depth_dropout_tasks=args.depth_dropout_tasks
     )
@@ -84,8 +157,11 @@ def build_frame_datasets(args: DataArguments, horizon: int, seed: int, train: bo
     for spec in args.dataset:
         key, root = parse_dataset_spec(spec)
         dataset = LeRobotDataset(root)
-        if args.intrinsic_feature is None and key not in cameras and "default" not in cameras:
+        one_camera_without_K = views["camera_keys"] is None and args.intrinsic_feature is None
+        if one_camera_without_K and key not in cameras and "default" not in cameras:
             _require_camera(key, dataset, args.default_camera)
+        elif views["camera_keys"] is not None and views["intrinsic_features"] is None:
+            _require_camera(key, dataset, args.default_camera, option="--intrinsic_features")
         if statistics is not None and key not in statistics:
             raise ValueError(
                 f"--statistics {args.statistics} has no entry for dataset key {key!r} (it has {sorted(statistics)}); "
@@ -106,9 +182,94 @@ def build_frame_datasets(args: DataArguments, horizon: int, seed: int, train: bo
             seed=seed,
             preload_frames=args.preload_frames,
             allow_implausible_depth=args.allow_implausible_depth,
+            state_key=getattr(args, "state_key", None),
+            **views,
         )
     _check_dropout_tasks(augment.depth_dropout_tasks, out)
+    view_layout(out)  # every dataset gives the model the same cameras and state
     return out
+
+
+def view_layout(frames: Mapping[str, SpatialVLAFrameDataset]) -> dict[str, Any]:
+    """What the datasets give the model: {"camera_names": [V names] (None: the one-camera layout),
+    "use_extrinsics": bool, "state_dim": D (0 = no state)}; ValueError when datasets differ."""
+    layouts = {
+        key: {
+            "camera_names": getattr(d, "camera_names", None),
+            "use_extrinsics": bool(getattr(d, "extrinsic_features", None)),
+            "state_dim": int(getattr(d, "state_dim", 0)),
+        }
+        for key, d in frames.items()
+    }
+    first_key, first = next(iter(layouts.items()))
+    for key, layout in layouts.items():
+        if layout != first:
+            raise ValueError(
+                f"datasets {first_key!r} and {key!r} give the model different inputs ({first} vs {layout}): "
+                "every dataset of a run needs the same cameras and the same state dimension"
+            )
+    return first
+
+
+def model_view_fields(frames: Mapping[str, SpatialVLAFrameDataset], ego3d_center_m=None, ego3d_scale_m=None):
+    """``SpatialVLAConfig`` fields of a new model for ``frames``: num_views, use_extrinsics, state_dim, and the
+    Ego3D normalisation (``ego3d_center_m`` "x,y,z" / 3 metres, ``ego3d_scale_m`` metres) when given."""
+    layout = view_layout(frames)
+    fields = {
+        "num_views": 1 if layout["camera_names"] is None else len(layout["camera_names"]),
+        "use_extrinsics": layout["use_extrinsics"],
+        "state_dim": layout["state_dim"],
+    }
+    center = parse_center_m(ego3d_center_m)
+    if center is not None:
+        fields["ego3d_center_m"] = center
+    if ego3d_scale_m is not None:
+        scale = float(ego3d_scale_m)
+        if not (np.isfinite(scale) and scale > 0):
+            raise ValueError(f"--ego3d_scale_m must be a positive number of metres, got {ego3d_scale_m!r}")
+        fields["ego3d_scale_m"] = scale
+    return fields
+
+
+def processor_view_fields(frames: Mapping[str, SpatialVLAFrameDataset]) -> dict[str, Any]:
+    """``SpatialVLAProcessor`` arguments for ``frames``: camera_names (the one-camera layout keeps the
+    processor's default) and state_dim."""
+    layout = view_layout(frames)
+    fields: dict[str, Any] = {"state_dim": layout["state_dim"]}
+    if layout["camera_names"] is not None:
+        fields["camera_names"] = list(layout["camera_names"])
+    return fields
+
+
+def set_processor_views(processor, frames: Mapping[str, SpatialVLAFrameDataset]) -> None:
+    """Give a new ``processor`` the datasets' camera names and state dimension (saved with it)."""
+    fields = processor_view_fields(frames)
+    processor.camera_names = list(fields.get("camera_names", processor.camera_names))
+    processor.state_dim = int(fields["state_dim"])
+
+
+def check_model_views(model, processor, frames: Mapping[str, SpatialVLAFrameDataset]) -> None:
+    """A checkpoint trained on ``frames`` must take their cameras (names, in order), extrinsics and state."""
+    layout = view_layout(frames)
+    config = model.config
+    names = layout["camera_names"]
+    have = {
+        "cameras": list(getattr(processor, "camera_names", ["image"])),
+        "use_extrinsics": bool(getattr(config, "use_extrinsics", False)),
+        "state_dim": int(getattr(config, "state_dim", 0)),
+    }
+    want = {
+        "cameras": have["cameras"] if names is None and int(getattr(config, "num_views", 1)) == 1 else names,
+        "use_extrinsics": layout["use_extrinsics"],
+        "state_dim": layout["state_dim"],
+    }
+    wrong = {k: (have[k], want[k]) for k in have if have[k] != want[k]}
+    if wrong:
+        detail = "; ".join(f"{k}: the checkpoint has {h}, the data gives {w}" for k, (h, w) in wrong.items())
+        raise ValueError(
+            f"the checkpoint's inputs do not match the data ({detail}): give --camera_keys (in the checkpoint's "
+            "camera order), --extrinsic_features and --state_key as the checkpoint was trained with"
+        )
 
 
 def _check_dropout_tasks(tasks: Sequence[str], datasets: Mapping[str, Any]) -> None:
@@ -122,10 +283,18 @@ def _check_dropout_tasks(tasks: Sequence[str], datasets: Mapping[str, Any]) -> N
         )
 
 
-def _require_camera(key: str, dataset: LeRobotDataset, allow_default: bool) -> None:
+def _require_camera(
+    key: str, dataset: LeRobotDataset, allow_default: bool, option: str = "--intrinsic_feature"
+) -> None:
     """Ego3D needs the camera: no K for ``key`` is an error naming the features that could hold it."""
     if allow_default:
         return
+    if option != "--intrinsic_feature":
+        k_like = [n for n, f in dataset.features.items() if list(f.get("shape", [])) in ([3, 3], [9])]
+        raise ValueError(
+            f"dataset {key!r} has no camera intrinsics for Ego3D: give {option} (one per camera; its (3, 3) / [9] "
+            f"features: {k_like}), or --default_camera to accept the processor's default camera (a guess)"
+        )
     features = dataset.features
     # a K is stored as (3, 3) or flat [9] (row-major, the LeRobot-compatible default of lerobot_io)
     k_like = [n for n, f in features.items() if list(f.get("shape", [])) in ([3, 3], [9])]
@@ -270,8 +439,11 @@ def dataset_camera(frames: SpatialVLAFrameDataset) -> dict | None:
     """The camera of a dataset as a processor ``intrinsic_config`` entry ({intrinsic, height, width}).
 
     From the fixed K (``--intrinsics_json``), else the first frame's per-frame K feature; None when the
-    dataset has neither (the processor then keeps its own entry / "default").
+    dataset has neither (the processor then keeps its own entry / "default"), and for several cameras (their
+    samples always carry per-camera K, which the processor requires there).
     """
+    if getattr(frames, "camera_keys", None) is not None:  # several cameras: each sample carries its K
+        return None
     h, w = (int(v) for v in frames.ds.features[frames.image_key]["shape"][:2])
     if frames.fixed_K is not None:
         k = np.asarray(frames.fixed_K, np.float64)
@@ -306,9 +478,14 @@ def tiny_model_and_processor(
     preset: str = "tiny",
     use_ego3d: bool = True,
     ego3d_patch_reso: int | None = None,
+    ego3d_center_m: str | Sequence[float] | None = None,
+    ego3d_scale_m: float | None = None,
 ):
     """A small random SpatialVLA (sizes of ``train/presets.py``'s ``preset``) + processor whose tokenizer
-    knows the datasets' words. ``ego3d_patch_reso``: None keeps the preset's."""
+    knows the datasets' words. ``ego3d_patch_reso``: None keeps the preset's. The model takes the datasets'
+    cameras (num_views, use_extrinsics), state (state_dim) and the Ego3D normalisation ``ego3d_center_m``
+    ("x,y,z" or 3 metres) / ``ego3d_scale_m`` (metres; None: the released values); the processor their
+    camera names and state dimension."""
     sizes = get_preset(preset)
     reso = sizes.ego3d_patch_reso if ego3d_patch_reso is None else int(ego3d_patch_reso)
     if reso < 1 or sizes.patch_size % reso:
@@ -325,6 +502,7 @@ def tiny_model_and_processor(
         action_chunk_size=chunk,
         image_size=sizes.image_size,
         patch_size=sizes.patch_size,
+        **processor_view_fields(frames),
     )
     n_action = action_tokenizer.vocab_size
     config = SpatialVLAConfig.tiny(
@@ -339,6 +517,7 @@ def tiny_model_and_processor(
         vision_layers=sizes.vision_layers,
         use_ego3d=use_ego3d,
         ego3d_patch_reso=reso,
+        **model_view_fields(frames, ego3d_center_m, ego3d_scale_m),
     )
     config.vision_config.image_size = sizes.image_size
     config.vision_config.patch_size = sizes.patch_size

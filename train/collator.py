@@ -17,6 +17,10 @@ class SpatialVLACollator:
     Each sample is a dict with ``image`` (H,W,3) uint8, ``instruction`` str, ``actions_norm`` (T,7),
     ``action_mask`` (T,) bool and optionally ``intrinsic`` (3,3) in the image's pixels, ``depth_m`` (H,W)
     metres and ``intrinsics_key`` (the processor's camera table key used when no ``intrinsic`` is given).
+    A several-camera sample (``train.data``'s ``camera_keys`` layout) holds ``images`` (V (H,W,3) uint8, in
+    the processor's camera order) instead of ``image``, and optionally ``depths_m`` (V (H,W) metres),
+    ``intrinsics`` (V (3,3)) and ``extrinsics`` (V (4,4) T_robot_from_cam); they reach the processor nested
+    per sample per view. ``state`` (D,) raw robot state, when present, goes to the processor as (B, D).
 
     Steps with ``action_mask`` False (past an episode's end) keep their tokens in the input but get label
     -100, so padding never enters the loss. With ``keep_index=True`` the batch also carries
@@ -30,20 +34,58 @@ class SpatialVLACollator:
     def __call__(self, samples: Sequence[dict[str, Any]]) -> dict[str, torch.Tensor]:
         if not samples:
             raise ValueError("cannot collate an empty batch")
+        views = _present(samples, "images")
+        view_inputs = self._view_inputs(samples) if views else _single_view_inputs(samples)
+        state = _stack_optional(samples, "state")
         batch = self.processor(
-            images=[s["image"] for s in samples],
             text=[s["instruction"] for s in samples],
             unnorm_key=[s.get("intrinsics_key") for s in samples],
             suffix_actions=np.stack([np.asarray(s["actions_norm"], np.float32) for s in samples]),
             action_mask=np.stack([np.asarray(s["action_mask"], bool) for s in samples]),
-            intrinsic=_stack_optional(samples, "intrinsic"),
-            depth=_list_optional(samples, "depth_m"),
             padding_side="right",
+            **view_inputs,
+            **({} if state is None else {"state": state}),
         )
         out = dict(batch)
         if self.keep_index:
             out["sample_index"] = torch.as_tensor([_order_key(s) for s in samples], dtype=torch.long)
         return out
+
+    def _view_inputs(self, samples: Sequence[dict[str, Any]]) -> dict[str, Any]:
+        """Processor image inputs of several-camera samples, nested per sample per view in the processor's
+        camera order (a one-camera processor gets them flat); the samples' cameras must be the processor's."""
+        if any("image" in s for s in samples):
+            raise ValueError(
+                "a batch mixes one-camera samples ('image') with several-camera samples ('images')"
+            )
+        expected = list(getattr(self.processor, "camera_names", ["image"]))
+        for i, s in enumerate(samples):
+            names = list(s.get("camera_names") or [])
+            if names != expected:
+                raise ValueError(
+                    f"sample {i} (dataset {s.get('dataset_key')!r}) has the cameras {names}, the processor "
+                    f"{expected} (camera order matters): train with --camera_keys in the processor's order"
+                )
+        nested = {
+            "images": [list(s["images"]) for s in samples],
+            "intrinsic": _nested_optional(samples, "intrinsics"),
+            "depth": _nested_optional(samples, "depths_m"),
+            "extrinsic": _nested_optional(samples, "extrinsics"),
+        }
+        if len(expected) == 1:  # the released one-view inputs: B items
+            nested = {k: None if v is None else [views[0] for views in v] for k, v in nested.items()}
+        if nested["extrinsic"] is None:
+            del nested["extrinsic"]
+        return nested
+
+
+def _single_view_inputs(samples: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Processor image inputs of one-camera samples: B images, (B,3,3) K or None, B depth maps or None."""
+    return {
+        "images": [s["image"] for s in samples],
+        "intrinsic": _stack_optional(samples, "intrinsic"),
+        "depth": _list_optional(samples, "depth_m"),
+    }
 
 
 def _order_key(sample: dict[str, Any]) -> int:
@@ -68,3 +110,10 @@ def _stack_optional(samples, key: str) -> np.ndarray | None:
 
 def _list_optional(samples, key: str) -> list[np.ndarray] | None:
     return [np.asarray(s[key], np.float32) for s in samples] if _present(samples, key) else None
+
+
+def _nested_optional(samples, key: str) -> list[list[np.ndarray]] | None:
+    """Per sample the list of its views' ``key`` arrays (float32), or None when no sample has ``key``."""
+    if not _present(samples, key):
+        return None
+    return [[np.asarray(view, np.float32) for view in s[key]] for s in samples]

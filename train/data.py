@@ -53,8 +53,14 @@ from ..ego3d import (
 )
 from ..lerobot_io import LeRobotDataset
 from ..lerobot_io.layout import NUMERIC_DTYPES
-from ..validation import check_statistics, describe, positive_int
-from .stats import compute_statistics, normalize_actions
+from ..validation import (
+    check_statistics,
+    describe,
+    describe_rigid_problem,
+    positive_int,
+    rigid_transforms_valid,
+)
+from .stats import compute_statistics, normalize_actions, state_column
 
 _VISUAL = ("video", "image")
 _NUMERIC = NUMERIC_DTYPES
@@ -226,28 +232,109 @@ def color_jitter(image: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig
     return np.round(x * 255).astype(np.uint8).transpose(1, 2, 0).copy()
 
 
-def augment_sample(sample: dict[str, Any], rng: np.random.Generator, cfg: AugmentConfig) -> dict[str, Any]:
-    """Apply crop (image, depth_m, intrinsic consistently), colour jitter (image) and depth dropout
-    (depth_m) in place."""
-    image = sample["image"]
+def _augment_view(
+    image: np.ndarray,
+    depth_m: np.ndarray | None,
+    K: np.ndarray | None,
+    rng: np.random.Generator,
+    cfg: AugmentConfig,
+) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None, tuple[int, int, int, int] | None]:
+    """One camera's crop (image, depth_m, K consistently) then colour jitter (image).
+
+    image (H,W,3) uint8; depth_m (H,W) float32 metres or None; K (3,3) in image pixels or None. Returns
+    (image, depth_m, K, crop box (top, left, height, width) pixels or None without crop); draws the crop box
+    first, then the jitter.
+    """
+    box = None
     if cfg.crop:
         box = sample_crop_box(rng, image.shape[:2], cfg.crop_scale, cfg.crop_ratio)
-        sample["image"] = resized_crop(image, box)
-        if "depth_m" in sample:
-            sample["depth_m"] = resized_crop(sample["depth_m"], box, nearest=True)
-        if "intrinsic" in sample:
-            sample["intrinsic"] = crop_resize_intrinsics(sample["intrinsic"], box, image.shape[:2])
-        sample["crop_box"] = np.asarray(box, dtype=np.int64)
+        hw = image.shape[:2]
+        image = resized_crop(image, box)
+        depth_m = None if depth_m is None else resized_crop(depth_m, box, nearest=True)
+        K = None if K is None else crop_resize_intrinsics(K, box, hw)
     if cfg.color:
-        sample["image"] = color_jitter(sample["image"], rng, cfg)
-    # drawn last and only when enabled: the crop and jitter draws, and runs without dropout, stay as they were;
-    # drawn for every sample even where the task is excluded, so a task filter changes no other sample's draws
+        image = color_jitter(image, rng, cfg)
+    return image, depth_m, K, box
+
+
+def _drop_depth(sample: Mapping[str, Any], rng: np.random.Generator, cfg: AugmentConfig) -> bool:
+    """Whether this sample's depth becomes its median plane. Drawn last and only when enabled: the crop and
+    jitter draws, and runs without dropout, stay as they were; drawn for every sample even where the task is
+    excluded, so a task filter changes no other sample's draws."""
     drop_depth = cfg.depth_dropout > 0 and rng.random() < cfg.depth_dropout
     if cfg.depth_dropout_tasks and sample.get("instruction") not in cfg.depth_dropout_tasks:
         drop_depth = False
-    if drop_depth and "depth_m" in sample:
+    return bool(drop_depth)
+
+
+def augment_sample(sample: dict[str, Any], rng: np.random.Generator, cfg: AugmentConfig) -> dict[str, Any]:
+    """Apply crop (image, depth, intrinsic consistently), colour jitter (image) and depth dropout (depth) in
+    place.
+
+    One camera (``image``): one crop box (``crop_box`` (4,) int64). Several cameras (``images`` list): every
+    view draws its own crop box and jitter, in camera order (``crop_boxes`` (V, 4) int64), its ``depths_m``
+    / ``intrinsics`` entry following its crop; depth dropout is one draw per sample that turns every view's
+    depth into that view's own median plane (the policy then sees no depth shape in any camera).
+    """
+    if "images" in sample:
+        return _augment_views(sample, rng, cfg)
+    image, depth_m, K, box = _augment_view(
+        sample["image"], sample.get("depth_m"), sample.get("intrinsic"), rng, cfg
+    )
+    sample["image"] = image
+    if depth_m is not None:
+        sample["depth_m"] = depth_m
+    if K is not None:
+        sample["intrinsic"] = K
+    if box is not None:
+        sample["crop_box"] = np.asarray(box, dtype=np.int64)
+    if _drop_depth(sample, rng, cfg) and "depth_m" in sample:
         sample["depth_m"] = median_depth_plane(sample["depth_m"])
     return sample
+
+
+def _augment_views(sample: dict[str, Any], rng: np.random.Generator, cfg: AugmentConfig) -> dict[str, Any]:
+    """``augment_sample`` of a several-camera sample (lists ``images``, ``depths_m``, ``intrinsics``)."""
+    num_views = len(sample["images"])
+    depths = sample.get("depths_m") or [None] * num_views
+    Ks = sample.get("intrinsics") or [None] * num_views
+    views = [_augment_view(sample["images"][v], depths[v], Ks[v], rng, cfg) for v in range(num_views)]
+    sample["images"] = [view[0] for view in views]
+    if "depths_m" in sample:
+        sample["depths_m"] = [view[1] for view in views]
+    if "intrinsics" in sample:
+        sample["intrinsics"] = [view[2] for view in views]
+    if cfg.crop:
+        sample["crop_boxes"] = np.asarray([view[3] for view in views], dtype=np.int64).reshape(num_views, 4)
+    if _drop_depth(sample, rng, cfg) and "depths_m" in sample:
+        sample["depths_m"] = [median_depth_plane(d) for d in sample["depths_m"]]
+    return sample
+
+
+#: prefix of LeRobot camera features; a camera's name is the rest of its key
+CAMERA_PREFIX = "observation.images."
+
+
+def camera_name(key: str) -> str:
+    """Camera name of an image feature: the part after ``observation.images.``, else the key itself."""
+    return (
+        key[len(CAMERA_PREFIX) :] if key.startswith(CAMERA_PREFIX) and len(key) > len(CAMERA_PREFIX) else key
+    )
+
+
+def _option_list(values: Sequence[str] | None, what: str) -> list[str] | None:
+    """A camera-ordered list of feature names (None stays None); a bare string is refused."""
+    if values is None:
+        return None
+    if isinstance(values, str):
+        raise TypeError(
+            f"{what} must be a sequence of feature names (one per camera), got the string {values!r}"
+        )
+    values = list(values)
+    bad = [v for v in values if not isinstance(v, str) or not v]
+    if bad:
+        raise TypeError(f"{what} must hold non-empty feature names, got {bad}")
+    return values
 
 
 # ---------------------------------------------------------------------------------------------- frame dataset
@@ -269,13 +356,27 @@ class SpatialVLAFrameDataset(torch.utils.data.Dataset):
             the whole ``intrinsics.json`` table (entry ``intrinsics_key``, else "default").
         intrinsics_key: key of this dataset in the intrinsics table (default ``dataset_key``); also
             returned per sample for the processor.
+        camera_keys: several cameras instead of ``image_key`` (give one of the two): image features in
+            camera order; a camera's name is the part of its key after ``observation.images.``.
+        depth_keys / intrinsic_features / extrinsic_features: None or one feature per camera, in camera
+            order: depth as ``depth_key``, K as ``intrinsic_feature``, and T_robot_from_cam (camera axes
+            OpenCV's: x right, y down, z forward; metres) as a float [16] row-major or [4, 4] feature, every
+            frame a rigid transform.
+        state_key: optional (D,) robot-state feature (proprioception), returned raw as ``state``; its
+            statistics are ``statistics["state"]``.
         action_key: the (7,) action feature. horizon: chunk length T.
         train: apply ``augment`` (default ``AugmentConfig()``) when True. seed: augmentation seed.
-        preload_frames: decode every episode of the camera once into memory (H*W*3 bytes per frame) so
-            samples never touch the video decoder (shuffled access to a small dataset: several x faster).
+        preload_frames: decode every episode of the camera(s) once into memory (H*W*3 bytes per frame and
+            camera) so samples never touch the video decoder (shuffled access to a small dataset: several x
+            faster).
         allow_implausible_depth: accept a depth feature whose median valid depth (over 64 frames spread
             over the dataset) lies outside 5 cm .. 20 m; refused by default as a unit mistake
             (``LeRobotDataset.check_depth``).
+
+    Samples with ``camera_keys`` hold, instead of ``image`` / ``depth_m`` / ``intrinsic``: ``images`` list of
+    V (H,W,3) uint8, ``depths_m`` list of V (H,W) float32 metres, ``intrinsics`` list of V (3,3) float32,
+    ``extrinsics`` list of V (4,4) float32 T_robot_from_cam, ``camera_names`` list of V str. With
+    ``state_key`` every sample holds ``state`` (D,) float32 raw.
     """
 
     def __init__(
@@ -295,19 +396,27 @@ class SpatialVLAFrameDataset(torch.utils.data.Dataset):
         seed: int = 0,
         preload_frames: bool = False,
         allow_implausible_depth: bool = False,
+        camera_keys: Sequence[str] | None = None,
+        depth_keys: Sequence[str] | None = None,
+        intrinsic_features: Sequence[str] | None = None,
+        extrinsic_features: Sequence[str] | None = None,
+        state_key: str | None = None,
     ) -> None:
         self.ds = dataset if isinstance(dataset, LeRobotDataset) else LeRobotDataset(dataset)
         self.dataset_key = dataset_key or self.ds.root.name
         self.intrinsics_key = intrinsics_key or self.dataset_key
-        self.image_key = image_key or (self.ds.camera_keys[0] if self.ds.camera_keys else None)
-        if self.image_key is None:
-            raise ValueError(
-                f"the dataset {self.ds.root} has no video/image feature; features: {list(self.ds.features)}"
-            )
-        self._check_features(self.image_key, depth_key, intrinsic_feature, action_key)
+        self._set_views(
+            image_key, depth_key, intrinsic_feature, intrinsic,
+            camera_keys, depth_keys, intrinsic_features, extrinsic_features,
+        )  # fmt: skip
+        if self.camera_keys is None:
+            self._check_features(self.image_key, depth_key, intrinsic_feature, action_key)
+        else:
+            self._check_view_features(action_key)
         self.depth_key = depth_key
         self.intrinsic_feature = intrinsic_feature
         self.action_key = action_key
+        self.state_key = state_key
         self.horizon = positive_int("horizon", horizon)
         self.train = train
         self.augment = augment or AugmentConfig()
@@ -322,36 +431,119 @@ class SpatialVLAFrameDataset(torch.utils.data.Dataset):
                 )
             statistics = statistics[self.dataset_key]
         self.statistics = (
-            dict(statistics) if statistics is not None else compute_statistics(self.ds, action_key)
+            dict(statistics)
+            if statistics is not None
+            else compute_statistics(self.ds, action_key, state_key=state_key)
         )
         check_statistics(self.dataset_key, self.statistics)
-        image_hw = tuple(self.ds.features[self.image_key]["shape"][:2])
-        self.fixed_K = (
-            None if intrinsic is None else fixed_intrinsic(intrinsic, image_hw, self.intrinsics_key)
-        )
+        self.fixed_K = None
+        if intrinsic is not None:
+            image_hw = tuple(self.ds.features[self.image_key]["shape"][:2])
+            self.fixed_K = fixed_intrinsic(intrinsic, image_hw, self.intrinsics_key)
         # Convert the needed columns now (main process) so fork workers never call into pyarrow.
         self.actions = self.ds.column(action_key).astype(np.float32).reshape(len(self.ds), -1)
         self.ds.check_finite(action_key, self.actions)
         self.actions_norm = normalize_actions(self.actions, self.statistics["action"])
-        for key in (depth_key, intrinsic_feature, "task_index", "episode_index"):
+        self.states = None if state_key is None else self._state_column(state_key)
+        depth_features = [depth_key] if self.camera_keys is None else list(self.depth_keys or [])
+        K_features = [intrinsic_feature] if self.camera_keys is None else list(self.intrinsic_features or [])
+        T_features = list(self.extrinsic_features or [])
+        for key in (*depth_features, *K_features, *T_features, "task_index", "episode_index"):
             if key is not None and key not in self.ds.depth_keys:
                 self.ds.column(key)
-        if intrinsic_feature is not None:
-            self._check_intrinsic_column(intrinsic_feature, image_hw)
-        if depth_key is not None:
-            self.ds.check_depth(depth_key, allow_implausible=allow_implausible_depth)
+        for key in K_features:
+            if key is not None:
+                self._check_intrinsic_column(key)
+        for key in T_features:
+            self._check_extrinsic_column(key)
+        for key in depth_features:
+            if key is not None:
+                self.ds.check_depth(key, allow_implausible=allow_implausible_depth)
         if preload_frames:
             self._preload()
 
-    def _check_features(self, image_key, depth_key, intrinsic_feature, action_key) -> None:
-        """Each configured feature exists with a usable dtype and shape (errors list the candidates)."""
-        ds, features = self.ds, self.ds.features
-        ds._check_key(image_key, kinds=_VISUAL, what="image_key")
-        if image_key in ds.depth_keys:
+    # ------------------------------------------------------------------ configuration
+    def _set_views(
+        self, image_key, depth_key, intrinsic_feature, intrinsic,
+        camera_keys, depth_keys, intrinsic_features, extrinsic_features,
+    ) -> None:  # fmt: skip
+        """The camera layout: one camera (``image_key`` & co.) or several (``camera_keys`` & co.); the two
+        sets of options never mix, and every per-camera list has one entry per camera."""
+        self.camera_keys = _option_list(camera_keys, "camera_keys")
+        self.depth_keys = _option_list(depth_keys, "depth_keys")
+        self.intrinsic_features = _option_list(intrinsic_features, "intrinsic_features")
+        self.extrinsic_features = _option_list(extrinsic_features, "extrinsic_features")
+        per_camera = {
+            "depth_keys": self.depth_keys,
+            "intrinsic_features": self.intrinsic_features,
+            "extrinsic_features": self.extrinsic_features,
+        }
+        if self.camera_keys is None:
+            given = [name for name, v in per_camera.items() if v is not None]
+            if given:
+                raise ValueError(
+                    f"{', '.join(given)} list one feature per camera of camera_keys, which is not given; for one "
+                    "camera use image_key, depth_key, intrinsic_feature"
+                )
+            self.camera_names = None
+            self.image_key = image_key or (self.ds.camera_keys[0] if self.ds.camera_keys else None)
+            if self.image_key is None:
+                raise ValueError(
+                    f"the dataset {self.ds.root} has no video/image feature; features: {list(self.ds.features)}"
+                )
+            return
+        single = {"image_key": image_key, "depth_key": depth_key, "intrinsic_feature": intrinsic_feature,
+                  "intrinsic": intrinsic}  # fmt: skip
+        mixed = [name for name, v in single.items() if v is not None]
+        if mixed:
             raise ValueError(
-                f"image_key {image_key!r} is a depth map video (is_depth_map); give it as --depth_key and choose "
+                f"give the cameras either as camera_keys (with depth_keys, intrinsic_features, extrinsic_features) "
+                f"or as image_key (with depth_key, intrinsic_feature, intrinsic), not both: {mixed} given with "
+                f"camera_keys {self.camera_keys} (a fixed intrinsic is one camera's: give intrinsic_features)"
+            )
+        if not self.camera_keys:
+            raise ValueError(f"camera_keys is empty; cameras of {self.ds.root}: {self.ds.camera_keys}")
+        repeated = sorted({k for k in self.camera_keys if self.camera_keys.count(k) > 1})
+        if repeated:
+            raise ValueError(f"camera_keys names {repeated} more than once: {self.camera_keys}")
+        for name, values in per_camera.items():
+            if values is not None and len(values) != len(self.camera_keys):
+                raise ValueError(
+                    f"{name} has {len(values)} entries {values} for {len(self.camera_keys)} camera_keys "
+                    f"{self.camera_keys}: give one per camera, in camera order"
+                )
+        self.camera_names = [camera_name(k) for k in self.camera_keys]
+        clash = sorted({n for n in self.camera_names if self.camera_names.count(n) > 1})
+        if clash:
+            raise ValueError(
+                f"camera_keys {self.camera_keys} give the camera names {self.camera_names} (the part after "
+                f"{CAMERA_PREFIX!r}); {clash} repeat: every camera needs its own name"
+            )
+        self.image_key = None
+
+    @property
+    def num_views(self) -> int:
+        """Cameras per sample (1 for the ``image_key`` layout)."""
+        return 1 if self.camera_keys is None else len(self.camera_keys)
+
+    @property
+    def state_dim(self) -> int:
+        """D of the ``state`` feature (0 without ``state_key``)."""
+        return 0 if self.states is None else int(self.states.shape[1])
+
+    # ------------------------------------------------------------------ feature checks
+    def _check_camera_key(self, key: str, what: str, depth_option: str) -> None:
+        """``key`` is a colour camera (video / image feature, not a depth map)."""
+        ds = self.ds
+        ds._check_key(key, kinds=_VISUAL, what=what)
+        if key in ds.depth_keys:
+            raise ValueError(
+                f"{what} {key!r} is a depth map video (is_depth_map); give it as {depth_option} and choose "
                 f"a camera: {ds.camera_keys}"
             )
+
+    def _check_action_key(self, action_key: str) -> None:
+        ds, features = self.ds, self.ds.features
         ds._check_key(action_key, kinds=_NUMERIC, what="action_key")
         shape = list(features[action_key]["shape"])
         if shape != [ACTION_DIM]:
@@ -359,30 +551,89 @@ class SpatialVLAFrameDataset(torch.utils.data.Dataset):
                 f"action_key {action_key!r} has shape {shape}; SpatialVLA needs {ACTION_DIM}-D actions "
                 f"({', '.join(ACTION_DIM_NAMES)})"
             )
-        if depth_key is not None and depth_key not in ds.depth_keys:
-            maps = ds.depth_keys + [
-                k for k, f in features.items() if f["dtype"] in _NUMERIC and len(f["shape"]) == 2
-            ]
-            if depth_key in features and features[depth_key]["dtype"] in _VISUAL:
-                raise ValueError(
-                    f"depth_key {depth_key!r} is a {features[depth_key]['dtype']} feature without is_depth_map (a "
-                    f"colour camera); depth features: {maps}"
-                )
-            ds._check_key(depth_key, kinds=(*_NUMERIC, "video"), what="depth_key")
-            if len(features[depth_key]["shape"]) != 2:
-                raise ValueError(
-                    f"depth_key {depth_key!r} has shape {features[depth_key]['shape']}, expected a 2-D (H, W) "
-                    f"map or a depth video; depth features: {maps}"
-                )
+
+    def _check_depth_key(self, depth_key: str, what: str) -> None:
+        """``depth_key`` is a depth video or a 2-D numeric map."""
+        ds, features = self.ds, self.ds.features
+        if depth_key in ds.depth_keys:
+            return
+        maps = ds.depth_keys + [
+            k for k, f in features.items() if f["dtype"] in _NUMERIC and len(f["shape"]) == 2
+        ]
+        if depth_key in features and features[depth_key]["dtype"] in _VISUAL:
+            raise ValueError(
+                f"{what} {depth_key!r} is a {features[depth_key]['dtype']} feature without is_depth_map (a "
+                f"colour camera); depth features: {maps}"
+            )
+        ds._check_key(depth_key, kinds=(*_NUMERIC, "video"), what=what)
+        if len(features[depth_key]["shape"]) != 2:
+            raise ValueError(
+                f"{what} {depth_key!r} has shape {features[depth_key]['shape']}, expected a 2-D (H, W) "
+                f"map or a depth video; depth features: {maps}"
+            )
+
+    def _check_intrinsic_key(self, key: str, what: str) -> None:
+        features = self.ds.features
+        self.ds._check_key(key, kinds=_NUMERIC, what=what)
+        if list(features[key]["shape"]) not in ([3, 3], [9]):
+            raise ValueError(
+                f"{what} {key!r} has shape {features[key]['shape']}, expected [3, 3] or a flat row-major [9]"
+            )
+
+    def _check_features(self, image_key, depth_key, intrinsic_feature, action_key) -> None:
+        """Each configured feature exists with a usable dtype and shape (errors list the candidates)."""
+        self._check_camera_key(image_key, "image_key", "--depth_key")
+        self._check_action_key(action_key)
+        if depth_key is not None:
+            self._check_depth_key(depth_key, "depth_key")
         if intrinsic_feature is not None:
-            ds._check_key(intrinsic_feature, kinds=_NUMERIC, what="intrinsic_feature")
-            if list(features[intrinsic_feature]["shape"]) not in ([3, 3], [9]):
+            self._check_intrinsic_key(intrinsic_feature, "intrinsic_feature")
+
+    def _check_view_features(self, action_key: str) -> None:
+        """The ``camera_keys`` layout: every camera, depth, K and extrinsic feature exists with a usable dtype
+        and shape, and each camera's depth map has the camera's size."""
+        features = self.ds.features
+        for key in self.camera_keys:
+            self._check_camera_key(key, "camera_keys entry", "one of --depth_keys")
+        self._check_action_key(action_key)
+        for camera, key in zip(self.camera_keys, self.depth_keys or []):
+            self._check_depth_key(key, "depth_keys entry")
+            image_hw, depth_hw = list(features[camera]["shape"][:2]), list(features[key]["shape"][:2])
+            if image_hw != depth_hw:
                 raise ValueError(
-                    f"intrinsic_feature {intrinsic_feature!r} has shape {features[intrinsic_feature]['shape']}, "
-                    "expected [3, 3] or a flat row-major [9]"
+                    f"depth_keys entry {key!r} is {depth_hw[0]}x{depth_hw[1]} but its camera {camera!r} is "
+                    f"{image_hw[0]}x{image_hw[1]}: a camera's depth map must have its image's size"
+                )
+        for key in self.intrinsic_features or []:
+            self._check_intrinsic_key(key, "intrinsic_features entry")
+        for key in self.extrinsic_features or []:
+            self.ds._check_key(key, kinds=_NUMERIC, what="extrinsic_features entry")
+            if list(features[key]["shape"]) not in ([4, 4], [16]):
+                raise ValueError(
+                    f"extrinsic_features entry {key!r} has shape {features[key]['shape']}, expected a flat "
+                    "row-major [16] or [4, 4] T_robot_from_cam"
                 )
 
-    def _check_intrinsic_column(self, key: str, image_hw: tuple[int, int]) -> None:
+    def _state_column(self, key: str) -> np.ndarray:
+        """(N, D) float32 raw states, finite, with statistics["state"] of the same D."""
+        states = state_column(self.ds, key).astype(np.float32)
+        state_stats = self.statistics.get("state")
+        if not isinstance(state_stats, Mapping) or not {"q01", "q99"} <= set(state_stats):
+            raise ValueError(
+                f"statistics of {self.dataset_key!r} have no 'state' entry with q01/q99 (keys: "
+                f"{sorted(self.statistics)}) while state_key {key!r} is given: compute them with "
+                f"spatialvla-stats --state_key {key}"
+            )
+        for field in ("q01", "q99"):
+            dim = np.asarray(state_stats[field]).size
+            if dim != states.shape[1]:
+                raise ValueError(
+                    f"statistics[{self.dataset_key!r}]['state'][{field!r}] has {dim} values but state_key "
+                    f"{key!r} has {states.shape[1]} dimensions: the statistics belong to another state feature"
+                )
+        return states
+
+    def _check_intrinsic_column(self, key: str, image_hw: tuple[int, int] | None = None) -> None:
         """Every frame's K valid (vectorised); the error names the first bad frame's file, episode, frame."""
         K = np.asarray(self.ds.column(key), dtype=np.float64).reshape(-1, 3, 3)
         ok = intrinsics_valid(K)  # the one pinhole rule (ego3d)
@@ -393,16 +644,33 @@ class SpatialVLAFrameDataset(torch.utils.data.Dataset):
             except ValueError as err:
                 raise ValueError(f"{err} ({int((~ok).sum())} bad frame(s) in {self.ds.root})") from None
 
+    def _check_extrinsic_column(self, key: str) -> None:
+        """Every frame's T_robot_from_cam finite and rigid (vectorised); the error names the first bad frame."""
+        T = np.asarray(self.ds.column(key), dtype=np.float64).reshape(len(self.ds), 16)
+        self.ds.check_finite(key, T)
+        ok = rigid_transforms_valid(T.reshape(-1, 4, 4))
+        if not ok.all():
+            first = int(np.argmax(~ok))
+            raise ValueError(
+                f"extrinsic feature {key!r} at {self.ds.locate(first)} is not a rigid transform "
+                f"T_robot_from_cam: {describe_rigid_problem(T[first])} ({int((~ok).sum())} bad frame(s) in "
+                f"{self.ds.root}; a [16] feature is the row-major 4x4 matrix)"
+            )
+
     def _preload(self) -> None:
-        """Decode all episodes of ``image_key`` into the dataset's episode cache (kept, never evicted)."""
-        if self.ds.features[self.image_key]["dtype"] != "video":
+        """Decode all episodes of the camera(s) into the dataset's episode cache (kept, never evicted)."""
+        keys = [self.image_key] if self.camera_keys is None else self.camera_keys
+        keys = [k for k in keys if self.ds.features[k]["dtype"] == "video"]
+        if not keys:
             return
         from tqdm.auto import tqdm
 
         self.ds.cache_episodes = self.ds.num_episodes + 1
         for e in tqdm(range(self.ds.num_episodes), desc=f"decode {self.dataset_key}", unit="ep"):
-            self.ds.episode_video(self.image_key, e)
+            for key in keys:
+                self.ds.episode_video(key, e)
 
+    # ------------------------------------------------------------------ samples
     def __len__(self) -> int:
         return len(self.ds)
 
@@ -422,8 +690,12 @@ class SpatialVLAFrameDataset(torch.utils.data.Dataset):
     def sample(self, index: int, rng_key: Sequence[int]) -> dict[str, Any]:
         """Sample of global frame ``index``; augmentation draws from ``default_rng(rng_key)``."""
         idx, mask = self.ds.chunk_indices(index, self.horizon)
-        out: dict[str, Any] = {
-            "image": np.array(self.ds.get_value(self.image_key, index), dtype=np.uint8),
+        out: dict[str, Any] = {}
+        if self.camera_keys is None:
+            out["image"] = np.array(self.ds.get_value(self.image_key, index), dtype=np.uint8)
+        else:
+            out.update(self._view_values(index))
+        out.update({
             "instruction": self.ds.task_of(index),
             "actions": self.actions[idx],
             "actions_norm": self.actions_norm[idx],
@@ -431,7 +703,7 @@ class SpatialVLAFrameDataset(torch.utils.data.Dataset):
             "dataset_key": self.dataset_key,
             "intrinsics_key": self.intrinsics_key,
             "index": index,
-        }
+        })  # fmt: skip
         if self.depth_key is not None:  # metres, 0 = invalid (depth video, uint16 mm or float metres)
             out["depth_m"] = self.ds.depth_m(self.depth_key, index)
         if self.intrinsic_feature is not None:
@@ -439,8 +711,29 @@ class SpatialVLAFrameDataset(torch.utils.data.Dataset):
             out["intrinsic"] = np.array(K, dtype=np.float32).reshape(3, 3)
         elif self.fixed_K is not None:
             out["intrinsic"] = self.fixed_K.copy()
+        if self.states is not None:
+            out["state"] = self.states[index].copy()
         if self.train:
             augment_sample(out, np.random.default_rng(list(rng_key)), self.augment)
+        return out
+
+    def _view_values(self, index: int) -> dict[str, Any]:
+        """The per-camera lists of frame ``index`` (``camera_keys`` layout), in camera order."""
+        ds = self.ds
+        out: dict[str, Any] = {
+            "images": [np.array(ds.get_value(k, index), dtype=np.uint8) for k in self.camera_keys],
+            "camera_names": list(self.camera_names),
+        }
+        if self.depth_keys is not None:
+            out["depths_m"] = [ds.depth_m(k, index) for k in self.depth_keys]
+        if self.intrinsic_features is not None:
+            out["intrinsics"] = [
+                np.array(ds.column(k)[index], dtype=np.float32).reshape(3, 3) for k in self.intrinsic_features
+            ]
+        if self.extrinsic_features is not None:
+            out["extrinsics"] = [
+                np.array(ds.column(k)[index], dtype=np.float32).reshape(4, 4) for k in self.extrinsic_features
+            ]
         return out
 
 

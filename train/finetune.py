@@ -140,6 +140,7 @@ def build(ft_args: FinetuneArguments, data_args: DataArguments, training_args: T
     from .builders import (
         build_frame_datasets,
         build_train_dataset,
+        check_model_views,
         load_grids_file,
         load_model_and_processor,
         pooled_actions_norm,
@@ -151,6 +152,7 @@ def build(ft_args: FinetuneArguments, data_args: DataArguments, training_args: T
     resolvable_base_reference(model, ft_args.model)  # before peft copies it into adapter_config.json
     chunk = processor.action_chunk_size
     frames = build_frame_datasets(data_args, horizon=chunk, seed=training_args.seed)
+    check_model_views(model, processor, frames)
     register_datasets(processor, frames)
     if ft_args.grids and not ft_args.adapt_grids:
         raise ValueError("--grids FILE needs --adapt_grids (spatial embedding adaptation onto those grids)")

@@ -43,11 +43,14 @@ def build(model_args: ModelArguments, data_args: DataArguments, training_args: T
     from .builders import (
         build_frame_datasets,
         build_train_dataset,
+        check_model_views,
         load_grids_file,
         load_model_and_processor,
+        model_view_fields,
         pooled_actions_norm,
         register_datasets,
         run_action_tokenizer,
+        set_processor_views,
         tiny_model_and_processor,
     )
     from .presets import get_preset
@@ -57,10 +60,11 @@ def build(model_args: ModelArguments, data_args: DataArguments, training_args: T
     if model_args.tiny and model_args.preset not in (None, "tiny"):
         raise ValueError(f"give one of --tiny and --preset {model_args.preset}")
     preset = "tiny" if model_args.tiny else model_args.preset
-    if preset and not (model_args.tiny_depth_model or model_args.no_ego3d) and data_args.depth_key is None:
+    sensor_depth = data_args.depth_key is not None or data_args.depth_keys is not None
+    if preset and not (model_args.tiny_depth_model or model_args.no_ego3d) and not sensor_depth:
         raise ValueError(
-            f"--preset {preset} has no depth model: give --depth_key (sensor depth) or add --tiny_depth_model "
-            "(tiny ZoeDepth)"
+            f"--preset {preset} has no depth model: give --depth_key (sensor depth; --depth_keys with "
+            "--camera_keys) or add --tiny_depth_model (tiny ZoeDepth)"
         )
     if model_args.model and model_args.grid != "gaussian":
         raise ValueError(
@@ -70,6 +74,17 @@ def build(model_args: ModelArguments, data_args: DataArguments, training_args: T
     if model_args.ego3d_patch_reso is not None and not preset:
         raise ValueError("--ego3d_patch_reso sizes a new --preset / --tiny model; a --model or --base_vlm "
                          "start keeps its checkpoint's Ego3D resolution")  # fmt: skip
+    ego3d_norm = {"--ego3d_center_m": model_args.ego3d_center_m, "--ego3d_scale_m": model_args.ego3d_scale_m}
+    given_norm = [name for name, v in ego3d_norm.items() if v is not None]
+    if given_norm and model_args.model:
+        raise ValueError(f"{' / '.join(given_norm)} set the Ego3D normalisation of a new model (--preset / --tiny / "
+                         "--base_vlm); a --model checkpoint keeps its own")  # fmt: skip
+    if given_norm and model_args.no_ego3d:
+        raise ValueError(f"{' / '.join(given_norm)} normalise Ego3D's points: drop them with --no_ego3d")
+    if data_args.extrinsic_features is not None and model_args.no_ego3d:
+        raise ValueError(
+            "--extrinsic_features place Ego3D's points in the robot frame: drop them with --no_ego3d"
+        )
     if model_args.no_ego3d and model_args.model:
         raise ValueError("--no_ego3d builds a new model (--preset / --tiny / --base_vlm); a --model checkpoint "
                          "keeps its structure")  # fmt: skip
@@ -89,15 +104,18 @@ def build(model_args: ModelArguments, data_args: DataArguments, training_args: T
             preset=preset,
             use_ego3d=not model_args.no_ego3d,
             ego3d_patch_reso=model_args.ego3d_patch_reso,
+            ego3d_center_m=model_args.ego3d_center_m,
+            ego3d_scale_m=model_args.ego3d_scale_m,
         )
     elif model_args.base_vlm:
         from .base_vlm import spatialvla_from_paligemma
 
         if model_args.model:
             raise ValueError("give one of --model CHECKPOINT_DIR and --base_vlm PALIGEMMA_DIR")
-        if model_args.depth_model is None and data_args.depth_key is None:
+        if model_args.depth_model is None and not sensor_depth:
             raise ValueError(
-                "--base_vlm without --depth_model (ZoeDepth folder) needs --depth_key (sensor depth)"
+                "--base_vlm without --depth_model (ZoeDepth folder) needs --depth_key (sensor depth; --depth_keys "
+                "with --camera_keys)"
             )
         grids = run_action_tokenizer(model_args, actions_norm, None)  # the released 8194-token layout
         model, processor = spatialvla_from_paligemma(
@@ -109,10 +127,13 @@ def build(model_args: ModelArguments, data_args: DataArguments, training_args: T
             min_sigma=model_args.min_sigma,
             seed=training_args.seed,
             use_ego3d=not model_args.no_ego3d,
+            **model_view_fields(frames, model_args.ego3d_center_m, model_args.ego3d_scale_m),
         )
+        set_processor_views(processor, frames)
         register_datasets(processor, frames)
     elif model_args.model:
         model, processor = load_model_and_processor(model_args.model)
+        check_model_views(model, processor, frames)
         # new grids: re-grid the trained rows too (docs/DESIGN.md section 5)
         if model_args.refit_grids or model_args.grids:
             from .finetune import adapt_action_grids

@@ -2,9 +2,11 @@
 
 CLI::
 
-    spatialvla-stats DATASET --out DIR [--key NAME] [--action-key action] [--proprio-key KEY] [--no-plot]
+    spatialvla-stats DATASET --out DIR [--key NAME] [--action-key action] [--proprio-key KEY]
+                     [--state-key KEY] [--no-plot]
 
-writes ``DIR/statistics.json`` ({key: statistics}), ``DIR/gaussians.json`` (x,y,z,theta,phi,r,roll,pitch,
+writes ``DIR/statistics.json`` ({key: statistics}; with ``--state-key`` (also spelt ``--state_key``) a
+``"state"`` entry, the statistics of the robot-state input), ``DIR/gaussians.json`` (x,y,z,theta,phi,r,roll,pitch,
 yaw -> {mu, sigma}, fitted on the normalised actions by ``spatialvla.train.grids.fit_gaussians``) and
 ``DIR/action_distributions.png`` (histograms of the normalised actions with the fitted Gaussians; without
 matplotlib, the ``[plot]`` extra, the picture is skipped with a one-line note and the command still
@@ -52,12 +54,19 @@ def compute_statistics(
     action_key: str = "action",
     proprio_key: str | None = "observation.state",
     mask: Sequence[bool] | None = None,
+    state_key: str | None = None,
 ) -> dict[str, Any]:
     """Released-format statistics of one LeRobot dataset.
 
+    Args:
+        state_key: the (D,) robot-state feature the model takes as input (None: no ``"state"`` entry); it
+            must exist (a KeyError lists the features), be 1-D and finite.
+
     Returns:
-        {"action": {mean,std,min,max,q01,q99: [D], "mask": [D bools]}, "proprio": {...} (only when
-        ``proprio_key`` exists), "num_transitions": frames, "num_trajectories": episodes}.
+        {"action": {mean,std,min,max,q01,q99: [7], "mask": [7 bools]}, "proprio": {...} (only when
+        ``proprio_key`` exists), "state": {mean,std,min,max,q01,q99: [D]} (only with ``state_key``; the
+        processor normalises the state input with its q01 / q99), "num_transitions": frames,
+        "num_trajectories": episodes}.
     """
     ds = getattr(dataset, "ds", dataset)  # a SpatialVLAFrameDataset holds its LeRobotDataset as .ds
     ds = ds if isinstance(ds, LeRobotDataset) else LeRobotDataset(ds)
@@ -74,9 +83,25 @@ def compute_statistics(
         proprio = ds.column(proprio_key).reshape(ds.num_frames, -1)
         ds.check_finite(proprio_key, proprio)
         out["proprio"] = array_statistics(proprio)
+    if state_key is not None:
+        out["state"] = array_statistics(state_column(ds, state_key))
     out["num_transitions"] = int(ds.num_frames)
     out["num_trajectories"] = int(ds.num_episodes)
     return out
+
+
+def state_column(ds: LeRobotDataset, state_key: str) -> np.ndarray:
+    """(N, D) values of the 1-D robot-state feature ``state_key``; errors name the feature and the choices."""
+    ds._check_key(state_key, kinds=_NUMERIC, what="state feature")
+    shape = list(ds.features[state_key]["shape"])
+    if len(shape) != 1:
+        vectors = [k for k, f in ds.features.items() if f["dtype"] in _NUMERIC and len(f["shape"]) == 1]
+        raise ValueError(
+            f"state feature {state_key!r} has shape {shape}, expected a 1-D [D] robot state; 1-D features: {vectors}"
+        )
+    state = ds.column(state_key).reshape(ds.num_frames, -1)
+    ds.check_finite(state_key, state)
+    return state
 
 
 def fit_grid_gaussians(actions_raw: np.ndarray, stats: Mapping[str, Any]) -> dict[str, dict[str, float]]:
@@ -147,6 +172,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--proprio-key", default="observation.state", help="proprioception feature (skipped when absent)"
     )
     p.add_argument(
+        "--state-key",
+        "--state_key",
+        dest="state_key",
+        default=None,
+        help="robot-state feature the model takes as input: adds its 'state' statistics (q01/q99 normalise it)",
+    )
+    p.add_argument(
         "--no-plot",
         action="store_true",
         help="skip action_distributions.png (skipped with a note anyway when matplotlib is missing)",
@@ -165,7 +197,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     try:  # bad input: a one-line error and exit status 2, before anything is written
         ds = LeRobotDataset(args.dataset)
-        stats = compute_statistics(ds, action_key=args.action_key, proprio_key=args.proprio_key)
+        stats = compute_statistics(
+            ds, action_key=args.action_key, proprio_key=args.proprio_key, state_key=args.state_key
+        )
         dim = len(stats["action"]["q01"])
         if dim != 7:
             raise ValueError(

@@ -20,13 +20,14 @@ This is a ``trust_remote_code`` Hub file: it imports transformers and (relativel
 from __future__ import annotations
 
 import copy
+import math
 import warnings
 from typing import Any, ClassVar
 
 from huggingface_hub.dataclasses import strict
 from transformers import Gemma2Config, PretrainedConfig, SiglipVisionConfig, ZoeDepthConfig
 
-from .conventions import IGNORE_INDEX
+from .conventions import EGO3D_NORM_CENTER_M, IGNORE_INDEX
 from .token_layout import ActionTokenLayout, check_token_layout
 from .validation import folder_listing, local_folder, positive_int
 
@@ -265,6 +266,19 @@ class SpatialVLAConfig(PretrainedConfig):
         use_ego3d (`bool`): add the Ego3D position encoding to the SigLIP features (default True). False is
             the ablation without it: no ``position_embedding_3d`` module, depth and intrinsics are neither
             needed nor used (then ``use_vision_zoe`` must be False too: ZoeDepth only feeds Ego3D).
+        num_views (`int`): cameras per sample (default 1, the released single view). Each view gives
+            ``(image_size / patch_size)^2`` image tokens, views in the processor's camera order; the model's
+            image inputs are then ``(B, V, ...)`` (docs/ARCHITECTURE.md, "Several cameras").
+        use_extrinsics (`bool`): every view comes with ``extrinsic`` ``(B, V, 4, 4)`` ``T_robot_from_cam`` and
+            Ego3D encodes robot-frame points, so the views share one metric frame. False (default): each
+            view's points stay in its own camera frame (the released encoding); views are then told apart by
+            their place in the sequence and, with several views, by a learned per-view embedding.
+        ego3d_center_m (`list[float]` of 3) / ego3d_scale_m (`float`): the Ego3D frequency encoding sees
+            ``(p - center) / scale``; released ``[0, 0, 2]`` / ``2`` (camera frame, scenes ~2 m deep). A
+            robot-frame model sets its workspace centre and half-extent.
+        state_dim (`int`): dimension of the optional robot-state input (proprioception, normalised by the
+            processor); 0 (default, the released layout) = no state. With ``state_dim > 0`` a linear
+            ``state_projector`` makes one extra token placed after the image tokens.
         tie_word_embeddings (`bool`): must be False (the output head is untied; True raises ``ValueError``).
     """
 
@@ -293,6 +307,11 @@ class SpatialVLAConfig(PretrainedConfig):
     n_freqs: int = 8
     use_vision_zoe: bool = True
     use_ego3d: bool = True
+    num_views: int = 1
+    use_extrinsics: bool = False
+    ego3d_center_m: list | None = None
+    ego3d_scale_m: float = 2.0
+    state_dim: int = 0
     bos_token_id: int | None = 2
     eos_token_id: int | None = 1
     pad_token_id: int | None = 0
@@ -317,8 +336,14 @@ class SpatialVLAConfig(PretrainedConfig):
         if isinstance(zoe, dict):
             zoe = {k: v for k, v in zoe.items() if k not in _DROP_KEYS}
         self.vision_zoe_config = None if zoe is None else _as_config(zoe, ZoeDepthConfig)
-        for name in ("action_chunk_size", "ego3d_patch_reso", "n_freqs", "spatial_token_num"):
+        for name in ("action_chunk_size", "ego3d_patch_reso", "n_freqs", "spatial_token_num", "num_views"):
             setattr(self, name, positive_int(name, getattr(self, name)))
+        self.state_dim = positive_int("state_dim", self.state_dim, minimum=0)
+        if self.ego3d_center_m is None:
+            self.ego3d_center_m = list(EGO3D_NORM_CENTER_M)
+        self.ego3d_center_m = [float(c) for c in self.ego3d_center_m]
+        self.ego3d_scale_m = float(self.ego3d_scale_m)
+        self.validate_views()
         self.set_action_token_layout(self._layout_from_fields(self.action_token_layout, legacy_slot_sizes))
         super().__post_init__(**kwargs)
         # the text config's flag is owned by this config: always untied (see _check_untied)
@@ -344,6 +369,18 @@ class SpatialVLAConfig(PretrainedConfig):
         if not self.use_ego3d and self.use_vision_zoe:
             raise ValueError(
                 "use_ego3d=False needs use_vision_zoe=False: the ZoeDepth model only feeds the Ego3D encoding"
+            )
+
+    def validate_views(self) -> None:
+        """``ego3d_center_m`` three finite metres, ``ego3d_scale_m`` positive, extrinsics only with Ego3D."""
+        center = self.ego3d_center_m
+        if center is not None and (len(center) != 3 or not all(math.isfinite(float(c)) for c in center)):
+            raise ValueError(f"ego3d_center_m must be 3 finite numbers (metres), got {center!r}")
+        if not (math.isfinite(float(self.ego3d_scale_m)) and float(self.ego3d_scale_m) > 0):
+            raise ValueError(f"ego3d_scale_m must be a positive number of metres, got {self.ego3d_scale_m!r}")
+        if self.use_extrinsics and not self.use_ego3d:
+            raise ValueError(
+                "use_extrinsics=True needs use_ego3d=True: the extrinsics only place Ego3D's points"
             )
 
     def validate_action_tokens(self) -> None:

@@ -52,7 +52,7 @@ from .decoding_spatialvla import (
     softcap,
 )
 from .depth_zoe import estimate_depth
-from .ego3d import Ego3DPositionEncoding, backproject_patches
+from .ego3d import Ego3DPositionEncoding, backproject_patches, points_to_frame
 from .masks_spatialvla import build_attention_masks, full_2d_mask, positions_from_mask
 from .outputs_spatialvla import (
     SpatialVLACausalLMOutputWithPast,
@@ -129,8 +129,11 @@ class SpatialVLAPreTrainedModel(PreTrainedModel):
         elif module is base.multi_modal_projector.linear:
             hf_init.normal_(module.weight, mean=0.0, std=std)
             hf_init.zeros_(module.bias)
-        elif module is base.spatial_embed_tokens:
+        elif module is base.spatial_embed_tokens or module is base.view_embedding:
             hf_init.normal_(module.weight, mean=0.0, std=std)
+        elif module is base.state_projector:
+            hf_init.normal_(module.weight, mean=0.0, std=std)
+            hf_init.zeros_(module.bias)
         else:
             super()._init_weights(module)
 
@@ -187,11 +190,21 @@ class SpatialVLAModel(SpatialVLAPreTrainedModel):
                 reso=config.ego3d_patch_reso,
                 hidden_size=config.vision_config.hidden_size,
                 n_freqs=config.n_freqs,
+                center_m=config.ego3d_center_m,
+                scale_m=config.ego3d_scale_m,
             )
             if config.use_ego3d
             else None
         )
         self.spatial_embed_tokens = nn.Embedding(config.spatial_token_num, config.text_config.hidden_size)
+        # several cameras: which view a patch came from (added to the SigLIP features with Ego3D's)
+        self.view_embedding = (
+            nn.Embedding(config.num_views, config.vision_config.hidden_size) if config.num_views > 1 else None
+        )
+        # proprioception: one token after the image tokens (absent from the released layout)
+        self.state_projector = (
+            nn.Linear(config.state_dim, config.projection_dim) if config.state_dim > 0 else None
+        )
         self.post_init()
 
     def get_input_embeddings(self) -> nn.Module:
@@ -229,6 +242,7 @@ class SpatialVLAModel(SpatialVLAPreTrainedModel):
         depth: torch.Tensor | None = None,
         output_attentions: bool | None = None,
         output_hidden_states: bool | None = None,
+        extrinsic: torch.Tensor | None = None,
         **kwargs,
     ) -> SpatialVLAImageOutput | tuple:
         """Image features as transformers 5 VLMs return them (:class:`SpatialVLAImageOutput`: ``pooler_output``
@@ -236,15 +250,21 @@ class SpatialVLAModel(SpatialVLAPreTrainedModel):
         and depth as extra inputs: ``pixel_values`` ``(B, 3, S, S)`` RGB in [0, 1] (normalised here with mean =
         std = 0.5), ``intrinsic`` ``(B, 3, 3)`` / ``(3, 3)`` scaled to the S x S input, ``depth`` ``(B, 1, S,
         S)`` metres (sensor; ZoeDepth runs when it is None). SigLIP's attentions / hidden states with the
-        flags (default: the config's); ``return_dict=False`` (keyword or config) gives the tuple."""
+        flags (default: the config's); ``return_dict=False`` (keyword or config) gives the tuple. Several
+        cameras (``config.num_views = V > 1``): ``(B, V, ...)`` inputs, ``extrinsic`` ``(B, V, 4, 4)`` with
+        ``config.use_extrinsics``, and ``pooler_output`` ``(B, V * N, projection_dim)`` in camera order."""
         if kwargs:
             raise TypeError(
                 f"get_image_features() got unexpected keyword argument(s) {sorted(kwargs)}; accepted: "
-                "pixel_values, intrinsic, depth, output_attentions, output_hidden_states, return_dict"
+                "pixel_values, intrinsic, depth, extrinsic, output_attentions, output_hidden_states, return_dict"
             )
-        check_image_inputs(self.config, pixel_values, intrinsic, depth)
+        check_image_inputs(self.config, pixel_values, intrinsic, depth, extrinsic=extrinsic)
         return self.encode_images(
-            pixel_values, intrinsic, depth, *self._output_flags(output_attentions, output_hidden_states)
+            pixel_values,
+            intrinsic,
+            depth,
+            *self._output_flags(output_attentions, output_hidden_states),
+            extrinsic=extrinsic,
         )
 
     def _output_flags(self, output_attentions: bool | None, output_hidden_states: bool | None):
@@ -261,8 +281,20 @@ class SpatialVLAModel(SpatialVLAPreTrainedModel):
         depth,
         output_attentions: bool = False,
         output_hidden_states: bool = False,
+        extrinsic=None,
     ) -> SpatialVLAImageOutput:
-        """:meth:`get_image_features` for inputs already checked (``validation.check_image_inputs``)."""
+        """:meth:`get_image_features` for inputs already checked (``validation.check_image_inputs``).
+
+        ``(B, V, ...)`` inputs (several cameras) run as one batch of ``B * V`` images; each view's points go
+        through its ``extrinsic`` into the common frame before the encoding, and its view embedding is
+        added; the ``V`` views' ``N`` features are concatenated per sample (``(B, V * N, ...)``)."""
+        multi = pixel_values.ndim == 5
+        b, views = pixel_values.shape[0], pixel_values.shape[1] if multi else 1
+        if multi:
+            pixel_values = pixel_values.flatten(0, 1)
+            intrinsic = None if intrinsic is None else intrinsic.reshape(b * views, 3, 3)
+            depth = None if depth is None else depth.flatten(0, 1)
+            extrinsic = None if extrinsic is None else extrinsic.reshape(b * views, 4, 4)
         vis_dtype = self.vision_tower.get_input_embeddings().weight.dtype
         x = ((pixel_values.to(torch.float32) - 0.5) / 0.5).to(vis_dtype)
         vision = self.vision_tower(
@@ -271,9 +303,8 @@ class SpatialVLAModel(SpatialVLAPreTrainedModel):
             output_hidden_states=bool(output_hidden_states),
         )
         feats = vision.last_hidden_state
-        if self.position_embedding_3d is None:  # use_ego3d=False: depth and K are not used
-            projected = self.multi_modal_projector(feats)
-        else:
+        position = None
+        if self.position_embedding_3d is not None:  # use_ego3d=False: depth and K are not used
             if depth is None:
                 depth = self.estimate_depth(pixel_values)
             depth = depth.to(device=feats.device, dtype=torch.float32)
@@ -283,7 +314,18 @@ class SpatialVLAModel(SpatialVLAPreTrainedModel):
                 patch_size=self.config.vision_config.patch_size,
                 reso=self.config.ego3d_patch_reso,
             )
-            projected = self.multi_modal_projector(feats + self.position_embedding_3d(points).to(feats.dtype))
+            if extrinsic is not None:
+                points = points_to_frame(points, extrinsic)
+            position = self.position_embedding_3d(points).to(feats.dtype)
+        if self.view_embedding is not None:
+            view_rows = self.view_embedding.weight.to(feats.dtype)  # (V, Hv), camera order
+            view_rows = view_rows.repeat(b, 1)[:, None, :]  # (B * V, 1, Hv)
+            position = view_rows if position is None else position + view_rows
+        projected = self.multi_modal_projector(feats if position is None else feats + position)
+        if multi:
+            feats = feats.reshape(b, -1, feats.shape[-1])
+            projected = projected.reshape(b, -1, projected.shape[-1])
+            depth = None if depth is None else depth.reshape(b, views, *depth.shape[1:])
         return SpatialVLAImageOutput(
             last_hidden_state=feats,
             pooler_output=projected / (self.config.text_config.hidden_size**0.5),
@@ -291,6 +333,23 @@ class SpatialVLAModel(SpatialVLAPreTrainedModel):
             attentions=vision.attentions,
             depth=depth,
         )
+
+    def embed_state(self, state: torch.Tensor) -> torch.Tensor:
+        """The state token ``(B, 1, projection_dim)`` from the normalised robot state ``(B, state_dim)``,
+        scaled as image features are (``pooler_output``: divided by sqrt(hidden))."""
+        weight = self.state_projector.weight
+        token = self.state_projector(state.to(device=weight.device, dtype=weight.dtype))
+        return (token / (self.config.text_config.hidden_size**0.5))[:, None, :]
+
+    def prefix_features(
+        self, image_outputs: SpatialVLAImageOutput, state: torch.Tensor | None
+    ) -> torch.Tensor:
+        """The features that fill the ``<image>`` placeholders: ``(B, V * N [+ 1], projection_dim)``, the
+        image features then, with ``config.state_dim > 0``, the state token."""
+        features = image_outputs.pooler_output
+        if self.state_projector is None:
+            return features
+        return torch.cat([features, self.embed_state(state).to(features.dtype)], dim=1)
 
     # ------------------------------------------------------------------ embeddings
     def embed_inputs(
@@ -368,6 +427,8 @@ class SpatialVLAModel(SpatialVLAPreTrainedModel):
         use_cache: bool | None = None,
         output_attentions: bool | None = None,
         output_hidden_states: bool | None = None,
+        extrinsic: torch.FloatTensor | None = None,
+        state: torch.FloatTensor | None = None,
         **kwargs,
     ) -> SpatialVLAModelOutputWithPast | tuple:
         """Decoder hidden states. Shapes: ``input_ids`` / ``attention_mask`` / ``token_type_ids`` ``(B, L)``;
@@ -376,20 +437,26 @@ class SpatialVLAModel(SpatialVLAPreTrainedModel):
         current tokens (as in ``generate``). ``position_ids`` default to the 1-based mask cumsum.
         ``inputs_embeds`` (instead of ``input_ids``): as :meth:`embed_inputs` makes them; with
         ``pixel_values`` the image features replace the rows equal to the ``<image>`` embedding. Without
-        ``pixel_values``, ``<image>`` ids are embedded as text (the head refuses such a prompt)."""
+        ``pixel_values``, ``<image>`` ids are embedded as text (the head refuses such a prompt). Several
+        cameras: ``pixel_values`` ``(B, V, 3, S, S)``, ``intrinsic`` ``(B, V, 3, 3)``, ``depth`` ``(B, V, 1, S,
+        S)``, ``extrinsic`` ``(B, V, 4, 4)`` ``T_robot_from_cam`` (with ``config.use_extrinsics``); ``state``
+        ``(B, config.state_dim)`` normalised (with ``config.state_dim > 0``)."""
         output_attentions, output_hidden_states = self._output_flags(output_attentions, output_hidden_states)
         if (input_ids is None) == (inputs_embeds is None):
             raise ValueError("pass exactly one of input_ids or inputs_embeds")
         past_len = cache.get_seq_length() if cache is not None else 0
         image_outputs = None
+        features = None
         if pixel_values is not None:
-            check_image_inputs(self.config, pixel_values, intrinsic, depth, input_ids)
+            check_image_inputs(self.config, pixel_values, intrinsic, depth, input_ids, extrinsic, state)
             image_outputs = self.encode_images(
-                pixel_values, intrinsic, depth, output_attentions, output_hidden_states
+                pixel_values, intrinsic, depth, output_attentions, output_hidden_states, extrinsic
             )
-        elif depth is not None or intrinsic is not None:
-            raise ValueError("depth / intrinsic were given without pixel_values: pass all three (or none)")
-        features = None if image_outputs is None else image_outputs.pooler_output
+            features = self.prefix_features(image_outputs, state)
+        elif any(x is not None for x in (depth, intrinsic, extrinsic, state)):
+            raise ValueError(
+                "depth / intrinsic / extrinsic / state were given without pixel_values: pass them with the images"
+            )
         if inputs_embeds is None:
             inputs_embeds = self.embed_inputs(input_ids, features)
         elif features is not None:
@@ -573,6 +640,8 @@ class SpatialVLAForConditionalGeneration(SpatialVLAPreTrainedModel, SpatialVLADe
         logits_to_keep: int | torch.Tensor | None = None,
         output_attentions: bool | None = None,
         output_hidden_states: bool | None = None,
+        extrinsic: torch.FloatTensor | None = None,
+        state: torch.FloatTensor | None = None,
         **kwargs,
     ) -> SpatialVLACausalLMOutputWithPast | tuple:
         """:meth:`SpatialVLAModel.forward` (same inputs and shapes) + the output head and the loss.
@@ -590,7 +659,7 @@ class SpatialVLAForConditionalGeneration(SpatialVLAPreTrainedModel, SpatialVLADe
         if self.config.attention_mode == "prefix" and token_type_ids is None and labels is not None:
             # no explicit suffix marking: the supervised tokens are the suffix (never bidirectional)
             token_type_ids = (labels != self.config.ignore_index).long()
-        no_image = pixel_values is None and depth is None and intrinsic is None
+        no_image = all(x is None for x in (pixel_values, depth, intrinsic, extrinsic, state))
         if no_image and input_ids is not None and (cache is None or cache.get_seq_length() == 0):
             # a prompt without its image: the base model embeds <image> ids as text (as PaliGemma's does)
             check_text_only_ids(self.config, input_ids)
@@ -598,7 +667,8 @@ class SpatialVLAForConditionalGeneration(SpatialVLAPreTrainedModel, SpatialVLADe
             input_ids=input_ids, pixel_values=pixel_values, intrinsic=intrinsic, attention_mask=attention_mask,
             token_type_ids=token_type_ids, depth=depth, position_ids=position_ids, cache=cache,
             inputs_embeds=inputs_embeds, use_cache=use_cache, output_attentions=output_attentions,
-            output_hidden_states=output_hidden_states, return_dict=True, **kwargs,
+            output_hidden_states=output_hidden_states, extrinsic=extrinsic, state=state, return_dict=True,
+            **kwargs,
         )  # fmt: skip
         loss, logits = self._loss_and_logits(
             outputs.last_hidden_state, labels, logits_to_keep, num_items_in_batch, shift_labels
@@ -656,6 +726,8 @@ class SpatialVLAForConditionalGeneration(SpatialVLAPreTrainedModel, SpatialVLADe
         intrinsic=None,
         depth=None,
         is_first_iteration: bool | None = False,
+        extrinsic=None,
+        state=None,
         **kwargs,
     ):
         """GenerationMixin hook: image inputs only at prefill; positions always from the mask."""
@@ -665,7 +737,9 @@ class SpatialVLAForConditionalGeneration(SpatialVLAPreTrainedModel, SpatialVLADe
         )  # fmt: skip
         model_inputs.pop("position_ids", None)
         if is_first_iteration or cache is None or cache.get_seq_length() == 0:
-            model_inputs.update(pixel_values=pixel_values, intrinsic=intrinsic, depth=depth)
+            model_inputs.update(
+                pixel_values=pixel_values, intrinsic=intrinsic, depth=depth, extrinsic=extrinsic, state=state
+            )
         return model_inputs
 
     # ------------------------------------------------------------------ action-token layout

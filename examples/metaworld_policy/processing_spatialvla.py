@@ -72,12 +72,16 @@ from .inputs_spatialvla import (
     check_option_values,
     check_text_options,
     depth_batch,
+    extrinsic_batch,
+    flatten_views,
     given_intrinsics,
     image_processor_kwargs,
+    normalize_state,
     padded_length,
     place_rows,
     to_numpy,
     to_pil,
+    views_per_sample,
 )
 from .normalization import normalize_actions as _normalize_actions
 from .normalization import unnormalize_actions as _unnormalize_actions
@@ -116,6 +120,8 @@ class SpatialVLAProcessorKwargs(ProcessingKwargs, total=False):
     images_kwargs: ImagesKwargs
     unnorm_key: Any
     intrinsic: Any
+    extrinsic: Any
+    state: Any
     depth: Any
     suffix_actions: Any
     action_mask: Any
@@ -124,7 +130,7 @@ class SpatialVLAProcessorKwargs(ProcessingKwargs, total=False):
 
 
 #: per-sample inputs among the keywords (validated by the processor itself, not merged with defaults)
-_SAMPLE_KWARGS = ("unnorm_key", "intrinsic", "depth", "suffix_actions", "action_mask")
+_SAMPLE_KWARGS = ("unnorm_key", "intrinsic", "extrinsic", "state", "depth", "suffix_actions", "action_mask")
 
 
 @dataclass
@@ -191,6 +197,10 @@ class SpatialVLAProcessor(ProcessorMixin):
         num_obs_steps, obs_delta: observation history settings (stored for the data pipeline).
         action_chunk_size: T, steps per chunk.
         min_sigma: Gaussian sigma floor used when the grids were fitted (stored).
+        camera_names: the cameras of a sample, in the model's view order (default: one camera, ``["image"]``,
+            the released layout); ``len(camera_names)`` = the model's ``config.num_views``.
+        state_dim: dimension of the robot state the model takes (0 = none, released); normalised with the
+            ``"state"`` entry of each dataset's statistics.
         chat_template: unused, accepted for ``ProcessorMixin`` compatibility.
 
     Call keywords follow ``ProcessorMixin``'s kwargs machinery (:class:`SpatialVLAProcessorKwargs`, merged by
@@ -219,6 +229,8 @@ class SpatialVLAProcessor(ProcessorMixin):
         obs_delta: int = 1,
         action_chunk_size: int = 4,
         min_sigma: float = 0.0,
+        camera_names: Sequence[str] | None = None,
+        state_dim: int = 0,
         chat_template=None,
     ):
         super().__init__(image_processor, tokenizer, chat_template=chat_template)
@@ -242,6 +254,8 @@ class SpatialVLAProcessor(ProcessorMixin):
         check_image_processor(image_processor)
         self.num_image_tokens = int(getattr(image_processor, "image_seq_length", None) or 256)
         self.image_size = self._image_size(image_processor)
+        self.camera_names = _camera_names(camera_names)
+        self.state_dim = positive_int("state_dim", state_dim, minimum=0)
         self.action_tokenizer = self._build_action_tokenizer()
         self.action_token_begin_idx = self._find_action_token_begin()
         self._reserved_tokens = self._reserved_token_pattern()
@@ -486,10 +500,21 @@ class SpatialVLAProcessor(ProcessorMixin):
         return given_intrinsics(intrinsic, sizes, self.image_size)
 
     # ---------------------------------------------------------------- encoding
+    @property
+    def num_views(self) -> int:
+        """Cameras per sample (``len(camera_names)``; the model's ``config.num_views``)."""
+        return len(self.camera_names)
+
+    @property
+    def num_prefix_tokens(self) -> int:
+        """``<image>`` placeholders per prompt: N per view, plus one for the state token when ``state_dim``."""
+        return self.num_image_tokens * self.num_views + (1 if self.state_dim else 0)
+
     def build_prompt(self, instruction: str, lowercase: bool = True) -> str:
-        """Released prompt string: ``<image>*N + <bos> + instruction (lower-cased) + "\\n"``."""
+        """Released prompt string: ``<image>*N + <bos> + instruction (lower-cased) + "\\n"``; with several
+        cameras and / or a state, ``N`` is :attr:`num_prefix_tokens` (the views' tokens, then the state's)."""
         text = instruction.lower() if lowercase else instruction
-        return f"{IMAGE_TOKEN * self.num_image_tokens}{self.tokenizer.bos_token}{text}\n"
+        return f"{IMAGE_TOKEN * self.num_prefix_tokens}{self.tokenizer.bos_token}{text}\n"
 
     def encode_actions(
         self, actions_norm, on_out_of_range: str = "clip", name: str = "actions"
@@ -614,13 +639,19 @@ class SpatialVLAProcessor(ProcessorMixin):
         lowercase = text_kw.get("lowercase", True)
         depth_unit = merged.get("depth_unit", "m")
         allow_implausible_depth = merged.get("allow_implausible_depth", False)
-        pil = [to_pil(im, i) for i, im in enumerate(as_list(images, "images"))]
+        views = self.num_views
+        if views > 1 or isinstance(images, dict):
+            per_sample = views_per_sample(images, "images", self.camera_names)
+            pil = [to_pil(im, i) for i, im in enumerate(flatten_views(per_sample))]  # (B * V), sample-major
+        else:
+            pil = [to_pil(im, i) for i, im in enumerate(as_list(images, "images"))]
         texts = as_list(text, "text")
-        if len(texts) != len(pil):
-            raise ValueError(f"got {len(pil)} images and {len(texts)} instructions")
-        b = len(pil)
+        b = len(pil) // views
+        if len(texts) != b:
+            what = f"{b} images" if views == 1 else f"{b} samples of {views} views"
+            raise ValueError(f"got {what} and {len(texts)} instructions")
         keys = _per_sample_keys(sample.get("unnorm_key"), b)
-        sizes = np.array([im.size for im in pil], dtype=np.int64)  # (B, 2) width, height
+        sizes = np.array([im.size for im in pil], dtype=np.int64)  # (B * V, 2) width, height
 
         prompts = [
             self.build_prompt(self._check_instruction(t, i, lowercase), lowercase)
@@ -639,7 +670,11 @@ class SpatialVLAProcessor(ProcessorMixin):
         if text_kw.get("return_attention_mask") is not False:
             data["attention_mask"] = (prompt_mask | suffix_mask).astype(np.int64)
         data["pixel_values"] = self._pixel_values(pil, merged["images_kwargs"]).numpy()
-        data["intrinsic"] = self._intrinsics(sample.get("intrinsic"), sizes, keys)
+        data["intrinsic"] = self._view_intrinsics(sample.get("intrinsic"), sizes, keys)
+        if sample.get("extrinsic") is not None:
+            data["extrinsic"] = extrinsic_batch(self._flat_views(sample["extrinsic"], "extrinsic", b), views)
+        if sample.get("state") is not None or self.state_dim:
+            data["state"] = self._state(sample.get("state"), keys)
         want_types = text_kw.get("return_token_type_ids")
         if want_types or (suffix is not None and want_types is not False):
             data["token_type_ids"] = suffix_mask.astype(np.int64)
@@ -649,9 +684,85 @@ class SpatialVLAProcessor(ProcessorMixin):
             data["labels"] = labels
         if sample.get("depth") is not None:
             data["depth"] = depth_batch(
-                sample["depth"], sizes, self.image_size, depth_unit, allow_implausible_depth
+                self._flat_views(sample["depth"], "depth", b),
+                sizes,
+                self.image_size,
+                depth_unit,
+                allow_implausible_depth,
             ).numpy()
+        if views > 1:  # (B * V, ...) -> (B, V, ...)
+            for name in ("pixel_values", "intrinsic", "depth"):
+                if name in data:
+                    data[name] = data[name].reshape(b, views, *data[name].shape[1:])
         return BatchFeature(data=data, tensor_type=return_tensors)
+
+    def _flat_views(self, x, name: str, b: int):
+        """A per-view input (depth, extrinsic) as B * V items in the images' order; one camera: as given
+        (the named form ``{camera: ...}`` also works there)."""
+        if self.num_views == 1 and not isinstance(x, dict):
+            return x
+        return flatten_views(views_per_sample(x, name, self.camera_names))
+
+    def _view_intrinsics(self, intrinsic, sizes: np.ndarray, keys: list) -> np.ndarray:
+        """(B * V, 3, 3) float32 K at the model input; with several cameras ``intrinsic`` is required (one K
+        per view at its image's size, nested as the images)."""
+        if self.num_views == 1 and not isinstance(intrinsic, dict):
+            return self._intrinsics(intrinsic, sizes, keys)
+        if intrinsic is None:
+            raise ValueError(
+                f"intrinsic= is required with several cameras: one 3x3 K per view ({self.camera_names}) at its "
+                "image's size, nested as the images ([[K_0, ...], ...] or {camera: K or (B, 3, 3)})"
+            )
+        if isinstance(intrinsic, dict):  # a camera's one K for the whole batch: (3, 3)
+            b = len(keys)
+            intrinsic = {
+                c: [k] * b if np.asarray(to_numpy(k)).shape == (3, 3) else k for c, k in intrinsic.items()
+            }
+        flat = flatten_views(views_per_sample(intrinsic, "intrinsic", self.camera_names))
+        self._check_view_intrinsics(flat, sizes)
+        return given_intrinsics(flat, sizes, self.image_size)
+
+    def _check_view_intrinsics(self, flat: list, sizes: np.ndarray) -> None:
+        """With several cameras a principal point outside its own view's image is an error (one camera's
+        K given for another camera, or for another resolution), naming the sample and the camera."""
+        try:
+            k = np.stack([np.asarray(to_numpy(m), dtype=np.float64) for m in flat])
+        except (TypeError, ValueError):
+            return  # given_intrinsics names the shape problem
+        if k.shape[1:] != (3, 3):
+            return
+        c = k[:, :2, 2]
+        finite = np.isfinite(k).all(axis=(1, 2))  # a NaN K is validate_intrinsics' to name
+        outside = finite & ~((c > 0) & (c < sizes)).all(axis=1)  # sizes: (width, height) per view
+        if outside.any():
+            i = int(np.argmax(outside))
+            sample, view = divmod(i, self.num_views)
+            w, h = sizes[i]
+            raise ValueError(
+                f"intrinsic of sample {sample}, camera {self.camera_names[view]!r}: principal point "
+                f"({c[i, 0]:g}, {c[i, 1]:g}) lies outside its {w} x {h} image: K of another camera or for "
+                "another resolution? Give each view the K of its own image"
+            )
+
+    def _state(self, state, keys: list) -> np.ndarray:
+        """(B, state_dim) float32 normalised robot states (``inputs_spatialvla.normalize_state``) with each
+        sample's ``statistics[key]["state"]``; a state for a processor without one, or none for one with, raise."""
+        if not self.state_dim:
+            raise ValueError(
+                "state= was given but this processor (and its model) take no robot state (state_dim=0)"
+            )
+        if state is None:
+            raise ValueError(
+                f"this processor's model takes the robot state: pass state= ({len(keys)}, {self.state_dim}) raw values"
+            )
+        keys = [self._resolve_unnorm_key(k) for k in keys]
+        missing = sorted({k for k in keys if self.statistics[k].get("state") is None})
+        if missing:
+            raise ValueError(
+                f"no 'state' statistics for {missing}; add them with add_statistics(key, {{'action': ..., 'state': "
+                "{'q01', 'q99', ...}})"
+            )
+        return normalize_state(state, [self.statistics[k]["state"] for k in keys], self.state_dim)
 
     def _check_call_keywords(self, kwargs: dict) -> None:
         """Unknown keywords raise ``TypeError`` listing the accepted ones; the documented option values are
@@ -810,6 +921,24 @@ class SpatialVLAProcessor(ProcessorMixin):
 
 #: the processor's own options (not the tokenizer's or the image processor's)
 _PROCESSOR_OPTIONS = ("depth_unit", "allow_implausible_depth")
+
+
+#: the camera name of a one-camera processor (the released layout names none)
+DEFAULT_CAMERA_NAMES = ("image",)
+
+
+def _camera_names(camera_names) -> list[str]:
+    """``camera_names`` as a list of distinct non-empty strings (None -> ``["image"]``)."""
+    if camera_names is None:
+        return list(DEFAULT_CAMERA_NAMES)
+    if isinstance(camera_names, str) or not all(isinstance(c, str) and c for c in camera_names):
+        raise TypeError(
+            f"camera_names must be a list of non-empty camera names, got {describe(camera_names)}"
+        )
+    names = list(camera_names)
+    if not names or len(set(names)) != len(names):
+        raise ValueError(f"camera_names must be at least one distinct name, got {names}")
+    return names
 
 
 def _lift_processor_options(kwargs: dict) -> dict:

@@ -32,6 +32,10 @@ __all__ = [
     "check_finite",
     "check_principal_point_centred",
     "check_image_inputs",
+    "check_state_statistics",
+    "describe_rigid_problem",
+    "rigid_problems",
+    "rigid_transforms_valid",
     "check_predict_arguments",
     "check_safetensors_file",
     "check_statistics",
@@ -210,6 +214,28 @@ def check_statistics(key: str, stats: Any, action_dim: int | None = 7) -> None:
         for field in ("mean", "std", "min", "max", "q01", "q99"):
             if proprio.get(field) is not None:
                 _stat_vector(key, "proprio", field, proprio[field], None)
+    if stats.get("state") is not None:
+        check_state_statistics(key, stats["state"])
+
+
+def check_state_statistics(key: str, state: Any, state_dim: int | None = None) -> int:
+    """The ``"state"`` entry (robot-state statistics): ``q01`` / ``q99`` of one length D (``state_dim`` when
+    given), finite, ``q01 <= q99``; other fields finite of length D. Returns D."""
+    if not isinstance(state, Mapping) or not {"q01", "q99"} <= set(state):
+        have = sorted(state) if isinstance(state, Mapping) else describe(state)
+        raise ValueError(
+            f"statistics[{key!r}]['state'] must hold 'q01' and 'q99' (robot-state quantiles); got {have}"
+        )
+    dim = int(np.asarray(state["q01"]).size) if state_dim is None else int(state_dim)
+    q01 = _stat_vector(key, "state", "q01", state["q01"], dim)
+    q99 = _stat_vector(key, "state", "q99", state["q99"], dim)
+    for field in ("mean", "std", "min", "max"):
+        if state.get(field) is not None:
+            _stat_vector(key, "state", field, state[field], dim)
+    inverted = np.flatnonzero(q01 > q99)
+    if inverted.size:
+        raise ValueError(f"statistics[{key!r}]['state']: q01 > q99 in dimension(s) {inverted.tolist()}")
+    return dim
 
 
 # ----------------------------------------------------------------------------------------------- loading
@@ -354,24 +380,174 @@ def check_weights_folder(folder: Path) -> list[Path]:
 
 
 # ----------------------------------------------------------------------------------------------- model inputs
-def check_image_inputs(config, pixel_values, intrinsic, depth, input_ids=None) -> None:
-    """Validate the image inputs (and ``input_ids``) where they enter the model, with one host sync.
+def check_image_inputs(
+    config, pixel_values, intrinsic, depth, input_ids=None, extrinsic=None, state=None
+) -> None:
+    """Validate the image inputs (and ``input_ids``, ``extrinsic``, ``state``) where they enter the model.
 
     ``pixel_values`` ``(B, 3, S, S)`` float in [0, 1] (S = ``config.vision_config.image_size``), finite;
     ``intrinsic`` ``(B, 3, 3)`` / ``(3, 3)`` a valid pinhole K at the S x S input (required with
     ``config.use_ego3d``; principal point outside the input: a warning); ``depth`` ``(B, 1, S, S)`` finite
     metres in ``[0, MAX_DEPTH_M]``; ``input_ids`` ``(B, L)`` ids in ``[0, text_config.vocab_size)``.
-    Shapes are checked without touching the values; the value checks are reductions on the inputs' device.
+    Several cameras (``config.num_views = V > 1``): ``(B, V, 3, S, S)``, ``(B, V, 3, 3)``, ``(B, V, 1, S, S)``.
+    ``extrinsic`` ``(B, V, 4, 4)`` (or ``(B, 4, 4)`` for one view) rigid ``T_robot_from_cam``, required
+    exactly when ``config.use_extrinsics``; ``state`` ``(B, config.state_dim)`` finite, required exactly when
+    ``config.state_dim > 0``. Shapes are checked without touching the values; the value checks are
+    reductions on the inputs' device (one host sync, two with extrinsics or a state).
     """
     size = int(config.vision_config.image_size)
+    views = _check_views(config, pixel_values, size)
+    if views:  # (B, V, ...): the released per-image rules apply to each of the B * V images
+        pixel_values = pixel_values.flatten(0, 1)
+        intrinsic = _flatten_views(intrinsic, "intrinsic", pixel_values.shape[0], views, (3, 3))
+        depth = _flatten_views(depth, "depth", pixel_values.shape[0], views, (1, size, size))
     _check_image_shapes(config, pixel_values, intrinsic, depth, size)
-    b = pixel_values.shape[0]
+    b = pixel_values.shape[0] // max(views, 1)
     if input_ids is not None and input_ids.shape[0] != b:
         raise ValueError(f"input_ids has batch size {input_ids.shape[0]}, pixel_values {b}")
     vocab = int(config.text_config.vocab_size)
     flags = _input_flags(pixel_values, intrinsic, depth, input_ids, size, vocab)
     if any(flags):
         _raise_input_problem(flags, pixel_values, intrinsic, depth, input_ids, size, vocab)
+    _check_extrinsic(config, extrinsic, b, max(views, 1))
+    _check_state(config, state, b)
+
+
+def _check_views(config, pixel_values, size: int) -> int:
+    """0 for the released ``(B, 3, S, S)`` layout of a one-camera model, else the number of views V of
+    ``(B, V, 3, S, S)`` (which must equal ``config.num_views``)."""
+    want = int(getattr(config, "num_views", 1))
+    if not isinstance(pixel_values, torch.Tensor) or pixel_values.ndim != 5:
+        if want > 1 and isinstance(pixel_values, torch.Tensor):
+            raise ValueError(
+                f"this model takes {want} camera views: pixel_values must be (B, {want}, 3, {size}, {size}), got "
+                f"{tuple(pixel_values.shape)} (the processor of the model makes them)"
+            )
+        return 0
+    if pixel_values.shape[1] != want:
+        raise ValueError(
+            f"pixel_values has {pixel_values.shape[1]} views {tuple(pixel_values.shape)} but this model takes "
+            f"config.num_views = {want}"
+        )
+    return want
+
+
+def _flatten_views(x, name: str, n: int, views: int, tail: tuple):
+    """``(B, V, *tail)`` -> ``(B * V, *tail)``; another shape raises naming the expected one."""
+    if x is None or not isinstance(x, torch.Tensor):
+        return x
+    b = n // views
+    if tuple(x.shape) != (b, views, *tail):
+        raise ValueError(
+            f"{name} must have shape {(b, views, *tail)} with {views} camera views, got {tuple(x.shape)}"
+        )
+    return x.flatten(0, 1)
+
+
+#: tolerance of the rotation part of an extrinsic: |R^T R - I| and |det R - 1|
+RIGID_TOL = 1e-3
+
+
+def _check_extrinsic(config, extrinsic, b: int, views: int) -> None:
+    """``extrinsic`` present exactly when ``config.use_extrinsics``; shape ``(B, V, 4, 4)`` (``(B, 4, 4)``
+    for one view); each a finite rigid transform (orthonormal R with det 1, last row [0, 0, 0, 1])."""
+    use = bool(getattr(config, "use_extrinsics", False))
+    if extrinsic is None:
+        if use:
+            raise ValueError(
+                f"this model places its views in the robot frame (config.use_extrinsics=True): pass extrinsic "
+                f"({b}, {views}, 4, 4) T_robot_from_cam"
+            )
+        return
+    if not use:
+        raise ValueError(
+            "extrinsic was given but this model encodes camera-frame points (config.use_extrinsics=False); "
+            "drop it, or train a model with use_extrinsics=True"
+        )
+    if not isinstance(extrinsic, torch.Tensor):
+        raise TypeError(f"extrinsic must be a torch tensor ({b}, {views}, 4, 4), got {describe(extrinsic)}")
+    shapes = ((b, views, 4, 4),) if views > 1 else ((b, 1, 4, 4), (b, 4, 4))
+    if tuple(extrinsic.shape) not in shapes:
+        raise ValueError(
+            f"extrinsic must have shape {shapes[0]} (T_robot_from_cam), got {tuple(extrinsic.shape)}"
+        )
+    T = extrinsic.detach().reshape(-1, 4, 4).to(torch.float64)
+    problems = rigid_problems(T)
+    if problems is not None:
+        raise ValueError(f"extrinsic: {problems}")
+
+
+def rigid_problems(T) -> str | None:
+    """None when every ``(..., 4, 4)`` transform (numpy or torch) is finite and rigid
+    (:func:`rigid_transforms_valid`), else what is wrong with the first bad one (its flat index and values)."""
+    T = np.asarray(T.detach().cpu() if isinstance(T, torch.Tensor) else T, dtype=np.float64).reshape(-1, 4, 4)
+    finite = np.isfinite(T).all(axis=(1, 2))
+    good = finite & rigid_transforms_valid(np.where(finite[:, None, None], T, np.eye(4)))
+    if good.all():
+        return None
+    i = int(np.argmax(~good))
+    why = "it holds NaN/inf" if not finite[i] else describe_rigid_problem(T[i])
+    return f"transform {i} is not a rigid T ({why}): {T[i].tolist()}"
+
+
+def rigid_transform_problems(T: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-transform checks of (N, 4, 4) ``T`` (e.g. T_robot_from_cam), in float64.
+
+    Returns (rotation deviation (N,) = max |R^T R - I|, determinant of R (N,), last row exact (N,) bool). The
+    rule: deviation and |det - 1| within ``RIGID_TOL``, last row exactly [0, 0, 0, 1] (the one rule of the
+    model, the processor and the training data).
+    """
+    T = np.asarray(T, dtype=np.float64).reshape(-1, 4, 4)
+    R = T[:, :3, :3]
+    rotation_dev = np.abs(np.einsum("nji,njk->nik", R, R) - np.eye(3)).max(axis=(1, 2))
+    last_row_ok = (T[:, 3, :] == np.array([0.0, 0.0, 0.0, 1.0])).all(axis=1)
+    return rotation_dev, np.linalg.det(R), last_row_ok
+
+
+def rigid_transforms_valid(T: np.ndarray) -> np.ndarray:
+    """(N, 4, 4) finite -> (N,) bool: True where ``T`` is a rigid transform (``rigid_transform_problems``)."""
+    rotation_dev, det, last_row_ok = rigid_transform_problems(T)
+    return (rotation_dev <= RIGID_TOL) & (np.abs(det - 1) <= RIGID_TOL) & last_row_ok
+
+
+def describe_rigid_problem(T: np.ndarray) -> str:
+    """Why one (4, 4) ``T`` is not a rigid transform (empty when it is)."""
+    rotation_dev, det, last_row_ok = (v[0] for v in rigid_transform_problems(T))
+    problems = []
+    if not rotation_dev <= RIGID_TOL:
+        problems.append(
+            f"its rotation block is not orthonormal (max |R^T R - I| = {rotation_dev:.3g} > {RIGID_TOL:g})"
+        )
+    elif det < 0:
+        problems.append(f"its rotation block is a reflection (det {det:.3g}; camera axes are OpenCV's, "
+                        "right-handed: x right, y down, z forward)")  # fmt: skip
+    elif not abs(det - 1) <= RIGID_TOL:
+        problems.append(f"its rotation block has det {det:.6g}, not 1 within {RIGID_TOL:g}")
+    if not last_row_ok:
+        row = [float(f"{v:.6g}") for v in np.asarray(T, np.float64).reshape(4, 4)[3]]
+        problems.append(f"its last row is {row}, not exactly [0, 0, 0, 1]")
+    return "; ".join(problems)
+
+
+def _check_state(config, state, b: int) -> None:
+    """``state`` ``(B, config.state_dim)`` finite floats when the model takes a state; refused otherwise."""
+    dim = int(getattr(config, "state_dim", 0))
+    if state is None:
+        if dim:
+            raise ValueError(
+                f"this model takes the robot state (config.state_dim={dim}): pass state ({b}, {dim})"
+            )
+        return
+    if not dim:
+        raise ValueError("state was given but this model takes no robot state (config.state_dim=0); drop it")
+    if not isinstance(state, torch.Tensor) or not state.is_floating_point():
+        raise TypeError(f"state must be a float torch tensor ({b}, {dim}), got {describe(state)}")
+    if tuple(state.shape) != (b, dim):
+        raise ValueError(
+            f"state must have shape ({b}, {dim}) (config.state_dim={dim}), got {tuple(state.shape)}"
+        )
+    if not bool(torch.isfinite(state.detach()).all()):
+        check_finite("state", state.detach().float().cpu().numpy(), axis_names=("sample", "dim"))
 
 
 def _check_image_shapes(config, pixel_values, intrinsic, depth, size: int) -> None:

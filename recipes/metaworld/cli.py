@@ -27,6 +27,7 @@ from .records import (
 from .report import measured_budget, plot_learning_curve, training_text, write_final_summary
 from .select import selected_policy, stage_curve
 from .train import TrainRecipe, default_threads, stage_train, train_dirs
+from .views import Views
 
 DESCRIPTION = (
     "Reproduce the shipped MetaWorld policy (examples/metaworld_policy) from nothing, on a CPU: collect, "
@@ -80,6 +81,25 @@ def build_parser() -> argparse.ArgumentParser:
         choices=TASKS,
         help="with --depth-dropout: apply it to these tasks' samples only (default: all tasks)",
     )
+    p.add_argument(
+        "--cameras",
+        nargs="+",
+        default=[COLLECT["camera"]],
+        metavar="CAMERA",
+        help="MetaWorld cameras the policy sees, in view order (default: the shipped one, corner4 with the "
+        "workspace crop; others are rendered whole); several: per-camera features and robot-frame Ego3D",
+    )
+    p.add_argument(
+        "--state",
+        action="store_true",
+        help="the policy also takes the robot state (hand position, gripper opening; never object or goal)",
+    )
+    p.add_argument(
+        "--no-extrinsics",
+        action="store_true",
+        help="with several cameras: keep each view's Ego3D points in its own camera frame (no common frame)",
+    )
+    p.add_argument("--no-ego3d", action="store_true", help="train without the Ego3D position encoding")
     p.add_argument(
         "--curve-episodes", type=int, default=10, help="validation (seed 1) episodes per task and candidate"
     )
@@ -142,7 +162,7 @@ def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> Non
 
 
 def run_collect(args: argparse.Namespace, parser: argparse.ArgumentParser, work: Path) -> None:
-    stage_collect(work, args.action_noise_m)
+    stage_collect(work, args.action_noise_m, Views.from_options(vars(args)))
 
 
 def run_train(args: argparse.Namespace, parser: argparse.ArgumentParser, work: Path) -> None:
@@ -150,7 +170,7 @@ def run_train(args: argparse.Namespace, parser: argparse.ArgumentParser, work: P
     options = recipe_options(args, parser)
     record_recipe(work, options, threads)
     recipe = TrainRecipe.from_options(options)
-    stage_train(work, work / "data", args.max_steps, args.seeds, threads, recipe)
+    stage_train(work, work / "data", args.max_steps, args.seeds, threads, recipe, Views.from_options(options))
 
 
 def run_curve(args: argparse.Namespace, parser: argparse.ArgumentParser, work: Path) -> None:

@@ -19,14 +19,25 @@ def write_camera(
     crop: tuple[float, float, float, float] | None = None,
     unnorm_key: str = DATASET_KEY,
     action_scale_m: float | None = None,
+    views=None,
 ) -> None:
-    """``metaworld.json``: the camera (and robot step) the policy was trained with (``spatialvla-eval``
-    reads it); defaults: the shipped policy's."""
+    """``metaworld.json``: the cameras (and robot step) the policy was trained with (``spatialvla-eval``
+    reads it): ``camera`` (the first), ``cameras`` (names in view order), ``camera_specs``; defaults: the
+    shipped policy's one camera (``views``: a :class:`~recipes.metaworld.views.Views` of several)."""
+    from .views import Views
+
     c = COLLECT
-    name, crop = (camera, crop) if camera else (c["camera"], c["crop"])
+    if views is None or not views.several:
+        name, crop = (camera, crop) if camera else (c["camera"], c["crop"])
+        views = Views(cameras=(name,))
+        spec = {"name": name, "image_size": c["image_size"], "crop": list(crop) if crop else None}
+        cams = {"camera": spec, "cameras": [name], "camera_specs": [spec]}
+    else:
+        cams = views.metaworld_json()
     meta = {
         "tasks": list(tasks or TASKS),
-        "camera": {"name": name, "image_size": c["image_size"], "crop": list(crop) if crop else None},
+        **cams,
+        "state_dim": 4 if views.state else 0,
         "max_steps": c["max_steps"],
         "unnorm_key": unnorm_key,
     }
@@ -96,8 +107,11 @@ def stage_final(
     (cached per run), ``jobs`` at a time. The vision check, and the depth checks (``blank_depth``: a constant
     depth map, image kept; ``blank_both``: both constant), run on the tasks whose goal or object moves in
     the image (reach, push)."""
-    write_camera(policy)
-    write_camera(last)
+    from .views import Views
+
+    views = Views.of_run(work)
+    write_camera(policy, views=views)
+    write_camera(last, views=views)
     final = work / "final"
     runs = {
         "main": (policy, TASKS, episodes, ["--videos", "2"]),

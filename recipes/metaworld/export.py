@@ -111,7 +111,9 @@ def stage_export(
     if export.exists():
         shutil.rmtree(export)
     save_hub_folder(model, processor, export, title=TITLE, repo_id=card_path(export), **fields)
-    write_camera(export)
+    from .views import Views
+
+    write_camera(export, views=Views.of_run(work))
     (export / "results.json").write_text(json.dumps(results_record(final), indent=2))
     if curve.exists():
         shutil.copy(curve, export / "learning_curve.png")

@@ -58,7 +58,7 @@ CORES = 2  # the development machine's; seeds training side by side share them
 # that differ from their defaults (the rest only change where files go and how much is evaluated)
 RECIPE_OPTIONS = (
     "seeds", "max_steps", "threads", "action_noise_m", "ego3d_reso", "no_crop_augment", "depth_dropout",
-    "depth_dropout_tasks",
+    "depth_dropout_tasks", "cameras", "state", "no_extrinsics", "no_ego3d",
     "curve_episodes", "curve_every", "average_last",
 )  # fmt: skip
 COMMAND = "python -m recipes.metaworld --workdir runs/metaworld"

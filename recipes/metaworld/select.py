@@ -79,8 +79,11 @@ def stage_curve(
         for c in curve_candidates(work, d, every, average_last, seed_prefix(seed, seeds))
     ]
     extra = ("--videos", "0", "--quiet")
+    from .views import Views
+
+    views = Views.of_run(work)
     for *_, folder in candidates:
-        write_camera(folder)
+        write_camera(folder, views=views)
     outs = [work / "curve" / candidate_label(pre, folder) for _, pre, _, _, folder in candidates]
     reports = parallel(
         jobs,

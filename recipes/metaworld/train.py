@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .records import CORES, DATASET_KEY, record_training_seconds
+from .views import SHIPPED_VIEWS, Views
 
 
 def default_threads(num_seeds: int) -> int:
@@ -56,19 +57,21 @@ class TrainRecipe:
 
 
 def train_argv(
-    data: Path, out: Path, max_steps: int, seed: int, recipe: TrainRecipe = TrainRecipe()
+    data: Path,
+    out: Path,
+    max_steps: int,
+    seed: int,
+    recipe: TrainRecipe = TrainRecipe(),
+    views: Views = SHIPPED_VIEWS,
 ) -> list[str]:
-    """The pre-training command line of the shipped policy, changed by ``recipe``."""
+    """The pre-training command line of the shipped policy, changed by ``recipe`` and ``views``."""
     extra = recipe.pretrain_flags()
     return [
         "--preset",
         "metaworld",
         "--dataset",
         f"{DATASET_KEY}={data}",
-        "--depth_key",
-        "observation.depth",
-        "--intrinsic_feature",
-        "observation.intrinsic",
+        *views.pretrain_flags(),
         "--preload_frames",
         "--output_dir",
         str(out),
@@ -114,12 +117,13 @@ def stage_train(
     seeds: list[int],
     threads: int,
     recipe: TrainRecipe = TrainRecipe(),
+    views: Views = SHIPPED_VIEWS,
 ) -> dict[int, Path]:
     """One ``spatialvla.train.pretrain`` run per seed, all at once with ``threads`` OMP threads each (a
     single seed streams its log; several write ``<folder>.log`` each). Raises naming the failed seeds."""
     dirs = train_dirs(work, seeds)
     pretrain = [sys.executable, "-m", "spatialvla.train.pretrain"]
-    argvs = {s: [*pretrain, *train_argv(data, d, max_steps, s, recipe)] for s, d in dirs.items()}
+    argvs = {s: [*pretrain, *train_argv(data, d, max_steps, s, recipe, views)] for s, d in dirs.items()}
     env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
     procs = {}
     if len(seeds) == 1:
