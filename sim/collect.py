@@ -35,6 +35,7 @@ summary) and the next configuration is tried, so every task gets ``--episodes`` 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import shutil
 import sys
@@ -49,6 +50,7 @@ from ..atomic import write_json
 from ..conventions import ACTION_DIM_NAMES
 from ..lerobot_io import depth_to_mm
 from .metaworld_env import ACTION_SCALE_M, STATE_NAMES, CameraSpec, MetaWorldEnv, check_camera_names
+from .tasks import task_instruction
 
 __all__ = [
     "collect",
@@ -207,53 +209,105 @@ def _check_depth(episode: dict[str, np.ndarray], env: MetaWorldEnv, config_index
         )  # fmt: skip
 
 
-def _collect_task(job: dict) -> tuple[list[dict[str, np.ndarray]], dict]:
-    """Successful demos of one task (runs in a worker process when ``workers`` > 1).
+#: configurations a worker rolls out per job: a job's demos (about 10 MB per episode and camera at 128 px)
+#: travel to the writer as soon as the block is done, so memory does not grow with a task's demo count
+BLOCK_CONFIGURATIONS = 8
 
-    Returns (episodes' frames, the task's summary). Each episode's noise generator is seeded by
-    (seed, task, configuration) so a dataset does not depend on the number of workers.
-    """
+#: a worker process's environments, one per (task, cameras, settings): built once, reused by its blocks
+_WORKER_ENVS: dict[str, MetaWorldEnv] = {}
+
+
+def _worker_env(job: dict) -> MetaWorldEnv:
+    key = json.dumps(
+        {k: job[k] for k in ("task", "seed", "specs", "max_steps", "attempts", "action_scale_m")}
+    )
+    if key not in _WORKER_ENVS:
+        _WORKER_ENVS[key] = MetaWorldEnv(
+            job["task"],
+            job["seed"],
+            "train",
+            [CameraSpec(**spec) for spec in job["specs"]],
+            max_episode_steps=job["max_steps"],
+            num_configurations=job["attempts"],
+            action_scale_m=job["action_scale_m"],
+        )
+    return _WORKER_ENVS[key]
+
+
+def bounded_imap(pool, fn, items, window: int):
+    """``pool.imap(fn, items)`` with at most ``window`` results in flight: the writer (video encoding, in
+    this process) is slower than the workers, and ``imap`` would buffer every finished block in memory."""
+    from collections import deque
+
+    items = iter(items)
+    pending = deque(pool.apply_async(fn, (item,)) for item in itertools.islice(items, window))
+    while pending:
+        result = pending.popleft().get()
+        for item in itertools.islice(items, 1):
+            pending.append(pool.apply_async(fn, (item,)))
+        yield result
+
+
+def _close_worker_envs() -> None:
+    for env in _WORKER_ENVS.values():
+        env.close()
+    _WORKER_ENVS.clear()
+
+
+def _collect_block(job: dict) -> list[tuple[int, dict[str, np.ndarray] | None]]:
+    """Expert rollouts of configurations ``job["first"]`` .. ``job["stop"] - 1`` of one task (in a worker
+    process when ``workers`` > 1): ``(configuration, frames or None if it failed)`` in order. Each episode's
+    noise generator is seeded by (seed, task, configuration), so a dataset does not depend on the number of
+    workers or on the block size."""
     import zlib
 
-    task, episodes, attempts = job["task"], job["episodes"], job["attempts"]
-    env = MetaWorldEnv(
-        task,
-        job["seed"],
-        "train",
-        [CameraSpec(**spec) for spec in job["specs"]],
-        max_episode_steps=job["max_steps"],
-        num_configurations=attempts,
-        action_scale_m=job["action_scale_m"],
-    )
+    env = _worker_env(job)
     features = dataset_features(env.camera_specs, job["layout"])
-    kept: list[dict[str, np.ndarray]] = []
-    dropped: list[int] = []
-    task_key = zlib.crc32(task.encode())
-    for i in range(attempts):
-        if len(kept) == episodes:
-            break
+    task_key = zlib.crc32(job["task"].encode())
+    out: list[tuple[int, dict[str, np.ndarray] | None]] = []
+    for i in range(job["first"], job["stop"]):
         rng = np.random.default_rng([job["seed"], task_key, i])
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the experts warn that their gains exceed the action box
             frames, success = rollout_expert(
                 env, i, job["max_steps"], job["action_noise_m"], rng, layout=job["layout"]
             )
-        if success:
-            kept.append({k: frames[k] for k in features})
-        else:
-            dropped.append(i)
-    instruction = env.instruction
-    env.close()
-    lengths = [len(f["action"]) for f in kept]
-    summary = {
-        "instruction": instruction,
-        "episodes": len(kept),
+        out.append((i, {k: frames[k] for k in features} if success else None))
+    return out
+
+
+def _collect_task(job: dict, run_blocks, write) -> dict:
+    """The first ``job["episodes"]`` successful demos of one task, configuration by configuration (blocks of
+    :data:`BLOCK_CONFIGURATIONS` run by ``run_blocks``, an ordered map; each kept episode goes to ``write``
+    at once). Returns the task's summary; the demos are those a one-by-one loop would keep."""
+    want, attempts = job["episodes"], job["attempts"]
+    kept_lengths: list[int] = []
+    dropped: list[int] = []
+    first = 0
+    while len(kept_lengths) < want and first < attempts:
+        need = want - len(kept_lengths)  # at least this many more configurations; failures add blocks
+        stop = min(attempts, first + need)
+        blocks = [
+            {**job, "first": a, "stop": min(stop, a + BLOCK_CONFIGURATIONS)}
+            for a in range(first, stop, BLOCK_CONFIGURATIONS)
+        ]
+        for block in run_blocks(_collect_block, blocks):
+            for index, frames in block:
+                if len(kept_lengths) == want:
+                    break
+                if frames is None:
+                    dropped.append(index)
+                else:
+                    write(frames)
+                    kept_lengths.append(len(frames["action"]))
+        first = stop
+    return {
+        "episodes": len(kept_lengths),
         "dropped": len(dropped),
         "dropped_config_indices": dropped,
-        "frames": int(sum(lengths)),
-        "mean_length": float(np.mean(lengths)) if lengths else None,
+        "frames": int(sum(kept_lengths)),
+        "mean_length": float(np.mean(kept_lengths)) if kept_lengths else None,
     }
-    return kept, summary
 
 
 def parse_episodes(items: Sequence[str] | int, tasks: Sequence[str]) -> dict[str, int]:
@@ -422,14 +476,20 @@ def collect(
     if workers > 1:
         import multiprocessing as mp
 
-        pool = mp.get_context("spawn").Pool(min(workers, len(jobs)))
-        results = pool.imap(_collect_task, jobs)  # ordered: episodes are written in task order
+        pool = mp.get_context("spawn").Pool(int(workers))
+
+        def run_blocks(fn, blocks):  # ordered: episodes are written in configuration order
+            return bounded_imap(pool, fn, blocks, window=2 * int(workers))
+
     else:
-        results = map(_collect_task, jobs)
+        run_blocks = map
     try:
-        for job, (kept, task_summary) in zip(jobs, results):
-            for frames in kept:
-                writer.add_episode(frames, task_summary["instruction"])
+        for job in jobs:
+            instruction = task_instruction(job["task"])
+            task_summary = {"instruction": instruction}
+            task_summary.update(
+                _collect_task(job, run_blocks, lambda frames, t=instruction: writer.add_episode(frames, t))
+            )
             summary["tasks"][job["task"]] = task_summary
             if task_summary["episodes"] < job["episodes"]:
                 warnings.warn(
@@ -443,6 +503,7 @@ def collect(
         if pool is not None:
             pool.close()
             pool.join()
+        _close_worker_envs()  # the environments of a one-process collection
     bar.close()
     writer.finalize()
     seconds = time.perf_counter() - t0

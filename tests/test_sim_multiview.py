@@ -365,3 +365,35 @@ def test_collect_refuses_bad_camera_arguments_before_touching_the_output(tmp_pat
     assert layout == "cameras" and [s.crop for s in specs] == [(0.1, 0.1, 0.8, 0.8)] * 2
     with pytest.raises(SystemExit):
         build_parser().parse_args(["--tasks", "reach", "--out", "x", "--crop", "0.1,0.2"])
+
+
+def test_collect_blocks_keep_the_demos_a_one_by_one_loop_keeps():
+    """The block-wise collection keeps the first N successful configurations in order, with the failures
+    before the last kept one dropped, whatever the block size and however many blocks it needs (the
+    rollouts here are a fixed success pattern; the simulator's own rollouts are covered above)."""
+    from spatialvla.sim import collect as collect_mod
+
+    fails = {1, 2, 5, 9, 10, 11, 17}
+
+    def run_blocks(_fn, blocks):  # ordered, as Pool.imap / map: one result list per block
+        for b in blocks:
+            yield [
+                (i, None if i in fails else {"action": np.zeros((i + 1, 7))})
+                for i in range(b["first"], b["stop"])
+            ]
+
+    for block in (1, 3, 8):
+        collect_mod.BLOCK_CONFIGURATIONS = block
+        written: list[int] = []
+
+        def write(frames, out=written):
+            out.append(len(frames["action"]) - 1)
+
+        summary = collect_mod._collect_task({"episodes": 10, "attempts": 40}, run_blocks, write)
+        want = [i for i in range(40) if i not in fails][:10]
+        assert written == want
+        assert summary["dropped_config_indices"] == sorted(i for i in fails if i < want[-1])
+        assert summary["episodes"] == 10 and summary["frames"] == sum(i + 1 for i in want)
+    collect_mod.BLOCK_CONFIGURATIONS = 8
+    short = collect_mod._collect_task({"episodes": 10, "attempts": 12}, run_blocks, lambda f: None)
+    assert short["episodes"] == 12 - len([i for i in fails if i < 12])

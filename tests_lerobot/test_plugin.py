@@ -7,7 +7,10 @@
   folder's own remote code) and predicts what the LeRobot policy predicts;
 - ``select_action`` executes chunks (``n_action_steps``) and maps the action onto MetaWorld's;
 - ``lerobot-eval`` runs the checkpoint for one episode in LeRobot's MetaWorld env (its fixed 500-step
-  horizon shortened for CI; the untrained model's success is expected to be 0).
+  horizon shortened for CI; the untrained model's success is expected to be 0);
+- several cameras and the robot state: ``lerobot-train`` on a 2-camera dataset (per-camera depth, K,
+  extrinsics, a 4-D state) builds a 2-view robot-frame model with a state token; the policy predicts what
+  the processor's named camera form predicts, ``select_action`` runs, and bad configs / batches are named.
 """
 
 from __future__ import annotations
@@ -30,6 +33,8 @@ from lerobot.configs import FeatureType, PolicyFeature, PreTrainedConfig  # noqa
 from lerobot.datasets.lerobot_dataset import LeRobotDataset as LeRobotsDataset  # noqa: E402
 from lerobot.policies.factory import get_policy_class, make_pre_post_processors  # noqa: E402
 from lerobot.utils.import_utils import register_third_party_plugins  # noqa: E402
+
+from spatialvla.lerobot_io import LeRobotWriter, synthetic_episode  # noqa: E402
 
 REPO_ID = "local/syn"
 CAMERA, DEPTH, K = "observation.images.image", "observation.depth", "observation.intrinsic"
@@ -256,3 +261,230 @@ def test_lerobot_eval_runs_one_metaworld_episode(trained, tmp_path):
     overall = json.loads((out / "eval_info.json").read_text())["overall"]
     assert overall["n_episodes"] == 1
     assert overall["pc_success"] in (0.0, 100.0)
+
+
+# ---------------------------------------------------------------------------------------------- several cameras
+MV_REPO = "local/mv"
+MV_CAMERAS = {"front": (32, 40), "wrist": (32, 32)}  # name: (H, W)
+MV_IMAGES = [f"observation.images.{c}" for c in MV_CAMERAS]
+MV_EXTRINSICS = [f"observation.extrinsic.{c}" for c in MV_CAMERAS]
+STATE = "observation.state"
+MV_STEPS = 2
+
+
+def _T_robot_from_cam(yaw: float, t_m) -> np.ndarray:
+    """(16,) float32 row-major rigid T: a camera looking down (x flipped about robot x) turned by ``yaw``."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    T = np.eye(4)
+    T[:3, :3] = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ np.diag([1.0, -1.0, -1.0])
+    T[:3, 3] = t_m
+    return T.reshape(16).astype(np.float32)
+
+
+def _mv_features() -> dict[str, dict]:
+    features = {"action": {"dtype": "float32", "shape": [7], "names": None}}
+    for cam, (h, w) in MV_CAMERAS.items():
+        features[f"observation.images.{cam}"] = {
+            "dtype": "video",
+            "shape": [h, w, 3],
+            "names": ["height", "width", "channels"],
+        }
+        features[f"observation.depth.{cam}"] = {
+            "dtype": "uint16",
+            "shape": [h, w],
+            "names": ["height", "width"],
+        }
+        features[f"observation.intrinsic.{cam}"] = {"dtype": "float32", "shape": [3, 3], "names": None}
+        features[f"observation.extrinsic.{cam}"] = {"dtype": "float32", "shape": [16], "names": None}
+    features[STATE] = {
+        "dtype": "float32",
+        "shape": [4],
+        "names": ["hand_x", "hand_y", "hand_z", "gripper_opening"],
+    }
+    return features
+
+
+@pytest.fixture(scope="module")
+def multiview_root(tmp_path_factory) -> Path:
+    """A 2-camera dataset (LeRobot depth videos, flat [9] K and [16] T_robot_from_cam per camera, a [4]
+    state; 2 episodes of 6 frames) written by the package's LeRobotWriter."""
+    rng = np.random.default_rng(1)
+    writer = LeRobotWriter(
+        tmp_path_factory.mktemp("multiview") / "mv", 10, _mv_features(), robot_type="synthetic"
+    )
+    for e, task in enumerate(["push the button", "open the drawer"]):
+        length, frames = 6, {}
+        for cam, (h, w) in MV_CAMERAS.items():
+            K = np.array([[0.8 * w, 0, w / 2], [0, 0.8 * w, h / 2], [0, 0, 1]], np.float32)
+            ep = synthetic_episode(length, h, w, rng, K=K)
+            frames["action"] = ep["action"]
+            frames[f"observation.images.{cam}"] = ep["observation.images.image"]
+            frames[f"observation.depth.{cam}"] = ep["observation.depth"]
+            frames[f"observation.intrinsic.{cam}"] = ep["observation.intrinsic"]
+        frames["observation.extrinsic.front"] = np.repeat(
+            _T_robot_from_cam(0.0, [0, 0.6, 0.8])[None], length, 0
+        )
+        frames["observation.extrinsic.wrist"] = np.stack(
+            [_T_robot_from_cam(0.2 * k + e, [0.05 * k, 0.5, 0.3]) for k in range(length)]
+        )
+        frames[STATE] = np.concatenate(
+            [rng.uniform(-0.5, 0.5, (length, 3)), rng.uniform(0, 1, (length, 1))], 1
+        ).astype(np.float32)
+        writer.add_episode(frames, task)
+    return writer.finalize()
+
+
+@pytest.fixture(scope="module")
+def multiview_trained(multiview_root, tmp_path_factory) -> tuple[Path, str]:
+    """(pretrained_model folder, log) of a 2-step lerobot-train run with two cameras, extrinsics and state."""
+    out = tmp_path_factory.mktemp("train_mv") / "run"
+    run = run_cli(
+        [
+            str(BIN / "lerobot-train"), "--policy.type=spatialvla", f"--dataset.repo_id={MV_REPO}",
+            f"--dataset.root={multiview_root}", "--dataset.video_backend=pyav", f"--output_dir={out}",
+            f"--policy.image_keys=[{','.join(MV_IMAGES)}]", f"--policy.extrinsic_keys=[{','.join(MV_EXTRINSICS)}]",
+            f"--policy.state_key={STATE}", "--policy.ego3d_center_m=[0,0.6,0.15]", "--policy.ego3d_scale_m=0.5",
+            "--policy.depth_model=false", f"--steps={MV_STEPS}", "--batch_size=2", f"--save_freq={MV_STEPS}",
+            "--log_freq=1", "--num_workers=0", "--policy.device=cpu", "--wandb.enable=false", "--seed=0",
+        ],
+        out.parent,
+    )  # fmt: skip
+    return out / "checkpoints" / "last" / "pretrained_model", run.stdout + run.stderr
+
+
+@pytest.fixture(scope="module")
+def multiview_policy(multiview_trained):
+    from lerobot_policy_spatialvla.modeling_spatialvla import SpatialVLAPolicy
+
+    return SpatialVLAPolicy.from_pretrained(multiview_trained[0])
+
+
+@pytest.fixture(scope="module")
+def multiview_items(multiview_root) -> list[dict]:
+    """Frames of the 2-camera dataset as LeRobot's loader returns them, each a batch of one."""
+    ds = LeRobotsDataset(
+        MV_REPO,
+        root=multiview_root,
+        video_backend="pyav",
+        delta_timestamps={"action": [i / 10 for i in range(CHUNK)]},
+    )
+    return [{k: v[None] if isinstance(v, torch.Tensor) else [v] for k, v in ds[i].items()} for i in (0, 7)]
+
+
+def test_lerobot_train_builds_a_multicamera_state_model(multiview_trained, multiview_root):
+    folder, log = multiview_trained
+    losses = [float(v) for v in re.findall(r"\bloss:(\S+)", log)]
+    assert len(losses) == MV_STEPS and all(math.isfinite(v) and v > 0 for v in losses), log[-3000:]
+    config = json.loads((folder / "config.json").read_text())
+    # per-camera depth and K resolved from the dataset's observation.<group>.<cam> features
+    assert config["image_keys"] == MV_IMAGES and config["extrinsic_keys"] == MV_EXTRINSICS
+    assert config["depth_keys"] == [f"observation.depth.{c}" for c in MV_CAMERAS]
+    assert config["intrinsic_keys"] == [f"observation.intrinsic.{c}" for c in MV_CAMERAS]
+    assert (config["state_key"], config["depth_unit"], config["image_key"]) == (STATE, "mm", None)
+    model = json.loads((folder / "spatialvla" / "config.json").read_text())
+    assert (model["num_views"], model["use_extrinsics"], model["state_dim"]) == (2, True, 4)
+    np.testing.assert_allclose(model["ego3d_center_m"], [0, 0.6, 0.15])
+    assert model["ego3d_scale_m"] == 0.5
+    proc = json.loads((folder / "spatialvla" / "processor_config.json").read_text())
+    assert (proc["camera_names"], proc["state_dim"]) == (list(MV_CAMERAS), 4)
+    states = np.stack(LeRobotsDataset(MV_REPO, root=multiview_root, video_backend="pyav").hf_dataset[STATE])
+    stats = proc["statistics"][MV_REPO]["state"]
+    assert set(stats) == {"q01", "q99", "mean", "std", "min", "max"}
+    np.testing.assert_allclose(stats["q01"], np.quantile(states, 0.01, axis=0), rtol=1e-6)
+    np.testing.assert_allclose(stats["q99"], np.quantile(states, 0.99, axis=0), rtol=1e-6)
+    np.testing.assert_allclose(stats["min"], states.min(0), rtol=1e-6)
+
+
+def test_multicamera_policy_predicts_as_the_processors_named_form(multiview_policy, multiview_items):
+    """The policy's batch -> observation dicts -> processor_inputs route against the processor called by hand
+    with ``{camera: ...}`` inputs (depth in mm, K, T_robot_from_cam, raw state)."""
+    policy = multiview_policy
+    processor, names = policy.processor, list(MV_CAMERAS)
+    for batch in multiview_items:
+        by_camera = {
+            "images": {c: [(batch[f"observation.images.{c}"][0].permute(1, 2, 0) * 255).round().to(torch.uint8).numpy()]
+                       for c in names},
+            "depth": {c: [batch[f"observation.depth.{c}"][0, 0].numpy()] for c in names},
+            "intrinsic": {c: [batch[f"observation.intrinsic.{c}"][0].numpy().reshape(3, 3)] for c in names},
+            "extrinsic": {c: [batch[f"observation.extrinsic.{c}"][0].numpy().reshape(4, 4)] for c in names},
+        }  # fmt: skip
+        inputs = processor(
+            **by_camera, text=batch["task"], depth_unit="mm", state=batch[STATE].numpy(), unnorm_key=MV_REPO
+        )
+        assert tuple(inputs["pixel_values"].shape[:2]) == (1, 2) and tuple(inputs["state"].shape) == (1, 4)
+        with torch.no_grad():
+            expected = policy.model.predict_action(**inputs, processor=processor, unnorm_key=MV_REPO).actions
+        ours = policy.predict_action_chunk(batch)
+        assert ours.shape == (1, CHUNK, 7)
+        torch.testing.assert_close(ours, expected, rtol=0, atol=0)
+        loss, metrics = policy.forward(batch)  # the training path on LeRobot's own batch
+        assert math.isfinite(float(loss)) and 0 <= metrics["action_accuracy"] <= 1
+    policy.reset()
+    taken = torch.cat([policy.select_action(multiview_items[1]) for _ in range(CHUNK + 1)])
+    assert taken.shape == (CHUNK + 1, 7) and torch.isfinite(taken).all()
+    torch.testing.assert_close(
+        taken[:CHUNK], policy.predict_action_chunk(multiview_items[1])[0], rtol=0, atol=0
+    )
+
+
+def test_multicamera_batches_missing_an_input_are_named(multiview_policy, multiview_items):
+    batch = dict(multiview_items[0])
+    for key in (MV_IMAGES[1], STATE, MV_EXTRINSICS[0], "observation.intrinsic.wrist"):
+        partial = {k: v for k, v in batch.items() if k != key}
+        with pytest.raises(KeyError, match=re.escape(key)) as err:
+            multiview_policy.predict_action_chunk(partial)
+        assert "keys" in str(err.value) and MV_IMAGES[0] in str(err.value)
+    # one camera's depth but not the other's: refused (the model has no ZoeDepth)
+    with pytest.raises(KeyError, match="observation.depth.wrist"):
+        multiview_policy.predict_action_chunk(
+            {k: v for k, v in batch.items() if k != "observation.depth.wrist"}
+        )
+    # a config whose cameras / state do not match the model's
+    from lerobot_policy_spatialvla.modeling_spatialvla import SpatialVLAPolicy
+
+    model, processor = multiview_policy.model, multiview_policy.processor
+    for change, message in (
+        ({"state_key": None}, "4-D robot state"),
+        ({"extrinsic_keys": None}, "needs camera extrinsics"),
+        ({"image_keys": MV_IMAGES[:1], "depth_keys": None, "intrinsic_keys": None, "extrinsic_keys": MV_EXTRINSICS[:1]},
+         "takes 2 camera"),
+    ):  # fmt: skip
+        config = dataclasses.replace(multiview_policy.config, **change)
+        with pytest.raises(ValueError, match=message):
+            SpatialVLAPolicy(config, model=model, processor=processor)
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        ({"image_keys": MV_IMAGES, "depth_keys": ["observation.depth.front"]}, r"depth_keys has 1 entries .* one per camera"),
+        ({"extrinsic_keys": MV_EXTRINSICS}, r"extrinsic_keys list one feature per camera of --policy.image_keys"),
+        ({"image_keys": MV_IMAGES, "image_key": MV_IMAGES[0]}, r"drop the one-camera options \['image_key'\]"),
+        ({"image_keys": MV_IMAGES, "intrinsic": np.eye(3).tolist()}, r"one-camera options \['intrinsic'\]"),
+        ({"image_keys": "observation.images.front"}, r"image_keys is a list of feature names"),
+        ({"image_keys": [MV_IMAGES[0], MV_IMAGES[0]]}, r"more than once"),
+        ({"image_keys": ["observation.images.front", "front"]}, r"camera names \['front', 'front'\]"),
+        ({"image_keys": []}, r"image_keys is empty"),
+        ({"state_key": ""}, r"state_key is a feature name"),
+    ],
+)  # fmt: skip
+def test_the_config_names_bad_camera_options(options, message):
+    from lerobot_policy_spatialvla.configuration_spatialvla import SpatialVLAConfig
+
+    with pytest.raises(ValueError, match=message):
+        SpatialVLAConfig(**options)
+
+
+def test_the_dataset_check_names_unknown_cameras_and_state(multiview_root):
+    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+    from lerobot.policies.factory import make_policy, make_policy_config
+
+    meta = LeRobotDatasetMetadata(MV_REPO, root=multiview_root)
+    for options, message in (
+        ({"image_keys": [MV_IMAGES[0], "observation.images.top"]}, r"'observation.images.top' is not a camera"),
+        ({"image_keys": MV_IMAGES, "state_key": "observation.joints"}, r"state_key 'observation.joints' .* state-like"),
+        ({"image_keys": MV_IMAGES, "intrinsic_keys": ["observation.intrinsic.front", "observation.K"]},
+         r"\['observation.K'\] are not dataset features"),
+    ):  # fmt: skip
+        with pytest.raises(ValueError, match=message):
+            make_policy(make_policy_config("spatialvla", device="cpu", **options), ds_meta=meta)

@@ -11,10 +11,14 @@ What it holds (all optional on the command line):
 - **grids and statistics**: fitted from the dataset (``grid``, ``min_sigma``; statistics as
   ``spatialvla-stats`` computes them) or given (``grids_file`` from ``spatialvla-grids``,
   ``statistics_file`` from ``spatialvla-stats``); ``dataset_key`` names them inside the processor;
-- **inputs**: ``image_key`` (the camera), ``depth_key`` / ``depth_unit`` (sensor depth; None = the
-  dataset's depth feature when it has one, else ZoeDepth), ``intrinsic_key`` (per-frame K, the
+- **inputs**: one camera: ``image_key`` (the camera), ``depth_key`` / ``depth_unit`` (sensor depth; None =
+  the dataset's depth feature when it has one, else ZoeDepth), ``intrinsic_key`` (per-frame K, the
   ``observation.intrinsic`` extension of docs/LEROBOT_FORMAT.md) or ``intrinsic`` (one fixed 3x3 K at the
-  camera's resolution);
+  camera's resolution); or several cameras: ``image_keys`` (camera order) with one feature per camera in
+  ``depth_keys`` (default ``observation.depth.<cam>`` when the dataset has them all), ``intrinsic_keys``
+  (default ``observation.intrinsic.<cam>``) and ``extrinsic_keys`` (``observation.extrinsic.<cam>``
+  T_robot_from_cam; given = a model of robot-frame Ego3D, ``ego3d_center_m`` / ``ego3d_scale_m`` its
+  normalisation); ``state_key`` (``observation.state``: the robot state as one more input token; None = none);
 - **environment**: ``action_adapter`` ("metaworld": the executed 7-D action becomes MetaWorld's 4-D one).
 
 Normalisation happens inside SpatialVLA's processor (q01/q99 of the statistics saved with the model), so
@@ -25,7 +29,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from lerobot.configs import NormalizationMode, PreTrainedConfig
+from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig
 
 from spatialvla.conventions import DEPTH_UNITS
@@ -44,6 +48,79 @@ _ADAPTED_SHAPES = {"metaworld": (4,)}
 def _one_of(name: str, value, choices) -> None:
     if value not in choices:
         raise ValueError(f"--policy.{name} must be one of {list(choices)}, got {value!r}")
+
+
+#: per-camera options: each lists one feature per camera of ``image_keys``, in camera order
+_PER_CAMERA = ("depth_keys", "intrinsic_keys", "extrinsic_keys")
+#: one-camera options that ``image_keys`` replaces (``intrinsic_key`` only when changed from its default)
+_ONE_CAMERA = ("image_key", "depth_key", "intrinsic")
+_DEFAULT_INTRINSIC_KEY = "observation.intrinsic"
+
+
+def _feature_list(name: str, value) -> None:
+    """``value`` is None or a list of distinct non-empty feature names."""
+    if value is None:
+        return
+    if isinstance(value, str) or not isinstance(value, (list, tuple)):
+        raise ValueError(
+            f"--policy.{name} is a list of feature names, one per camera (e.g. "
+            f"--policy.{name}='[observation.images.front,observation.images.wrist]'), got {value!r}"
+        )
+    bad = [v for v in value if not isinstance(v, str) or not v]
+    if bad:
+        raise ValueError(f"--policy.{name} must hold non-empty feature names, got {bad} in {list(value)}")
+    repeated = sorted({v for v in value if list(value).count(v) > 1})
+    if repeated:
+        raise ValueError(f"--policy.{name} names {repeated} more than once: {list(value)}")
+
+
+def _check_views(config: SpatialVLAConfig) -> None:
+    """The camera and state options (``image_keys`` & co., ``state_key``, the Ego3D normalisation)."""
+    for name in ("image_keys", *_PER_CAMERA):
+        _feature_list(name, getattr(config, name))
+    cameras = config.image_keys
+    per_camera = {name: getattr(config, name) for name in _PER_CAMERA if getattr(config, name) is not None}
+    if cameras is None:
+        if per_camera:
+            raise ValueError(
+                f"--policy.{', --policy.'.join(per_camera)} list one feature per camera of --policy.image_keys, "
+                "which is not given; for one camera use --policy.image_key, --policy.depth_key, "
+                "--policy.intrinsic_key"
+            )
+    else:
+        if not cameras:
+            raise ValueError("--policy.image_keys is empty: give the image features, in camera order")
+        mixed = [name for name in _ONE_CAMERA if getattr(config, name) is not None]
+        mixed += ["intrinsic_key"] if config.intrinsic_key != _DEFAULT_INTRINSIC_KEY else []
+        if mixed:
+            raise ValueError(
+                f"--policy.image_keys takes its cameras' features as --policy.depth_keys, --policy.intrinsic_keys, "
+                f"--policy.extrinsic_keys (one per camera); drop the one-camera options {mixed}"
+            )
+        for name, values in per_camera.items():
+            if len(values) != len(cameras):
+                raise ValueError(
+                    f"--policy.{name} has {len(values)} entries {list(values)} for the {len(cameras)} "
+                    f"--policy.image_keys {list(cameras)}: give one per camera, in camera order"
+                )
+        from spatialvla.train.data import camera_name
+
+        names = [camera_name(k) for k in cameras]
+        clash = sorted({n for n in names if names.count(n) > 1})
+        if clash:
+            raise ValueError(
+                f"--policy.image_keys {list(cameras)} give the camera names {names} (the part after "
+                f"'observation.images.'); {clash} repeat: every camera needs its own name"
+            )
+    if config.state_key is not None and (not isinstance(config.state_key, str) or not config.state_key):
+        raise ValueError(
+            f"--policy.state_key is a feature name (e.g. observation.state) or none, got {config.state_key!r}"
+        )
+    if (config.ego3d_center_m is not None or config.ego3d_scale_m is not None) and config.pretrained_model:
+        raise ValueError(
+            "--policy.ego3d_center_m / --policy.ego3d_scale_m set a new model's Ego3D normalisation; a "
+            "--policy.pretrained_model keeps its own"
+        )
 
 
 @PreTrainedConfig.register_subclass(POLICY_TYPE)
@@ -87,6 +164,14 @@ class SpatialVLAConfig(PreTrainedConfig):
     intrinsic_key: str = "observation.intrinsic"
     intrinsic: list[list[float]] | None = None
     default_camera: bool = False
+    # several cameras (one entry per camera, in camera order) and the robot state
+    image_keys: list[str] | None = None
+    depth_keys: list[str] | None = None
+    intrinsic_keys: list[str] | None = None
+    extrinsic_keys: list[str] | None = None
+    state_key: str | None = None
+    ego3d_center_m: list[float] | None = None
+    ego3d_scale_m: float | None = None
 
     # closed loop
     ensemble_decay: float | None = None
@@ -127,11 +212,19 @@ class SpatialVLAConfig(PreTrainedConfig):
             raise ValueError(
                 f"--policy.intrinsic must be a 3x3 matrix [[fx,0,cx],[0,fy,cy],[0,0,1]], got {self.intrinsic}"
             )
+        _check_views(self)
         if self.grids_file is not None and self.pretrained_model is not None and not self.refit_grids:
             raise ValueError(
                 "--policy.grids_file gives a new model its grids; a --policy.pretrained_model keeps its own "
                 "unless --policy.refit_grids=true (then the grids file replaces them)"
             )
+
+    @property
+    def camera_keys(self) -> list[str]:
+        """The image features the policy reads, in camera order (``image_keys``, else ``[image_key]``)."""
+        if self.image_keys is not None:
+            return list(self.image_keys)
+        return [] if self.image_key is None else [self.image_key]
 
     @property
     def execution(self) -> str:
@@ -176,10 +269,20 @@ class SpatialVLAConfig(PreTrainedConfig):
                 )
                 + f", got {shape}{hint}"
             )
-        if self.image_key is not None and self.image_key not in self.image_features:
+        option = "image_keys entry" if self.image_keys is not None else "image_key"
+        for key in self.camera_keys:
+            if key not in self.image_features:
+                raise ValueError(
+                    f"--policy.{option} {key!r} is not a camera of the dataset; cameras: "
+                    f"{sorted(self.image_features)}"
+                )
+        if self.state_key is not None and self.state_key not in (self.input_features or {}):
+            states = sorted(
+                k for k, ft in (self.input_features or {}).items() if ft.type is FeatureType.STATE
+            )
             raise ValueError(
-                f"--policy.image_key {self.image_key!r} is not a camera of the dataset; cameras: "
-                f"{sorted(self.image_features)}"
+                f"--policy.state_key {self.state_key!r} is not an input feature of the dataset; state-like "
+                f"features: {states}"
             )
 
     @property
