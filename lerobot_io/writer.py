@@ -265,7 +265,8 @@ class LeRobotWriter:
             big = ft["dtype"] in ("video", "image") or (
                 len(ft["shape"]) > 1 and int(np.prod(ft["shape"])) > 64
             )
-            self._stats_values[name].append(values[:: max(1, length // 8)] if big else values)
+            # a copy: a strided view would keep the whole episode's frames alive until finalize()
+            self._stats_values[name].append(values[:: max(1, length // 8)].copy() if big else values)
             st = feature_stats(name, ft, values)
             if st is not None:
                 for stat_name, v in st.items():

@@ -580,3 +580,25 @@ def test_single_frame_reads_of_a_b_frame_depth_video_equal_whole_episodes(tmp_pa
     single = LeRobotDataset(ds.root, cache_episodes=0)
     for i in range(len(ds)):
         np.testing.assert_array_equal(single.depth_m(DEPTH, i), ds.depth_m(DEPTH, i))
+
+
+def test_writer_keeps_no_episode_frames_alive(tmp_path):
+    """What the writer holds for its statistics after ``add_episode`` shares no memory with the episode's
+    frames (a strided view would keep every frame of every episode until ``finalize``: a 920-demo,
+    two-camera collection grew to 14 GB that way)."""
+    rng = np.random.default_rng(0)
+    writer = LeRobotWriter(
+        tmp_path / "ds",
+        fps=10,
+        features={IMG: {"dtype": "video", "shape": [32, 32, 3]}, "action": {"dtype": "float32", "shape": [7]},
+                  "observation.depth": {"dtype": "uint16", "shape": [32, 32]}},
+        depth_storage="uint16",
+    )  # fmt: skip
+    fr = synthetic_episode(24, 32, 32, rng)
+    fr.pop("observation.state")
+    fr["observation.depth"] = rng.integers(200, 4000, size=(24, 32, 32), dtype=np.uint16)
+    writer.add_episode(fr, "task")
+    for key in (IMG, "observation.depth"):
+        held = writer._stats_values[key]
+        assert held and not any(np.shares_memory(h, fr[key]) for h in held)
+    writer.finalize()
