@@ -585,7 +585,7 @@ def test_single_frame_reads_of_a_b_frame_depth_video_equal_whole_episodes(tmp_pa
 def test_writer_keeps_no_episode_frames_alive(tmp_path):
     """What the writer holds for its statistics after ``add_episode`` shares no memory with the episode's
     frames (a strided view would keep every frame of every episode until ``finalize``: a 920-demo,
-    two-camera collection grew to 14 GB that way)."""
+    two-camera collection grew past 10 GB that way)."""
     rng = np.random.default_rng(0)
     writer = LeRobotWriter(
         tmp_path / "ds",
