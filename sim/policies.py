@@ -109,8 +109,12 @@ class ModelChunkPredictor:
         from ..observations import processor_inputs
 
         robot_frame = bool(getattr(self.model.config, "use_extrinsics", False))
+        # the simulator's depth is metric by construction; the plausibility check is for unit mistakes, and a
+        # hand camera touching a surface legitimately sees a median below its 5 cm floor
         inputs = self.processor(
-            **processor_inputs(self.processor, observations, robot_frame), unnorm_key=self.unnorm_key
+            **processor_inputs(self.processor, observations, robot_frame),
+            unnorm_key=self.unnorm_key,
+            allow_implausible_depth=True,
         )
         device = next(self.model.parameters()).device
         inputs = {k: v.to(device) if hasattr(v, "to") else v for k, v in inputs.items()}
