@@ -505,6 +505,38 @@ def test_batched_heads_run_once_per_image_with_the_library_numbers(zoe_model, zo
             torch.testing.assert_close(depth[index], head(**sub)[0], rtol=1e-5, atol=1e-6)
 
 
+@needs_fixture
+@pytest.mark.parametrize("tile_elements", [1 << 10, 3000, 1 << 18])
+def test_tiled_head_parts_equal_the_library_modules(zoe_model, monkeypatch, tile_elements):
+    """The row-tiled attractor and bin expectation against the library's own modules, bit for bit, on odd
+    widths (29, 48 px: tile rows rounded to whole softmax blocks) with a last tile shorter than the others
+    and a 2-image batch."""
+    from spatialvla import depth_zoe
+
+    monkeypatch.setattr(depth_zoe, "_TILE_ELEMENTS", tile_elements)
+    head = zoe_model.metric_head
+    gen = torch.Generator().manual_seed(7)
+    bins = head.bin_configurations[0]["n_bins"]
+    module = head.conditional_log_binomial["nyu"]
+    embedding_dim = zoe_model.config.bin_embedding_dim
+    c_main, c_cond = module.mlp[0].in_channels - embedding_dim, embedding_dim
+    with torch.no_grad():
+        for height, width in ((150, 29), (37, 48), (21, 384)):
+            main = torch.randn(2, c_main, height, width, generator=gen)
+            cond = torch.randn(2, c_cond, height, width, generator=gen)
+            centers = torch.rand(2, bins, height, width, generator=gen) * 10
+            expected = torch.sum(module(main, cond) * centers, dim=1, keepdim=True)
+            assert torch.equal(depth_zoe._expected_depth(module, main, cond, centers), expected)
+    attractor = head.attractors["nyu"][-1]
+    x = torch.randn(2, embedding_dim, 23, 19, generator=gen)
+    prev_bin = torch.rand(2, bins, 11, 9, generator=gen)
+    prev_embedding = torch.randn(2, embedding_dim, 11, 9, generator=gen)
+    with torch.no_grad():
+        library = attractor(x, prev_bin, prev_embedding, interpolate=True)
+        ours = depth_zoe._attractor(attractor, x, prev_bin, prev_embedding)
+    assert all(torch.equal(a, b) for a, b in zip(ours, library))
+
+
 def test_ego3d_features_batch_independent():
     gen = torch.Generator().manual_seed(3)
     depth = torch.rand(4, 1, 224, 224, generator=gen) * 4 + 0.2
