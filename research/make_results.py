@@ -428,13 +428,22 @@ def goal_tracking_table(root: Path) -> str:
     )
 
 
-SPEED_AB = "speed-ab-authors/results.json"
+#: the A/B runs against the authors' code, newest first (``results/raw/<dir>/results.json``)
+SPEED_AB_RUNS = ("speed-ab-authors-tiled-heads", "speed-ab-authors")
+#: a run's same-hour measurement of the code before its change (mid case only)
+SPEED_AB_BEFORE = "before_change.json"
+SPEED_AB_COLUMNS = [
+    "threads",
+    "case",
+    "batch",
+    "chunk ratio min / median",
+    "prefill ratio min / median",
+    "chunk s, ours / authors (min)",
+    "greedy tokens = authors'",
+]
 
 
-def speed_ab_table(root: Path) -> str:
-    """The interleaved A/B against the authors' code (``bench/ab_authors.py``): one row per threads x case x
-    batch, ratios ours / authors (min and median over the rounds) of the 12-step chunk and of the prefill."""
-    raw = json.loads((root / "results" / "raw" / SPEED_AB).read_text())
+def _speed_ab_rows(raw: dict) -> list[list[str]]:
     rows = []
     for r in sorted(raw["records"], key=lambda r: (r["threads"], r["case"], r["batch"])):
         chunk, prefill = r["chunk"], r["prefill"]
@@ -450,22 +459,38 @@ def speed_ab_table(root: Path) -> str:
                 "-" if same is None else ("yes" if same else "no"),
             ]
         )
-    head = (
-        f"{raw['date']}, code `{raw['code_commit']}`, {raw['machine']}; {raw['wall_s']:.0f} s "
-        f"([raw](../results/raw/{SPEED_AB})).\n\n"
+    return rows
+
+
+def _speed_ab_head(raw: dict, link: str) -> str:
+    note = f" ({raw['code_note']})" if raw.get("code_note") else ""
+    return (
+        f"{raw['date']}, code `{raw['code_commit']}`{note}, {raw['machine']}; {raw['wall_s']:.0f} s "
+        f"([raw](../results/raw/{link}))."
     )
-    return head + table(
-        [
-            "threads",
-            "case",
-            "batch",
-            "chunk ratio min / median",
-            "prefill ratio min / median",
-            "chunk s, ours / authors (min)",
-            "greedy tokens = authors'",
-        ],
-        rows,
-    )
+
+
+def speed_ab_table(root: Path) -> str:
+    """The interleaved A/B runs against the authors' code (``bench/ab_authors.py``), newest first: one row
+    per threads x case x batch, ratios ours / authors (min and median over the rounds) of the 12-step chunk
+    and of the prefill; where a run kept the code before its change measured in the same hour, that table
+    follows it."""
+    parts = []
+    for i, run in enumerate(SPEED_AB_RUNS):
+        raw = json.loads((root / "results" / "raw" / run / "results.json").read_text())
+        title = "Current code" if i == 0 else "Earlier run"
+        parts.append(f"**{title}**: {_speed_ab_head(raw, f'{run}/results.json')}\n\n")
+        parts.append(table(SPEED_AB_COLUMNS, _speed_ab_rows(raw)))
+        before_path = root / "results" / "raw" / run / SPEED_AB_BEFORE
+        if before_path.exists():
+            before = json.loads(before_path.read_text())
+            parts.append(
+                f"\n\nThe same hour, the code before the change: "
+                f"{_speed_ab_head(before, f'{run}/{SPEED_AB_BEFORE}')}\n\n"
+            )
+            parts.append(table(SPEED_AB_COLUMNS, _speed_ab_rows(before)))
+        parts.append("\n\n")
+    return "".join(parts).rstrip("\n")
 
 
 def media_files(root: Path) -> list[Path]:
