@@ -299,7 +299,7 @@ def test_statistics_without_state_entry_are_refused_with_state_key(lerobot):
 @pytest.mark.parametrize(
     ("kwargs", "error", "match"),
     [
-        ({"depth_keys": DEPTHS[:1]}, ValueError, r"depth_keys has 1 entries .* for 2 camera_keys"),
+        ({"depth_keys": DEPTHS[:1]}, ValueError, r"depth_keys has 1 entries .* for the 2 camera_keys"),
         ({"intrinsic_features": [*INTRINSICS, INTRINSICS[0]]}, ValueError, r"intrinsic_features has 3 entries"),
         ({"extrinsic_features": EXTRINSICS[:1]}, ValueError, r"extrinsic_features has 1 entries"),
         ({"camera_keys": [FRONT, "observation.images.nope"]}, KeyError,
@@ -312,7 +312,7 @@ def test_statistics_without_state_entry_are_refused_with_state_key(lerobot):
         ({"extrinsic_features": [EXTRINSICS[0], STATE]}, ValueError, r"has shape \[4\], expected a flat row-major \[16\]"),
         ({"camera_keys": [FRONT, DEPTHS[1]]}, ValueError, r"is a depth map video .*one of --depth_keys"),
         ({"camera_keys": [FRONT, FRONT]}, ValueError, r"names \['observation.images.front'\] more than once"),
-        ({"image_key": FRONT}, ValueError, r"either as camera_keys .* not both: \['image_key'\]"),
+        ({"image_key": FRONT}, ValueError, r"camera_keys .* drop the one-camera options \['image_key'\]"),
         ({"camera_keys": None}, ValueError, r"depth_keys, intrinsic_features, extrinsic_features list one feature per camera"),
         ({"camera_keys": FRONT}, TypeError, r"camera_keys must be a sequence of feature names"),
         ({"depth_keys": [DEPTHS[1], DEPTHS[0]]}, ValueError, r"is 40x40 but its camera 'observation.images.front' is 48x64"),
@@ -461,6 +461,9 @@ def test_build_frame_datasets_reads_the_comma_separated_view_options(dataset):
         ({"camera_keys": None}, r"--depth_keys, --intrinsic_features, --extrinsic_features list one feature per camera"),
         ({"intrinsic_features": None}, r"several cameras need --intrinsic_features"),
         ({"camera_keys": f"{FRONT},,{WRIST}"}, r"--camera_keys is a comma-separated list"),
+        ({"camera_keys": f"{FRONT},{FRONT}"}, r"--camera_keys names \['observation.images.front'\] more than once"),
+        ({"camera_keys": f"{FRONT},front"}, r"--camera_keys .* camera names \['front', 'front'\]"),
+        ({"extrinsic_features": f"{EXTRINSICS[0]},{EXTRINSICS[0]}"}, r"--extrinsic_features names .* more than once"),
         ({"depth_dropout": 0.2, "depth_keys": None}, r"needs a depth map: give --depth_key \(--depth_keys"),
     ],
 )  # fmt: skip

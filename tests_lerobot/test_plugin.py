@@ -459,12 +459,14 @@ def test_multicamera_batches_missing_an_input_are_named(multiview_policy, multiv
     [
         ({"image_keys": MV_IMAGES, "depth_keys": ["observation.depth.front"]}, r"depth_keys has 1 entries .* one per camera"),
         ({"extrinsic_keys": MV_EXTRINSICS}, r"extrinsic_keys list one feature per camera of --policy.image_keys"),
-        ({"image_keys": MV_IMAGES, "image_key": MV_IMAGES[0]}, r"drop the one-camera options \['image_key'\]"),
-        ({"image_keys": MV_IMAGES, "intrinsic": np.eye(3).tolist()}, r"one-camera options \['intrinsic'\]"),
+        ({"image_keys": MV_IMAGES, "image_key": MV_IMAGES[0]}, r"drop the one-camera options \['--policy.image_key'\]"),
+        ({"image_keys": MV_IMAGES, "intrinsic": np.eye(3).tolist()}, r"one-camera options \['--policy.intrinsic'\]"),
         ({"image_keys": "observation.images.front"}, r"image_keys is a list of feature names"),
         ({"image_keys": [MV_IMAGES[0], MV_IMAGES[0]]}, r"more than once"),
         ({"image_keys": ["observation.images.front", "front"]}, r"camera names \['front', 'front'\]"),
         ({"image_keys": []}, r"image_keys is empty"),
+        ({"image_keys": MV_IMAGES, "intrinsic_key": "observation.K"}, r"one-camera options \['--policy.intrinsic_key'\]"),
+        ({"image_keys": MV_IMAGES, "depth_keys": ["observation.depth.front"] * 2}, r"--policy.depth_keys names .* more than once"),
         ({"state_key": ""}, r"state_key is a feature name"),
     ],
 )  # fmt: skip
@@ -473,6 +475,15 @@ def test_the_config_names_bad_camera_options(options, message):
 
     with pytest.raises(ValueError, match=message):
         SpatialVLAConfig(**options)
+
+
+def test_the_config_leaves_per_camera_intrinsics_to_the_dataset():
+    """Several cameras without ``intrinsic_keys`` are a valid config: K defaults to the dataset's
+    ``observation.intrinsic.<cam>`` features, checked when the dataset is known."""
+    from lerobot_policy_spatialvla.configuration_spatialvla import SpatialVLAConfig
+
+    config = SpatialVLAConfig(image_keys=MV_IMAGES, extrinsic_keys=MV_EXTRINSICS)
+    assert config.camera_keys == MV_IMAGES and config.intrinsic_keys is None
 
 
 def test_the_dataset_check_names_unknown_cameras_and_state(multiview_root):

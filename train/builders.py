@@ -26,7 +26,13 @@ from ..modeling_spatialvla import SpatialVLAForConditionalGeneration
 from ..processing_spatialvla import SpatialVLAProcessor
 from ..tiny_tokenizer import build_tiny_processor
 from .arguments import DataArguments
-from .data import AugmentConfig, MixtureDataset, SpatialVLAFrameDataset, load_mixture_weights
+from .data import (
+    AugmentConfig,
+    MixtureDataset,
+    SpatialVLAFrameDataset,
+    check_camera_options,
+    load_mixture_weights,
+)
 from .grids import fit_gaussians, gaussian_grids, quantile_grids
 from .presets import get_preset
 
@@ -93,37 +99,26 @@ def parse_center_m(value: str | Sequence[float] | None) -> list[float] | None:
 
 
 def _view_options(args: DataArguments) -> dict[str, list[str] | None]:
-    """The several-camera options of ``args`` as lists, checked against the one-camera options."""
+    """The several-camera options of ``args`` as lists, checked against the one-camera options
+    (``data.check_camera_options``)."""
     names = ("camera_keys", "depth_keys", "intrinsic_features", "extrinsic_features")
     views = {name: parse_feature_list(getattr(args, name, None), f"--{name}") for name in names}
-    cameras = views["camera_keys"]
-    per_camera = {f"--{k}": v for k, v in views.items() if k != "camera_keys" and v is not None}
-    if cameras is None:
-        if per_camera:
-            raise ValueError(
-                f"{', '.join(per_camera)} list one feature per camera of --camera_keys, which is not given; "
-                "for one camera use --image_key, --depth_key, --intrinsic_feature"
-            )
-        return views
-    single = {"--image_key": args.image_key, "--depth_key": args.depth_key,
-              "--intrinsic_feature": args.intrinsic_feature, "--intrinsics_json": args.intrinsics_json}  # fmt: skip
-    mixed = [name for name, v in single.items() if v is not None]
-    if mixed:
-        raise ValueError(
-            f"--camera_keys {','.join(cameras)} takes its cameras' features as --depth_keys, --intrinsic_features, "
-            f"--extrinsic_features (one per camera); drop the one-camera options {mixed}"
-        )
-    for name, values in per_camera.items():
-        if len(values) != len(cameras):
-            raise ValueError(
-                f"{name} has {len(values)} entries {values} for the {len(cameras)} --camera_keys {cameras}: give "
-                "one per camera, in camera order"
-            )
-    if len(cameras) > 1 and views["intrinsic_features"] is None:
-        raise ValueError(
-            f"--camera_keys {','.join(cameras)}: several cameras need --intrinsic_features (one per-frame K "
-            "feature per camera, in camera order); there is no default camera for several views"
-        )
+    check_camera_options(
+        "--camera_keys",
+        views["camera_keys"],
+        per_camera={f"--{name}": views[name] for name in names[1:]},
+        one_camera={
+            "--image_key": args.image_key,
+            "--depth_key": args.depth_key,
+            "--intrinsic_feature": args.intrinsic_feature,
+            "--intrinsics_json": args.intrinsics_json,
+        },
+        several_cameras_need={
+            "--intrinsic_features": "one per-frame K feature per camera, in camera order; there is no default "
+            "camera for several views"
+        },
+        may_repeat=("--intrinsic_features",),  # identical cameras may share one K feature
+    )
     return views
 
 

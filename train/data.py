@@ -35,7 +35,7 @@ from __future__ import annotations
 import math
 import os
 import warnings
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Collection, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -322,6 +322,93 @@ def camera_name(key: str) -> str:
     )
 
 
+def check_camera_options(
+    camera_option: str,
+    cameras: Sequence[str] | None,
+    per_camera: Mapping[str, Sequence[str] | None],
+    one_camera: Mapping[str, Any],
+    several_cameras_need: Mapping[str, str] | None = None,
+    may_repeat: Collection[str] = (),
+) -> None:
+    """The rules of the several-camera options of one front end; every message names that front end's options.
+
+    Args:
+        camera_option: the option listing the cameras (``--camera_keys``, ``--policy.image_keys``).
+        cameras: its value: V image features in camera order, or None (not given: the one-camera layout).
+        per_camera: {option: None (not given) or V feature names, one per camera in camera order}, e.g. the
+            depth, K (3x3 in the camera's pixels) and T_robot_from_cam features.
+        one_camera: {option: value} of the one-camera options that ``camera_option`` replaces (None: not given).
+        several_cameras_need: {per-camera option: what it holds} of the options that two or more cameras must
+            give (the front end has no default for them); None: none.
+        may_repeat: per-camera options whose features may serve several cameras (one K feature for
+            identical cameras); a feature repeated in any other list is refused.
+
+    Raises:
+        ValueError: a list that is not feature names; per-camera lists without the cameras; the cameras with
+            one-camera options; no camera; a feature named twice in one list; two cameras of one name
+            (``camera_name``); a per-camera list without one entry per camera; a needed option missing.
+    """
+    lists = {camera_option: cameras, **per_camera}
+    for option, values in lists.items():
+        _check_feature_names(option, values)
+    given = {option: list(v) for option, v in per_camera.items() if v is not None}
+    if cameras is None:
+        if given:
+            raise ValueError(
+                f"{', '.join(given)} list one feature per camera of {camera_option}, which is not given; for "
+                f"one camera use {', '.join(one_camera)}"
+            )
+        return
+    cameras = list(cameras)
+    if not cameras:
+        raise ValueError(f"{camera_option} is empty: give the image features, in camera order")
+    mixed = [option for option, value in one_camera.items() if value is not None]
+    if mixed:
+        raise ValueError(
+            f"{camera_option} {cameras} takes its cameras' features as {', '.join(per_camera)} (one per "
+            f"camera); drop the one-camera options {mixed}"
+        )
+    for option, values in {camera_option: cameras, **given}.items():
+        if option in may_repeat:
+            continue
+        repeated = sorted({v for v in values if values.count(v) > 1})
+        if repeated:
+            raise ValueError(f"{option} names {repeated} more than once: {values}; each camera has its own")
+    _check_camera_names(camera_option, cameras)
+    for option, values in given.items():
+        if len(values) != len(cameras):
+            raise ValueError(
+                f"{option} has {len(values)} entries {values} for the {len(cameras)} {camera_option} {cameras}: "
+                "give one per camera, in camera order"
+            )
+    missing = {o: what for o, what in (several_cameras_need or {}).items() if o not in given}
+    if len(cameras) > 1 and missing:
+        needs = "; ".join(f"{option} ({what})" for option, what in missing.items())
+        raise ValueError(f"{camera_option} {cameras}: several cameras need {needs}")
+
+
+def _check_feature_names(option: str, values: Sequence[str] | None) -> None:
+    """``values`` is None or a list / tuple of non-empty feature names (a bare string is refused)."""
+    if values is None:
+        return
+    if not isinstance(values, (list, tuple)):
+        raise ValueError(f"{option} is a list of feature names, one per camera, got {values!r}")
+    bad = [v for v in values if not isinstance(v, str) or not v]
+    if bad:
+        raise ValueError(f"{option} must hold non-empty feature names, got {bad} in {list(values)}")
+
+
+def _check_camera_names(camera_option: str, cameras: list[str]) -> None:
+    """Every camera of ``cameras`` (image features) has its own ``camera_name``."""
+    names = [camera_name(k) for k in cameras]
+    clash = sorted({n for n in names if names.count(n) > 1})
+    if clash:
+        raise ValueError(
+            f"{camera_option} {cameras} give the camera names {names} (the part after {CAMERA_PREFIX!r}); "
+            f"{clash} repeat: every camera needs its own name"
+        )
+
+
 def _option_list(values: Sequence[str] | None, what: str) -> list[str] | None:
     """A camera-ordered list of feature names (None stays None); a bare string is refused."""
     if values is None:
@@ -370,7 +457,7 @@ class SpatialVLAFrameDataset(torch.utils.data.Dataset):
             camera) so samples never touch the video decoder (shuffled access to a small dataset: several x
             faster).
         allow_implausible_depth: accept a depth feature whose median valid depth (over 64 frames spread
-            over the dataset) lies outside 5 cm .. 20 m; refused by default as a unit mistake
+            over the dataset) lies outside 1 cm .. 20 m; refused by default as a unit mistake
             (``LeRobotDataset.check_depth``).
 
     Samples with ``camera_keys`` hold, instead of ``image`` / ``depth_m`` / ``intrinsic``: ``images`` list of
@@ -478,13 +565,14 @@ class SpatialVLAFrameDataset(torch.utils.data.Dataset):
             "intrinsic_features": self.intrinsic_features,
             "extrinsic_features": self.extrinsic_features,
         }
+        if self.camera_keys is not None and not self.camera_keys:
+            raise ValueError(f"camera_keys is empty; cameras of {self.ds.root}: {self.ds.camera_keys}")
+        one_camera = {"image_key": image_key, "depth_key": depth_key, "intrinsic_feature": intrinsic_feature,
+                      "intrinsic": intrinsic}  # fmt: skip
+        check_camera_options(
+            "camera_keys", self.camera_keys, per_camera, one_camera, may_repeat=("intrinsic_features",)
+        )
         if self.camera_keys is None:
-            given = [name for name, v in per_camera.items() if v is not None]
-            if given:
-                raise ValueError(
-                    f"{', '.join(given)} list one feature per camera of camera_keys, which is not given; for one "
-                    "camera use image_key, depth_key, intrinsic_feature"
-                )
             self.camera_names = None
             self.image_key = image_key or (self.ds.camera_keys[0] if self.ds.camera_keys else None)
             if self.image_key is None:
@@ -492,26 +580,6 @@ class SpatialVLAFrameDataset(torch.utils.data.Dataset):
                     f"the dataset {self.ds.root} has no video/image feature; features: {list(self.ds.features)}"
                 )
             return
-        single = {"image_key": image_key, "depth_key": depth_key, "intrinsic_feature": intrinsic_feature,
-                  "intrinsic": intrinsic}  # fmt: skip
-        mixed = [name for name, v in single.items() if v is not None]
-        if mixed:
-            raise ValueError(
-                f"give the cameras either as camera_keys (with depth_keys, intrinsic_features, extrinsic_features) "
-                f"or as image_key (with depth_key, intrinsic_feature, intrinsic), not both: {mixed} given with "
-                f"camera_keys {self.camera_keys} (a fixed intrinsic is one camera's: give intrinsic_features)"
-            )
-        if not self.camera_keys:
-            raise ValueError(f"camera_keys is empty; cameras of {self.ds.root}: {self.ds.camera_keys}")
-        repeated = sorted({k for k in self.camera_keys if self.camera_keys.count(k) > 1})
-        if repeated:
-            raise ValueError(f"camera_keys names {repeated} more than once: {self.camera_keys}")
-        for name, values in per_camera.items():
-            if values is not None and len(values) != len(self.camera_keys):
-                raise ValueError(
-                    f"{name} has {len(values)} entries {values} for {len(self.camera_keys)} camera_keys "
-                    f"{self.camera_keys}: give one per camera, in camera order"
-                )
         self.camera_names = [camera_name(k) for k in self.camera_keys]
         clash = sorted({n for n in self.camera_names if self.camera_names.count(n) > 1})
         if clash:

@@ -58,7 +58,7 @@ _DEFAULT_INTRINSIC_KEY = "observation.intrinsic"
 
 
 def _feature_list(name: str, value) -> None:
-    """``value`` is None or a list of distinct non-empty feature names."""
+    """``value`` is None or a list of non-empty feature names (as the command line writes one)."""
     if value is None:
         return
     if isinstance(value, str) or not isinstance(value, (list, tuple)):
@@ -69,49 +69,26 @@ def _feature_list(name: str, value) -> None:
     bad = [v for v in value if not isinstance(v, str) or not v]
     if bad:
         raise ValueError(f"--policy.{name} must hold non-empty feature names, got {bad} in {list(value)}")
-    repeated = sorted({v for v in value if list(value).count(v) > 1})
-    if repeated:
-        raise ValueError(f"--policy.{name} names {repeated} more than once: {list(value)}")
 
 
 def _check_views(config: SpatialVLAConfig) -> None:
-    """The camera and state options (``image_keys`` & co., ``state_key``, the Ego3D normalisation)."""
+    """The camera and state options (``image_keys`` & co. by ``spatialvla.train.data.check_camera_options``,
+    ``state_key``, the Ego3D normalisation). Per-camera intrinsics default to the dataset's
+    ``observation.intrinsic.<cam>`` features, so whether several cameras have them is checked with the dataset."""
+    from spatialvla.train.data import check_camera_options
+
     for name in ("image_keys", *_PER_CAMERA):
         _feature_list(name, getattr(config, name))
-    cameras = config.image_keys
-    per_camera = {name: getattr(config, name) for name in _PER_CAMERA if getattr(config, name) is not None}
-    if cameras is None:
-        if per_camera:
-            raise ValueError(
-                f"--policy.{', --policy.'.join(per_camera)} list one feature per camera of --policy.image_keys, "
-                "which is not given; for one camera use --policy.image_key, --policy.depth_key, "
-                "--policy.intrinsic_key"
-            )
-    else:
-        if not cameras:
-            raise ValueError("--policy.image_keys is empty: give the image features, in camera order")
-        mixed = [name for name in _ONE_CAMERA if getattr(config, name) is not None]
-        mixed += ["intrinsic_key"] if config.intrinsic_key != _DEFAULT_INTRINSIC_KEY else []
-        if mixed:
-            raise ValueError(
-                f"--policy.image_keys takes its cameras' features as --policy.depth_keys, --policy.intrinsic_keys, "
-                f"--policy.extrinsic_keys (one per camera); drop the one-camera options {mixed}"
-            )
-        for name, values in per_camera.items():
-            if len(values) != len(cameras):
-                raise ValueError(
-                    f"--policy.{name} has {len(values)} entries {list(values)} for the {len(cameras)} "
-                    f"--policy.image_keys {list(cameras)}: give one per camera, in camera order"
-                )
-        from spatialvla.train.data import camera_name
-
-        names = [camera_name(k) for k in cameras]
-        clash = sorted({n for n in names if names.count(n) > 1})
-        if clash:
-            raise ValueError(
-                f"--policy.image_keys {list(cameras)} give the camera names {names} (the part after "
-                f"'observation.images.'); {clash} repeat: every camera needs its own name"
-            )
+    one_camera = {f"--policy.{name}": getattr(config, name) for name in _ONE_CAMERA}
+    changed_K = config.intrinsic_key != _DEFAULT_INTRINSIC_KEY
+    one_camera["--policy.intrinsic_key"] = config.intrinsic_key if changed_K else None
+    check_camera_options(
+        "--policy.image_keys",
+        config.image_keys,
+        per_camera={f"--policy.{name}": getattr(config, name) for name in _PER_CAMERA},
+        one_camera=one_camera,
+        may_repeat=("--policy.intrinsic_keys",),  # identical cameras may share one K feature
+    )
     if config.state_key is not None and (not isinstance(config.state_key, str) or not config.state_key):
         raise ValueError(
             f"--policy.state_key is a feature name (e.g. observation.state) or none, got {config.state_key!r}"
