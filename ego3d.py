@@ -42,6 +42,7 @@ __all__ = [
     "masked_area_pool",
     "plot_depth_and_points",
     "points_to_frame",
+    "principal_point_outside",
     "random_resized_crop_intrinsics",
     "scale_intrinsics",
     "sub_patch_centers",
@@ -111,6 +112,29 @@ def intrinsics_valid(K):
     return ok.reshape(K.shape[:-2])
 
 
+def principal_point_outside(K_b, height=None, width=None) -> np.ndarray:
+    """Where the principal point lies outside its image: the one bounds rule, inclusive ``[0, width] x
+    [0, height]`` (pixels, continuous convention: the image spans ``0 .. W`` and ``0 .. H``).
+
+    Args:
+        K_b: ``(B, 3, 3)`` (or ``(3, 3)``) intrinsics in pixels, numpy / torch / nested lists.
+        height, width: image size in pixels, a number or one per matrix (``(B,)``); None skips that axis.
+
+    Returns:
+        ``(B,)`` bool, True where ``cx = K[0, 2]`` is outside ``[0, width]`` or ``cy = K[1, 2]`` outside
+        ``[0, height]``; False where K has a non-finite entry (:func:`validate_intrinsics` names that
+        problem). Vectorised, no copy of K beyond one float64 conversion.
+    """
+    K_b = _to_numpy64(K_b).reshape(-1, 3, 3)
+    cx, cy = K_b[:, 0, 2], K_b[:, 1, 2]
+    outside = np.zeros(len(K_b), dtype=bool)
+    if width is not None:
+        outside |= (cx < 0) | (cx > np.asarray(width, dtype=np.float64))
+    if height is not None:
+        outside |= (cy < 0) | (cy > np.asarray(height, dtype=np.float64))
+    return outside & np.isfinite(K_b).reshape(-1, 9).all(axis=1)
+
+
 def validate_intrinsics(K, height=None, width=None, name: str = "intrinsics K"):
     """Check pinhole intrinsics; return K unchanged.
 
@@ -118,7 +142,8 @@ def validate_intrinsics(K, height=None, width=None, name: str = "intrinsics K"):
     the batch indices) when K has another shape, a non-numeric or non-finite entry, ``fx <= 0`` or
     ``fy <= 0``, ``K[1, 0] != 0`` (a pinhole K is upper triangular; this also rules out a singular K), or
     a bottom row other than ``[0, 0, 1]``. Warns (``UserWarning``) when ``height``/``width`` (numbers, or
-    one per matrix of a batch) are given and the principal point lies outside ``[0, width] x [0, height]``.
+    one per matrix of a batch) are given and the principal point lies outside ``[0, width] x [0, height]``
+    (:func:`principal_point_outside`).
     ``name`` is how the messages call K (e.g. the argument name).
     """
     try:
@@ -155,11 +180,7 @@ def validate_intrinsics(K, height=None, width=None, name: str = "intrinsics K"):
             f"{name}: bottom row must be [0, 0, 1]; got {K_b[bad['bottom']][:, 2, :].tolist()}{_where(bad['bottom'])}"
         )
     cx, cy = K_b[:, 0, 2], K_b[:, 1, 2]
-    outside = np.zeros(len(K_b), dtype=bool)
-    if width is not None:
-        outside |= (cx < 0) | (cx > np.asarray(width, dtype=np.float64))
-    if height is not None:
-        outside |= (cy < 0) | (cy > np.asarray(height, dtype=np.float64))
+    outside = principal_point_outside(K_b, height, width)
     if outside.any():
         hw = np.broadcast_to(
             np.stack(

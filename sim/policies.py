@@ -109,8 +109,8 @@ class ModelChunkPredictor:
         from ..observations import processor_inputs
 
         robot_frame = bool(getattr(self.model.config, "use_extrinsics", False))
-        # the simulator's depth is metric by construction; the plausibility check is for unit mistakes, and a
-        # hand camera touching a surface legitimately sees a median below its 5 cm floor
+        # the simulator's depth is metric by construction; the plausibility check is for unit mistakes in
+        # recorded data; here it could only refuse genuine views (e.g. a hand camera touching a surface)
         inputs = self.processor(
             **processor_inputs(self.processor, observations, robot_frame),
             unnorm_key=self.unnorm_key,

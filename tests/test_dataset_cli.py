@@ -298,13 +298,14 @@ def test_convert_refuses_depth_without_any_valid_pixel_and_takes_the_opt_out(tmp
         ValueError, match=r"the depth of all 1 episode\(s\) has no valid pixel.*metres cast to uint16"
     ):
         convert_npz_folder(src, tmp_path / "out", progress=False)
-    close = _episode(rng, 3)  # a close-range sensor: 2-4 cm, really
-    close["depth_m"] = rng.uniform(0.02, 0.04, close["depth_m"].shape).astype(np.float32)
+    close = _episode(rng, 3)  # a close-range sensor: 2-8 mm, really (below a depth video's range: uint16)
+    close["depth_m"] = rng.uniform(0.002, 0.008, close["depth_m"].shape).astype(np.float32)
     src_close = _write_src(tmp_path, [close], name="close")
     with pytest.raises(ValueError, match="looks like another unit than metres"):
         main(["convert", str(src_close), str(tmp_path / "out")])
-    assert main(["convert", str(src_close), str(tmp_path / "out"), "--allow-implausible-depth"]) == 0
-    assert LeRobotDataset(tmp_path / "out").depth_m("observation.depth", 0).max() < 0.041
+    opt_out = ["--allow-implausible-depth", "--depth-storage", "uint16"]
+    assert main(["convert", str(src_close), str(tmp_path / "out"), *opt_out]) == 0
+    assert LeRobotDataset(tmp_path / "out").depth_m("observation.depth", 0).max() < 0.0081
 
 
 def test_info_prints_each_depth_features_range_median_and_problem(tmp_path, capsys):

@@ -1,6 +1,6 @@
 """Depth plausibility: one check (``inputs_spatialvla.check_depth_plausible``) wherever depth enters.
 
-A depth map whose median over its valid pixels (finite, > 0) lies outside 5 cm .. 20 m is almost always in
+A depth map whose median over its valid pixels (finite, > 0) lies outside 1 cm .. 20 m is almost always in
 another unit than declared. The three common forms are each refused with the likely mistake named: metres
 cast to uint16 millimetres (values 0-2 mm), float millimetres given as metres (400-900 "m"), metres given
 with ``depth_unit="mm"`` (0.4-0.9 mm). The cases run through the check itself (analytic medians), the
@@ -13,6 +13,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from spatialvla.action_tokenizer import SpatialActionTokenizer
 from spatialvla.inputs_spatialvla import (
@@ -70,7 +72,7 @@ def test_plausible_range_edges_and_what_counts_as_valid():
     for median in (lo, 1.0, hi):  # the documented range is closed
         assert check_depth_plausible(np.full((8, 8), median, np.float32)) == pytest.approx(median)
     for median in (lo * 0.99, hi * 1.01):
-        with pytest.raises(ValueError, match="outside the plausible 0.05 m to 20 m"):
+        with pytest.raises(ValueError, match="outside the plausible 0.01 m to 20 m"):
             check_depth_plausible(np.full((8, 8), median, np.float32))
     # invalid pixels (0, NaN, inf, negative) do not count: 90 % holes around a 1 m object is plausible
     d = np.zeros((20, 20), np.float32)
@@ -95,6 +97,50 @@ def test_median_of_a_large_stack_uses_a_bounded_even_subsample():
 
     assert _depth_subsample(stack).size <= 1.1 * DEPTH_MEDIAN_SAMPLES
     assert _depth_subsample(ramp[:200, :300]).size == 200 * 300  # small maps: every pixel
+
+
+def _scene_m(median_m: float, spread: float, hw: tuple[int, int] = (47, 63)) -> np.ndarray:
+    """(H, W) float32 metres spread log-uniformly over ``median_m / spread .. median_m * spread`` (shuffled).
+    H * W is odd, so the median is exactly ``median_m`` (the middle of a symmetric log grid)."""
+    log_ratio = np.linspace(-np.log(spread), np.log(spread), hw[0] * hw[1])
+    depth_m = (median_m * np.exp(log_ratio)).astype(np.float32)
+    return np.random.default_rng(0).permutation(depth_m).reshape(hw)
+
+
+@pytest.mark.parametrize("median_m", [0.01, 0.02, 0.048])
+def test_hand_camera_at_contact_passes_in_either_unit(median_m):
+    """A wrist / hand camera pressed on a surface (MetaWorld's gripperPOV on a button: 4.8 cm) sees a median
+    of a few centimetres: plausible as float metres and as uint16 millimetres."""
+    depth_m = _scene_m(median_m, 1.5)
+    assert check_depth_plausible(depth_m) == pytest.approx(median_m, rel=1e-6)
+    depth_mm = np.round(depth_m * 1000).astype(np.uint16)
+    assert check_depth_plausible(depth_mm, declared_unit="mm") == pytest.approx(median_m, abs=1e-3)
+
+
+@settings(max_examples=60, deadline=None)
+@given(median_m=st.floats(0.3, 9.99), spread=st.floats(4.0, 8.0))
+def test_unit_mistakes_of_scenes_from_30_cm_to_10_m_are_refused(median_m, spread):
+    """Each of the three unit mistakes of a scene whose median lies in 0.3 .. 10 m is refused, naming it:
+    metres read as millimetres put the median below 1 cm (10 m / 1000), millimetres read as metres above
+    20 m. The scene reaches past 1 m (``spread >= 4``), so metres cast to uint16 keep valid pixels."""
+    depth_m = _scene_m(median_m, spread)
+    assert check_depth_plausible(depth_m) == pytest.approx(median_m, rel=1e-6)  # the scene itself passes
+    mistakes = {
+        "metres stored as integer millimetres": (depth_m.astype(np.uint16), "mm"),
+        "metres given as millimetres": (depth_m, "mm"),
+        "millimetres given as metres": (depth_m * 1000, "m"),
+    }
+    for words, (depth, unit) in mistakes.items():
+        with pytest.raises(ValueError, match=words):
+            check_depth_plausible(depth, declared_unit=unit)
+
+
+def test_a_10_m_scene_read_as_millimetres_lands_on_the_closed_floor():
+    """The range is closed: a scene of median exactly 10 m given with ``depth_unit="mm"`` has a median of
+    exactly 1 cm and passes (scenes nearer than 10 m are refused, above)."""
+    lo, _ = PLAUSIBLE_DEPTH_MEDIAN_M
+    assert lo == 0.01
+    assert check_depth_plausible(_scene_m(10.0, 4.0), declared_unit="mm") == pytest.approx(lo)
 
 
 # ---------------------------------------------------------------------------------------------- processor

@@ -78,7 +78,7 @@ class DataArguments:
     allow_implausible_depth: bool = field(
         default=False,
         metadata={
-            "help": "accept a --depth_key whose median valid depth is outside 0.05-20 m (refused by default as a "
+            "help": "accept a --depth_key whose median valid depth is outside 0.01-20 m (refused by default as a "
             "unit mistake: metres stored as millimetres, millimetres as metres)"
         },
     )

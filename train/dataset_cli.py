@@ -22,7 +22,7 @@ key             shape / dtype                    meaning
 ``SRC/meta.json`` may give ``{"fps": 10, "robot_type": "..."}`` (``--fps`` / ``--robot-type`` win).
 
 All or nothing: every episode is checked before anything is written (keys, shapes, dtypes, finite
-actions / state, depth in its declared unit: a median valid depth outside 0.05-20 m is refused naming the
+actions / state, depth in its declared unit: a median valid depth outside 0.01-20 m is refused naming the
 likely unit mistake, ``--allow-implausible-depth`` accepts it; K against the image size: a principal point
 more than 20% of the width / height off the image centre is K for another resolution,
 ``--allow-off-centre-principal-point`` accepts it). The dataset is written to a hidden folder beside OUT and
@@ -669,7 +669,7 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     c.add_argument(
         ALLOW_DEPTH_FLAG, action="store_true",
-        help="accept depth whose median valid depth is outside 0.05-20 m (refused by default as a unit mistake)",
+        help="accept depth whose median valid depth is outside 0.01-20 m (refused by default as a unit mistake)",
     )  # fmt: skip
     c.add_argument(
         ALLOW_K_FLAG, action="store_true",

@@ -10,7 +10,7 @@ converted, what raises) is docs/INPUTS.md, the geometry docs/DESIGN.md section 3
   is honoured with a UserWarning (the pixels leave [0, 1], which the model's forward refuses).
 * Depth: one ``(H, W)`` map per image, registered to it, metres (or millimetres with ``depth_unit="mm"``),
   finite and ``>= 0`` with 0 marking a missing reading (:func:`depth_metres`), with a plausible median over
-  the valid pixels (:func:`check_depth_plausible`: 5 cm to 20 m, else a unit mistake; the one check the
+  the valid pixels (:func:`check_depth_plausible`: 1 cm to 20 m, else a unit mistake; the one check the
   processor, the dataset converter, the reader, the collector and the server share), resized to ``S x S``
   by the masked-area rule (:func:`resize_depths`, ``ego3d.masked_area_pool``).
 * Intrinsics: pinhole K at each image's own size, validated (``ego3d.validate_intrinsics``) and scaled by
@@ -281,7 +281,7 @@ def image_processor_kwargs(images_kwargs: dict, image_size: int, num_image_token
 # ----------------------------------------------------------------------------------------------- depth
 #: plausible range (metres) of the median of a depth map's valid pixels; outside it the map is almost always
 #: in another unit than declared (docs/INPUTS.md, "Depth plausibility")
-PLAUSIBLE_DEPTH_MEDIAN_M = (0.05, 20.0)
+PLAUSIBLE_DEPTH_MEDIAN_M = (0.01, 20.0)
 #: at most about this many pixels enter the median (an even subsample of larger maps / stacks of maps)
 DEPTH_MEDIAN_SAMPLES = 1 << 16
 _MAX_SAMPLED_FRAMES = 64
@@ -332,6 +332,18 @@ def depth_median(depth, unit: str = "m", max_samples: int = DEPTH_MEDIAN_SAMPLES
     }
 
 
+def _median_plausible(median_m: float) -> bool:
+    """True when ``median_m`` (metres) lies in the closed ``PLAUSIBLE_DEPTH_MEDIAN_M``; a median within float32
+    rounding (relative 2**-23) of a bound counts as on it (a float32 map of exactly 1 cm has
+    ``np.float32(0.01) < 0.01``). NaN (no valid pixel) passes."""
+    lo, hi = PLAUSIBLE_DEPTH_MEDIAN_M
+    if math.isnan(median_m) or lo <= median_m <= hi:
+        return True
+    return bool(
+        np.isclose(median_m, lo, rtol=2**-23, atol=0) or np.isclose(median_m, hi, rtol=2**-23, atol=0)
+    )
+
+
 def _unit_mistake(median_m: float, declared_unit: str, integer: bool) -> str:
     """The likely unit mistake behind an implausible median (metres) of depth declared in ``declared_unit``."""
     too_near = median_m < PLAUSIBLE_DEPTH_MEDIAN_M[0]
@@ -373,7 +385,7 @@ def check_depth_plausible(
             in ``declared_unit``: ``"m"`` (metres) or ``"mm"`` (millimetres, integer or float). Invalid
             pixels (0, NaN, inf, negative) are ignored.
         name: how the message calls the depth (``"depth[0]"``, ``"ep003.npz: depth_mm"``, ...).
-        allow_implausible: skip the check (sensors that really see closer than 5 cm or farther than 20 m).
+        allow_implausible: skip the check (sensors that really see closer than 1 cm or farther than 20 m).
         opt_out: how the caller's user sets ``allow_implausible`` (named in the message; None: no opt-out).
 
     Returns:
@@ -389,7 +401,7 @@ def check_depth_plausible(
     summary = depth_median(d, declared_unit)
     median_m = summary["median_m"]
     lo, hi = PLAUSIBLE_DEPTH_MEDIAN_M
-    if allow_implausible or not (median_m < lo or median_m > hi):  # NaN (no valid pixel) passes
+    if allow_implausible or _median_plausible(median_m):
         return median_m
     per_unit = DEPTH_UNITS[declared_unit]
     unit_name = {"m": "metres", "mm": "millimetres"}.get(declared_unit, declared_unit)

@@ -63,6 +63,7 @@ from .conventions import (
     IGNORE_INDEX,
     IMAGE_TOKEN,
 )
+from .ego3d import principal_point_outside
 from .inputs_spatialvla import (
     as_list,
     camera_intrinsics,
@@ -109,7 +110,7 @@ class SpatialVLAProcessorKwargs(ProcessingKwargs, total=False):
     Per-sample inputs (never merged with defaults): ``unnorm_key`` (None, a key or B keys), ``intrinsic``
     ((3, 3), (B, 3, 3) or B 3x3 at each image's size), ``depth`` (B maps (H, W)), ``suffix_actions``
     ((B, T, 7) normalised), ``action_mask`` ((B, T) bool). Options: ``depth_unit`` ("m" default, "mm"),
-    ``allow_implausible_depth`` (bool, default False: a depth map whose valid median is outside 5 cm .. 20 m
+    ``allow_implausible_depth`` (bool, default False: a depth map whose valid median is outside 1 cm .. 20 m
     raises, see ``inputs_spatialvla.check_depth_plausible``),
     ``text_kwargs`` (:class:`SpatialVLATextKwargs`), ``images_kwargs`` (the image processor's own options,
     passed through; a name it does not take raises, a rescale other than 1/255 warns, normalisation, another
@@ -612,7 +613,7 @@ class SpatialVLAProcessor(ProcessorMixin):
             lowercase: True (default) lower-cases the instructions.
             depth_unit: "m" (default) or "mm" (integer depth requires "mm").
             allow_implausible_depth: False (default): a depth map whose median valid depth lies outside
-                5 cm .. 20 m (a unit mistake: metres cast to uint16 millimetres, millimetres given as
+                1 cm .. 20 m (a unit mistake: metres cast to uint16 millimetres, millimetres given as
                 metres, metres with ``depth_unit="mm"``) raises ``ValueError`` naming the likely mistake;
                 True accepts it (sensors that really see that near / far).
             images_kwargs: image-processor options (e.g. ``resample``), flat or grouped, passed through. A
@@ -732,8 +733,7 @@ class SpatialVLAProcessor(ProcessorMixin):
         if k.shape[1:] != (3, 3):
             return
         c = k[:, :2, 2]
-        finite = np.isfinite(k).all(axis=(1, 2))  # a NaN K is validate_intrinsics' to name
-        outside = finite & ~((c > 0) & (c < sizes)).all(axis=1)  # sizes: (width, height) per view
+        outside = principal_point_outside(k, height=sizes[:, 1], width=sizes[:, 0])  # sizes: (W, H) per view
         if outside.any():
             i = int(np.argmax(outside))
             sample, view = divmod(i, self.num_views)
