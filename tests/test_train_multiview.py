@@ -312,6 +312,7 @@ def test_statistics_without_state_entry_are_refused_with_state_key(lerobot):
         ({"extrinsic_features": [EXTRINSICS[0], STATE]}, ValueError, r"has shape \[4\], expected a flat row-major \[16\]"),
         ({"camera_keys": [FRONT, DEPTHS[1]]}, ValueError, r"is a depth map video .*one of --depth_keys"),
         ({"camera_keys": [FRONT, FRONT]}, ValueError, r"names \['observation.images.front'\] more than once"),
+        ({"camera_keys": [FRONT, "front"]}, ValueError, r"camera names \['front', 'front'\] .* every camera needs its own"),
         ({"image_key": FRONT}, ValueError, r"camera_keys .* drop the one-camera options \['image_key'\]"),
         ({"camera_keys": None}, ValueError, r"depth_keys, intrinsic_features, extrinsic_features list one feature per camera"),
         ({"camera_keys": FRONT}, TypeError, r"camera_keys must be a sequence of feature names"),

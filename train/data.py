@@ -580,13 +580,7 @@ class SpatialVLAFrameDataset(torch.utils.data.Dataset):
                     f"the dataset {self.ds.root} has no video/image feature; features: {list(self.ds.features)}"
                 )
             return
-        self.camera_names = [camera_name(k) for k in self.camera_keys]
-        clash = sorted({n for n in self.camera_names if self.camera_names.count(n) > 1})
-        if clash:
-            raise ValueError(
-                f"camera_keys {self.camera_keys} give the camera names {self.camera_names} (the part after "
-                f"{CAMERA_PREFIX!r}); {clash} repeat: every camera needs its own name"
-            )
+        self.camera_names = [camera_name(k) for k in self.camera_keys]  # distinct: check_camera_options
         self.image_key = None
 
     @property
