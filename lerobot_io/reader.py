@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import collections
+import hashlib
 import json
 import os
+import re
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -94,6 +96,8 @@ class LeRobotDataset:
         self.cache_episodes = cache_episodes
         self.decode_threads = decode_threads
         self._video_cache: collections.OrderedDict[tuple[str, int], np.ndarray] = collections.OrderedDict()
+        # video key -> every frame (N, H, W, 3) / (N, H, W) in global frame order (``preload``)
+        self._decoded: dict[str, np.ndarray] = {}
 
     def __len__(self) -> int:
         return self.num_frames
@@ -252,6 +256,9 @@ class LeRobotDataset:
     def episode_video(self, key: str, episode_index: int) -> np.ndarray:
         """All frames of an episode (L, H, W, 3) uint8 (depth videos: (L, H, W) uint16 codes), through the
         LRU cache."""
+        if key in self._decoded:
+            start, stop = self.episode_bounds(episode_index)
+            return self._decoded[key][start:stop]
         ck = (key, episode_index)
         if ck in self._video_cache:
             self._video_cache.move_to_end(ck)
@@ -263,9 +270,101 @@ class LeRobotDataset:
             self._video_cache.popitem(last=False)
         return frames
 
+    def preload(
+        self,
+        video_keys: Sequence[str] | None = None,
+        column_keys: Sequence[str] = (),
+        cache_dir: str | os.PathLike | None = None,
+        progress: bool = True,
+    ) -> None:
+        """Decode every frame of ``video_keys`` (default: all video features) once and keep them for the
+        reader's life: frame reads never touch the decoder again (shuffled access to a small dataset).
+
+        Without ``cache_dir`` the frames live in this process (H*W*3 bytes per frame and camera). With it,
+        each key's frames (and each of ``column_keys``, numeric columns such as uint16 depth) are written
+        once to an ``.npy`` file there and memory-mapped read-only, so processes that preload the same
+        dataset (training seeds side by side) share one copy in the page cache instead of one each. A
+        cache file is named by the key and a digest of the path, size and modification time of every file
+        it was read from: it is reused while those files are unchanged (hard-linked or
+        ``cp -a`` copies of a dataset share it) and written anew after any change. Writes go to a
+        temporary file renamed into place, so concurrent preloads never read a partial file.
+        """
+        keys = list(self.video_keys if video_keys is None else video_keys)
+        for key in keys:
+            self._check_key(key, kinds=("video",), what="video feature")
+        for key in column_keys:
+            self._check_key(key, what="column")
+            if self.features[key]["dtype"] in ("video", "image", "string"):
+                raise ValueError(
+                    f"column_keys takes numeric columns; {key!r} of {self.root} is a {self.features[key]['dtype']!r} "
+                    "feature (videos go in video_keys)"
+                )
+        cache = None if cache_dir is None else Path(cache_dir)
+        if cache is not None:
+            cache.mkdir(parents=True, exist_ok=True)
+        for key in keys:
+            shape = (self.num_frames, *self._stored_frame_shape(key))
+            dtype = np.dtype(np.uint16 if key in self.depth_quantizers else np.uint8)
+            if cache is None:
+                frames = np.empty(shape, dtype)
+                self._decode_all(key, frames, progress)
+                frames.flags.writeable = False
+            else:
+                files = sorted({self._video_path(key, ep) for ep in self.episodes})
+                path = cache / self._cache_name(key, files)
+                if not path.is_file():
+                    self._write_cached(
+                        path, shape, dtype, lambda out, k=key: self._decode_all(k, out, progress)
+                    )
+                frames = np.load(path, mmap_mode="r")
+            self._decoded[key] = frames
+        for key in column_keys if cache is not None else ():  # without a cache ``column`` keeps them already
+            path = cache / self._cache_name(key, self._data_files)
+            if not path.is_file():
+                values = self._columns.pop(key, None)
+                values = self.column(key) if values is None else values
+                self._write_cached(path, values.shape, values.dtype, lambda out, v=values: np.copyto(out, v))
+                del values
+            self._columns[key] = np.load(path, mmap_mode="r")
+        self._video_cache.clear()
+
+    def _stored_frame_shape(self, key: str) -> tuple[int, ...]:
+        h, w = self.features[key]["shape"][:2]
+        return (h, w) if key in self.depth_quantizers else (h, w, 3)
+
+    def _decode_all(self, key: str, out: np.ndarray, progress: bool) -> None:
+        """Fill ``out`` (N, *frame shape) with every episode's decoded frames of ``key``, in global order."""
+        from tqdm.auto import tqdm
+
+        for e in tqdm(range(self.num_episodes), desc=f"decode {key}", unit="ep", disable=not progress):
+            start, stop = self.episode_bounds(e)
+            out[start:stop] = self.decode_video(key, e)
+
+    def _cache_name(self, key: str, files: Sequence[Path]) -> str:
+        """``<key>-<digest>.npy``; the digest covers the key and each source file's path in the dataset, size
+        and mtime (the files fix the shape and dtype)."""
+        stats = [(f.relative_to(self.root).as_posix(), f.stat().st_size, f.stat().st_mtime_ns) for f in files]
+        digest = hashlib.sha256(json.dumps([key, stats]).encode()).hexdigest()[:16]
+        return f"{re.sub(r'[^A-Za-z0-9_.-]', '_', key)}-{digest}.npy"
+
+    @staticmethod
+    def _write_cached(path: Path, shape, dtype, fill) -> None:
+        """Write an ``.npy`` of ``shape`` / ``dtype`` filled by ``fill(out)`` through a temporary file."""
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        try:
+            out = np.lib.format.open_memmap(tmp, mode="w+", dtype=dtype, shape=tuple(shape))
+            fill(out)
+            out.flush()
+            del out
+            os.replace(tmp, path)
+        finally:
+            tmp.unlink(missing_ok=True)
+
     # ------------------------------------------------------------------ access
     def _video_frame(self, key: str, index: int) -> np.ndarray:
         """Frame ``index`` of a video feature as stored (RGB uint8 or depth codes), through the cache."""
+        if key in self._decoded:
+            return self._decoded[key][index]
         e = self.episode_of(index)
         k = index - self.episode_bounds(e)[0]
         if self.cache_episodes <= 0:
@@ -384,7 +483,7 @@ class LeRobotDataset:
             if self.features[k]["dtype"] == "video":
                 e = self.episode_of(index)
                 local = idx - self.episode_bounds(e)[0]
-                if self.cache_episodes <= 0:
+                if self.cache_episodes <= 0 and k not in self._decoded:
                     out[k] = self.decode_video(k, e, int(local[0]), int(local[-1]) + 1)[local - local[0]]
                 else:
                     out[k] = self.episode_video(k, e)[local]

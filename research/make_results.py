@@ -370,11 +370,7 @@ def ablation_pooled(runs: list[dict]) -> str:
             variants.setdefault((run["group"], run["variant"]), []).append(run)
     rows = []
     for (group, _), members in variants.items():
-        pooled = {
-            t: [sum(m["candidates"][0]["tasks"][t][k] for m in members) for k in ("successes", "episodes")]
-            for t in ABLATION_TASKS
-        }
-        total = [sum(v[i] for v in pooled.values()) for i in (0, 1)]
+        pooled, total = _pooled(members, ABLATION_TASKS)
         longest_min = max(m["budget"]["train_wall_s"] for m in members) / 60
         rows.append(
             [
@@ -387,6 +383,70 @@ def ablation_pooled(runs: list[dict]) -> str:
             ]
         )
     return table(["group", "variant", "seeds", *ABLATION_TASKS, "all tasks", "longest run, min"], rows)
+
+
+#: the several-camera study's variants (a ``views_study`` field of a metaworld-run record names one), the
+#: reference first; each comparison changes one thing from the reference
+VIEWS_VARIANTS = (
+    "two views + state",
+    "one view + state",
+    "two views, no state",
+    "two views + state, no Ego3D",
+)
+VIEWS_COMPARISONS = (
+    ("one view vs several", "one view + state"),
+    ("state vs none", "two views, no state"),
+    ("Ego3D vs none", "two views + state, no Ego3D"),
+)
+
+
+def views_study(runs: list[dict]) -> list[dict]:
+    """The metaworld-run records of the several-camera study, in variant then seed order."""
+    members = [r for r in metaworld(runs) if r.get("views_study")]
+    for run in members:
+        variant = run["views_study"]["variant"]
+        if variant not in VIEWS_VARIANTS:
+            raise ValueError(
+                f"{run['run_id']}: views_study variant {variant!r} is not one of {VIEWS_VARIANTS}"
+            )
+    return sorted(
+        members, key=lambda r: (VIEWS_VARIANTS.index(r["views_study"]["variant"]), r["views_study"]["seed"])
+    )
+
+
+def _pooled(members: list[dict], tasks: tuple[str, ...]) -> tuple[dict, list[int]]:
+    """({task: [successes, episodes]} summed over ``members``' chosen candidates, [all successes, all episodes])."""
+    pooled = {
+        t: [sum(m["candidates"][0]["tasks"][t][k] for m in members) for k in ("successes", "episodes")]
+        for t in tasks
+    }
+    return pooled, [sum(v[i] for v in pooled.values()) for i in (0, 1)]
+
+
+def views_study_table(runs: list[dict]) -> str:
+    """One row per variant, counts summed over its seeds, then the comparison each variant makes."""
+    by_variant: dict[str, list[dict]] = {}
+    for run in views_study(runs):
+        by_variant.setdefault(run["views_study"]["variant"], []).append(run)
+    compares = {variant: name for name, variant in VIEWS_COMPARISONS}
+    rows = []
+    for variant, members in by_variant.items():
+        pooled, total = _pooled(members, METAWORLD_TASKS)
+        rows.append(
+            [
+                variant,
+                compares.get(variant, "reference"),
+                ", ".join(f"[{m['views_study']['seed']}](#{anchor(m['run_id'])})" for m in members),
+                *(rate_cell(*pooled[t], wilson95(*pooled[t])) for t in METAWORLD_TASKS),
+                rate_cell(*total, wilson95(*total)),
+                f"{members[0]['budget']['steps']:,}",
+            ]
+        )
+    missing = [v for v in VIEWS_VARIANTS if v not in by_variant]
+    text = table(["variant", "comparison", "seeds", *METAWORLD_TASKS, "all tasks", "steps"], rows)
+    if missing:
+        text += "\n\nNot yet measured: " + "; ".join(missing) + "."
+    return text
 
 
 def goal_visibility_table(root: Path) -> str:
@@ -523,6 +583,7 @@ def render(root: Path = ROOT) -> str:
         "SPEED_AB": speed_ab_table(root),
         "ABLATION_POOLED": ablation_pooled(runs),
         "ABLATION_TABLE": ablation_table(runs),
+        "VIEWS_STUDY": views_study_table(runs),
         "RUN_SECTIONS": run_sections(runs),
         "MEDIA": media_section(root),
     }

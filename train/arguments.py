@@ -160,6 +160,14 @@ class DataArguments:
     preload_frames: bool = field(
         default=False, metadata={"help": "decode all video frames into memory once (small datasets: faster)"}
     )
+    frame_cache_dir: str | None = field(
+        default=None,
+        metadata={
+            "help": "with --preload_frames: keep the decoded frames (and uint16 / float depth columns) as "
+            "memory-mapped .npy files in this folder, shared by every process that preloads the same dataset "
+            "(seeds side by side hold one copy, not one each); reused while the dataset's files are unchanged"
+        },
+    )
     samples_per_epoch: int | None = field(
         default=None,
         metadata={

@@ -176,6 +176,7 @@ def build_frame_datasets(args: DataArguments, horizon: int, seed: int, train: bo
             augment=augment,
             seed=seed,
             preload_frames=args.preload_frames,
+            frame_cache_dir=getattr(args, "frame_cache_dir", None),
             allow_implausible_depth=args.allow_implausible_depth,
             state_key=getattr(args, "state_key", None),
             **views,

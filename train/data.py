@@ -456,6 +456,9 @@ class SpatialVLAFrameDataset(torch.utils.data.Dataset):
         preload_frames: decode every episode of the camera(s) once into memory (H*W*3 bytes per frame and
             camera) so samples never touch the video decoder (shuffled access to a small dataset: several x
             faster).
+        frame_cache_dir: with ``preload_frames``, keep the decoded frames and the depth columns as
+            memory-mapped files in this folder (``LeRobotDataset.preload``): processes that preload the same
+            dataset share one copy.
         allow_implausible_depth: accept a depth feature whose median valid depth (over 64 frames spread
             over the dataset) lies outside 1 cm .. 20 m; refused by default as a unit mistake
             (``LeRobotDataset.check_depth``).
@@ -482,6 +485,7 @@ class SpatialVLAFrameDataset(torch.utils.data.Dataset):
         augment: AugmentConfig | None = None,
         seed: int = 0,
         preload_frames: bool = False,
+        frame_cache_dir: str | os.PathLike | None = None,
         allow_implausible_depth: bool = False,
         camera_keys: Sequence[str] | None = None,
         depth_keys: Sequence[str] | None = None,
@@ -533,6 +537,10 @@ class SpatialVLAFrameDataset(torch.utils.data.Dataset):
         self.actions_norm = normalize_actions(self.actions, self.statistics["action"])
         self.states = None if state_key is None else self._state_column(state_key)
         depth_features = [depth_key] if self.camera_keys is None else list(self.depth_keys or [])
+        if frame_cache_dir is not None and not preload_frames:
+            raise ValueError("frame_cache_dir keeps preloaded frames: give preload_frames=True with it")
+        if preload_frames:  # before the columns are read, so a depth column is mapped, not copied
+            self._preload(depth_features, frame_cache_dir)
         K_features = [intrinsic_feature] if self.camera_keys is None else list(self.intrinsic_features or [])
         T_features = list(self.extrinsic_features or [])
         for key in (*depth_features, *K_features, *T_features, "task_index", "episode_index"):
@@ -546,8 +554,6 @@ class SpatialVLAFrameDataset(torch.utils.data.Dataset):
         for key in depth_features:
             if key is not None:
                 self.ds.check_depth(key, allow_implausible=allow_implausible_depth)
-        if preload_frames:
-            self._preload()
 
     # ------------------------------------------------------------------ configuration
     def _set_views(
@@ -719,18 +725,17 @@ class SpatialVLAFrameDataset(torch.utils.data.Dataset):
                 f"{self.ds.root}; a [16] feature is the row-major 4x4 matrix)"
             )
 
-    def _preload(self) -> None:
-        """Decode all episodes of the camera(s) into the dataset's episode cache (kept, never evicted)."""
-        keys = [self.image_key] if self.camera_keys is None else self.camera_keys
-        keys = [k for k in keys if self.ds.features[k]["dtype"] == "video"]
-        if not keys:
-            return
-        from tqdm.auto import tqdm
-
-        self.ds.cache_episodes = self.ds.num_episodes + 1
-        for e in tqdm(range(self.ds.num_episodes), desc=f"decode {self.dataset_key}", unit="ep"):
-            for key in keys:
-                self.ds.episode_video(key, e)
+    def _preload(self, depth_features: list, cache_dir: str | os.PathLike | None) -> None:
+        """Decode all frames of the camera(s) (and depth videos) once (``LeRobotDataset.preload``); with
+        ``cache_dir`` the frames and the depth columns are memory-mapped files shared between processes."""
+        image_keys = [self.image_key] if self.camera_keys is None else self.camera_keys
+        video = [
+            k
+            for k in (*image_keys, *depth_features)
+            if k is not None and self.ds.features[k]["dtype"] == "video"
+        ]
+        columns = [k for k in depth_features if k is not None and k not in video]
+        self.ds.preload(video, column_keys=columns, cache_dir=cache_dir)
 
     # ------------------------------------------------------------------ samples
     def __len__(self) -> int:

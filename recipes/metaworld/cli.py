@@ -50,6 +50,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--threads", type=int, default=None, help="OMP threads per training process (default: 2 cores shared)"
     )
     p.add_argument(
+        "--frame-cache",
+        default=None,
+        help="folder of the decoded training frames, memory-mapped and shared by the seeds (default: "
+        "<workdir>/frame-cache; point runs on copies of one collection at one folder to share it)",
+    )
+    p.add_argument(
         "--action-noise-m",
         type=float,
         default=COLLECT["action_noise_m"],
@@ -170,7 +176,9 @@ def run_train(args: argparse.Namespace, parser: argparse.ArgumentParser, work: P
     options = recipe_options(args, parser)
     record_recipe(work, options, threads)
     recipe = TrainRecipe.from_options(options)
-    stage_train(work, work / "data", args.max_steps, args.seeds, threads, recipe, Views.from_options(options))
+    frame_cache = Path(args.frame_cache) if args.frame_cache else work / "frame-cache"
+    views = Views.from_options(options)
+    stage_train(work, work / "data", args.max_steps, args.seeds, threads, recipe, views, frame_cache)
 
 
 def run_curve(args: argparse.Namespace, parser: argparse.ArgumentParser, work: Path) -> None:

@@ -118,12 +118,18 @@ def stage_train(
     threads: int,
     recipe: TrainRecipe = TrainRecipe(),
     views: Views = SHIPPED_VIEWS,
+    frame_cache: Path | None = None,
 ) -> dict[int, Path]:
     """One ``spatialvla.train.pretrain`` run per seed, all at once with ``threads`` OMP threads each (a
-    single seed streams its log; several write ``<folder>.log`` each). Raises naming the failed seeds."""
+    single seed streams its log; several write ``<folder>.log`` each). Raises naming the failed seeds.
+    ``frame_cache``: the folder of the decoded frames every seed maps (``--frame_cache_dir``; one copy in
+    memory for all seeds); it changes no sample."""
     dirs = train_dirs(work, seeds)
     pretrain = [sys.executable, "-m", "spatialvla.train.pretrain"]
-    argvs = {s: [*pretrain, *train_argv(data, d, max_steps, s, recipe, views)] for s, d in dirs.items()}
+    cache = [] if frame_cache is None else ["--frame_cache_dir", str(frame_cache)]
+    argvs = {
+        s: [*pretrain, *train_argv(data, d, max_steps, s, recipe, views), *cache] for s, d in dirs.items()
+    }
     env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
     procs = {}
     if len(seeds) == 1:

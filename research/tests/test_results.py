@@ -147,3 +147,36 @@ def test_a_bad_record_is_an_error_naming_the_problem(mr, tmp_path):
     path.write_text((json.dumps(good) + "\n") * 2)
     with pytest.raises(ValueError, match="run_id used twice"):
         mr.load_runs(path)
+
+
+def _study_record(run_id: str, variant: str, seed: int, successes: dict) -> dict:
+    tasks = {t: {"successes": s, "episodes": 50, "wilson95": [0.0, 1.0]} for t, s in successes.items()}
+    return {
+        "kind": "metaworld-run",
+        "run_id": run_id,
+        "views_study": {"variant": variant, "seed": seed},
+        "budget": {"steps": 4000},
+        "candidates": [{"name": "last", "chosen": True, "tasks": tasks}],
+    }
+
+
+def test_the_views_study_table_sums_each_variants_seeds(mr):
+    """Counts of one variant's seeds add up (Wilson of the sum), every variant gets its comparison, and a
+    variant with no run is listed as not measured."""
+    tasks = mr.METAWORLD_TASKS
+    runs = [
+        _study_record("ref-s0", "two views + state", 0, dict(zip(tasks, (10, 2, 30, 40, 50)))),
+        _study_record("nostate-s1", "two views, no state", 1, dict(zip(tasks, (20, 5, 25, 45, 49)))),
+        _study_record("nostate-s0", "two views, no state", 0, dict(zip(tasks, (30, 7, 35, 40, 50)))),
+    ]
+    rows = [line for line in mr.views_study_table(runs).splitlines() if line.startswith("| two views")]
+    assert [r.split(" | ")[1] for r in rows] == ["reference", "state vs none"]
+    no_state = rows[1].split(" | ")
+    assert no_state[2] == "[0](#nostate-s0), [1](#nostate-s1)"  # seeds in order
+    assert no_state[3] == mr.rate_cell(50, 100, mr.wilson95(50, 100))  # reach: 30 + 20 of 100
+    total = sum((20, 5, 25, 45, 49)) + sum((30, 7, 35, 40, 50))
+    assert no_state[8] == mr.rate_cell(total, 500, mr.wilson95(total, 500))
+    text = mr.views_study_table(runs)
+    assert "Not yet measured: one view + state; two views + state, no Ego3D." in text
+    with pytest.raises(ValueError, match="variant 'three views' is not one of"):
+        mr.views_study([_study_record("x", "three views", 0, dict.fromkeys(tasks, 1))])
