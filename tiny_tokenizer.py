@@ -35,6 +35,15 @@ SPECIAL_TOKENS = (PAD_TOKEN, EOS_TOKEN, BOS_TOKEN, UNK_TOKEN)
 NEWLINE = "\n"
 NUM_LOC_TOKENS = 1024
 NUM_SEG_TOKENS = 128
+#: the action grid sizes of the ``official_a`` fixture and the tiny configs: 130 action tokens (4 x 8 x 2
+#: translation, 4 x 4 x 4 rotation, 2 gripper); ``SpatialActionTokenizer.uniform(TINY_BINS)`` in tests
+TINY_BINS = {
+    "translation": {"theta_bins": 4, "phi_bins": 8, "r_bins": 2},
+    "rotation": {"roll_bins": 4, "pitch_bins": 4, "yaw_bins": 4},
+    "gripper": 2,
+}
+#: statistics of one dataset ``"robot"`` whose actions are already in [-1, 1] (the gripper not normalised)
+TINY_STATISTICS = {"robot": {"action": {"q01": [-1.0] * 7, "q99": [1.0] * 7, "mask": [True] * 6 + [False]}}}
 
 #: The 81 words (incl. "." and ",") of the ``official_a`` fixture tokenizer, ids 5..85.
 DEFAULT_WORDS = (

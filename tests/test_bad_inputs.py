@@ -41,18 +41,14 @@ from spatialvla.lerobot_io import LeRobotDataset, LeRobotWriter, synthetic_episo
 from spatialvla.modeling_spatialvla import SpatialVLAForConditionalGeneration
 from spatialvla.policy import SpatialVLAPolicy, ensemble_actions
 from spatialvla.processing_spatialvla import SpatialVLAProcessor
+from spatialvla.tiny_tokenizer import TINY_BINS as BINS
+from spatialvla.tiny_tokenizer import TINY_STATISTICS as STATS
 from spatialvla.tiny_tokenizer import build_tiny_processor
 from spatialvla.train import builders, checkpoints, stats
 from spatialvla.train.data import MixtureDataset, SpatialVLAFrameDataset, load_mixture_weights
 from spatialvla.train.grids import gaussian_grids
 from spatialvla.train.trainer import NonFiniteLossError, SpatialVLATrainer, check_epoch_reaches_workers
 
-BINS = {
-    "translation": {"theta_bins": 4, "phi_bins": 8, "r_bins": 2},
-    "rotation": {"roll_bins": 4, "pitch_bins": 4, "yaw_bins": 4},
-    "gripper": 2,
-}  # fmt: skip  (130 tokens)
-STATS = {"robot": {"action": {"q01": [-1.0] * 7, "q99": [1.0] * 7, "mask": [True] * 6 + [False]}}}
 K640 = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
 
 

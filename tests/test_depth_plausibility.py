@@ -23,14 +23,10 @@ from spatialvla.inputs_spatialvla import (
     check_depth_plausible,
     depth_median,
 )
+from spatialvla.tiny_tokenizer import TINY_BINS as BINS
+from spatialvla.tiny_tokenizer import TINY_STATISTICS as STATS
 from spatialvla.tiny_tokenizer import build_tiny_processor
 
-BINS = {
-    "translation": {"theta_bins": 4, "phi_bins": 8, "r_bins": 2},
-    "rotation": {"roll_bins": 4, "pitch_bins": 4, "yaw_bins": 4},
-    "gripper": 2,
-}  # fmt: skip
-STATS = {"robot": {"action": {"q01": [-1.0] * 7, "q99": [1.0] * 7, "mask": [True] * 6 + [False]}}}
 RNG = np.random.default_rng(0)
 METRES = RNG.uniform(0.4, 0.9, (48, 64)).astype(np.float32)  # a tabletop scene, median ~0.65 m
 IMAGE = RNG.integers(0, 256, (48, 64, 3), dtype=np.uint8)

@@ -14,14 +14,10 @@ import torch
 
 from spatialvla.action_tokenizer import SpatialActionTokenizer
 from spatialvla.ego3d import principal_point_outside, validate_intrinsics
+from spatialvla.tiny_tokenizer import TINY_BINS as BINS
+from spatialvla.tiny_tokenizer import TINY_STATISTICS as STATS
 from spatialvla.tiny_tokenizer import build_tiny_processor
 
-BINS = {
-    "translation": {"theta_bins": 4, "phi_bins": 8, "r_bins": 2},
-    "rotation": {"roll_bins": 4, "pitch_bins": 4, "yaw_bins": 4},
-    "gripper": 2,
-}  # fmt: skip
-STATS = {"robot": {"action": {"q01": [-1.0] * 7, "q99": [1.0] * 7, "mask": [True] * 6 + [False]}}}
 H_PX, W_PX = 48, 64
 
 

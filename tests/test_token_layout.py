@@ -15,13 +15,9 @@ from conftest import FIXTURE_CHECKPOINT, make_prompt_batch, make_tiny_model, req
 from spatialvla.action_tokenizer import LinearActionTokenizer, SpatialActionTokenizer, build_action_tokenizer
 from spatialvla.configuration_spatialvla import SpatialVLAConfig
 from spatialvla.modeling_spatialvla import SpatialVLAForConditionalGeneration
+from spatialvla.tiny_tokenizer import TINY_BINS
 from spatialvla.token_layout import ActionTokenizer, ActionTokenLayout, check_token_layout
 
-TINY_BINS = {
-    "translation": {"theta_bins": 4, "phi_bins": 8, "r_bins": 2},
-    "rotation": {"roll_bins": 4, "pitch_bins": 4, "yaw_bins": 4},
-    "gripper": 2,
-}
 STATS = {
     "robot_a": {"action": {"q01": [-1.0] * 7, "q99": [1.0] * 7, "mask": [True] * 6 + [False]}},
     "robot_b": {"action": {"q01": [0.0] * 7, "q99": [2.0] * 7, "mask": [True] * 6 + [False]}},

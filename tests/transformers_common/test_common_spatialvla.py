@@ -57,6 +57,8 @@ import spatialvla.modeling_spatialvla as modeling  # noqa: E402
 from spatialvla.action_tokenizer import SpatialActionTokenizer  # noqa: E402
 from spatialvla.configuration_spatialvla import SpatialVLAConfig  # noqa: E402
 from spatialvla.processing_spatialvla import SpatialVLAProcessor  # noqa: E402
+from spatialvla.tiny_tokenizer import TINY_BINS as BINS  # noqa: E402
+from spatialvla.tiny_tokenizer import TINY_STATISTICS as STATS  # noqa: E402
 from spatialvla.tiny_tokenizer import build_tiny_processor  # noqa: E402
 
 
@@ -95,13 +97,6 @@ IMAGE_SIZE_PX = 28
 PATCH_SIZE_PX = 14
 NUM_IMAGE_TOKENS = (IMAGE_SIZE_PX // PATCH_SIZE_PX) ** 2
 TEXT_MAX_POSITIONS = 128
-#: 130 action tokens (64 translation, 64 rotation, 2 gripper), the tiny config's default layout
-BINS = {
-    "translation": {"theta_bins": 4, "phi_bins": 8, "r_bins": 2},
-    "rotation": {"roll_bins": 4, "pitch_bins": 4, "yaw_bins": 4},
-    "gripper": 2,
-}
-STATS = {"robot": {"action": {"q01": [-1.0] * 7, "q99": [1.0] * 7, "mask": [True] * 6 + [False]}}}
 
 
 def _model_classes() -> tuple[type, ...]:
