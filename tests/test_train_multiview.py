@@ -315,7 +315,7 @@ def test_statistics_without_state_entry_are_refused_with_state_key(lerobot):
         ({"camera_keys": [FRONT, "front"]}, ValueError, r"camera names \['front', 'front'\] .* every camera needs its own"),
         ({"image_key": FRONT}, ValueError, r"camera_keys .* drop the one-camera options \['image_key'\]"),
         ({"camera_keys": None}, ValueError, r"depth_keys, intrinsic_features, extrinsic_features list one feature per camera"),
-        ({"camera_keys": FRONT}, TypeError, r"camera_keys must be a sequence of feature names"),
+        ({"camera_keys": FRONT}, TypeError, r"camera_keys is a list of feature names, one per camera"),
         ({"depth_keys": [DEPTHS[1], DEPTHS[0]]}, ValueError, r"is 40x40 but its camera 'observation.images.front' is 48x64"),
     ],
 )  # fmt: skip

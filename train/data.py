@@ -350,7 +350,7 @@ def check_camera_options(
     """
     lists = {camera_option: cameras, **per_camera}
     for option, values in lists.items():
-        _check_feature_names(option, values)
+        feature_list(option, values)
     given = {option: list(v) for option, v in per_camera.items() if v is not None}
     if cameras is None:
         if given:
@@ -387,15 +387,20 @@ def check_camera_options(
         raise ValueError(f"{camera_option} {cameras}: several cameras need {needs}")
 
 
-def _check_feature_names(option: str, values: Sequence[str] | None) -> None:
-    """``values`` is None or a list / tuple of non-empty feature names (a bare string is refused)."""
+def feature_list(
+    option: str, values: Sequence[str] | None, error: type[Exception] = ValueError, example: str | None = None
+) -> list[str] | None:
+    """``values`` as a list of non-empty feature names in camera order (None stays None); a bare string or
+    any other non-list raises ``error`` naming ``option`` (``example``: how that front end writes a list)."""
     if values is None:
-        return
-    if not isinstance(values, (list, tuple)):
-        raise ValueError(f"{option} is a list of feature names, one per camera, got {values!r}")
+        return None
+    if isinstance(values, str) or not isinstance(values, (list, tuple)):
+        how = f" (e.g. {example})" if example else ""
+        raise error(f"{option} is a list of feature names, one per camera{how}, got {values!r}")
     bad = [v for v in values if not isinstance(v, str) or not v]
     if bad:
-        raise ValueError(f"{option} must hold non-empty feature names, got {bad} in {list(values)}")
+        raise error(f"{option} must hold non-empty feature names, got {bad} in {list(values)}")
+    return list(values)
 
 
 def _check_camera_names(camera_option: str, cameras: list[str]) -> None:
@@ -407,21 +412,6 @@ def _check_camera_names(camera_option: str, cameras: list[str]) -> None:
             f"{camera_option} {cameras} give the camera names {names} (the part after {CAMERA_PREFIX!r}); "
             f"{clash} repeat: every camera needs its own name"
         )
-
-
-def _option_list(values: Sequence[str] | None, what: str) -> list[str] | None:
-    """A camera-ordered list of feature names (None stays None); a bare string is refused."""
-    if values is None:
-        return None
-    if isinstance(values, str):
-        raise TypeError(
-            f"{what} must be a sequence of feature names (one per camera), got the string {values!r}"
-        )
-    values = list(values)
-    bad = [v for v in values if not isinstance(v, str) or not v]
-    if bad:
-        raise TypeError(f"{what} must hold non-empty feature names, got {bad}")
-    return values
 
 
 # ---------------------------------------------------------------------------------------------- frame dataset
@@ -562,10 +552,10 @@ class SpatialVLAFrameDataset(torch.utils.data.Dataset):
     ) -> None:  # fmt: skip
         """The camera layout: one camera (``image_key`` & co.) or several (``camera_keys`` & co.); the two
         sets of options never mix, and every per-camera list has one entry per camera."""
-        self.camera_keys = _option_list(camera_keys, "camera_keys")
-        self.depth_keys = _option_list(depth_keys, "depth_keys")
-        self.intrinsic_features = _option_list(intrinsic_features, "intrinsic_features")
-        self.extrinsic_features = _option_list(extrinsic_features, "extrinsic_features")
+        self.camera_keys = feature_list("camera_keys", camera_keys, TypeError)
+        self.depth_keys = feature_list("depth_keys", depth_keys, TypeError)
+        self.intrinsic_features = feature_list("intrinsic_features", intrinsic_features, TypeError)
+        self.extrinsic_features = feature_list("extrinsic_features", extrinsic_features, TypeError)
         per_camera = {
             "depth_keys": self.depth_keys,
             "intrinsic_features": self.intrinsic_features,

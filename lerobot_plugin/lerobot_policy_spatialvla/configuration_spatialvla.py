@@ -57,28 +57,15 @@ _ONE_CAMERA = ("image_key", "depth_key", "intrinsic")
 _DEFAULT_INTRINSIC_KEY = "observation.intrinsic"
 
 
-def _feature_list(name: str, value) -> None:
-    """``value`` is None or a list of non-empty feature names (as the command line writes one)."""
-    if value is None:
-        return
-    if isinstance(value, str) or not isinstance(value, (list, tuple)):
-        raise ValueError(
-            f"--policy.{name} is a list of feature names, one per camera (e.g. "
-            f"--policy.{name}='[observation.images.front,observation.images.wrist]'), got {value!r}"
-        )
-    bad = [v for v in value if not isinstance(v, str) or not v]
-    if bad:
-        raise ValueError(f"--policy.{name} must hold non-empty feature names, got {bad} in {list(value)}")
-
-
 def _check_views(config: SpatialVLAConfig) -> None:
     """The camera and state options (``image_keys`` & co. by ``spatialvla.train.data.check_camera_options``,
     ``state_key``, the Ego3D normalisation). Per-camera intrinsics default to the dataset's
     ``observation.intrinsic.<cam>`` features, so whether several cameras have them is checked with the dataset."""
-    from spatialvla.train.data import check_camera_options
+    from spatialvla.train.data import check_camera_options, feature_list
 
     for name in ("image_keys", *_PER_CAMERA):
-        _feature_list(name, getattr(config, name))
+        example = f"--policy.{name}='[observation.images.front,observation.images.wrist]'"
+        feature_list(f"--policy.{name}", getattr(config, name), example=example)
     one_camera = {f"--policy.{name}": getattr(config, name) for name in _ONE_CAMERA}
     changed_K = config.intrinsic_key != _DEFAULT_INTRINSIC_KEY
     one_camera["--policy.intrinsic_key"] = config.intrinsic_key if changed_K else None
