@@ -370,7 +370,7 @@ def ablation_pooled(runs: list[dict]) -> str:
             variants.setdefault((run["group"], run["variant"]), []).append(run)
     rows = []
     for (group, _), members in variants.items():
-        pooled, total = _pooled(members, ABLATION_TASKS)
+        pooled, total = pooled_counts(members, ABLATION_TASKS)
         longest_min = max(m["budget"]["train_wall_s"] for m in members) / 60
         rows.append(
             [
@@ -414,7 +414,7 @@ def views_study(runs: list[dict]) -> list[dict]:
     )
 
 
-def _pooled(members: list[dict], tasks: tuple[str, ...]) -> tuple[dict, list[int]]:
+def pooled_counts(members: list[dict], tasks: tuple[str, ...]) -> tuple[dict, list[int]]:
     """({task: [successes, episodes]} summed over ``members``' chosen candidates, [all successes, all episodes])."""
     pooled = {
         t: [sum(m["candidates"][0]["tasks"][t][k] for m in members) for k in ("successes", "episodes")]
@@ -431,7 +431,7 @@ def views_study_table(runs: list[dict]) -> str:
     compares = {variant: name for name, variant in VIEWS_COMPARISONS}
     rows = []
     for variant, members in by_variant.items():
-        pooled, total = _pooled(members, METAWORLD_TASKS)
+        pooled, total = pooled_counts(members, METAWORLD_TASKS)
         rows.append(
             [
                 variant,
