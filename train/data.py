@@ -483,6 +483,8 @@ class SpatialVLAFrameDataset(torch.utils.data.Dataset):
         extrinsic_features: Sequence[str] | None = None,
         state_key: str | None = None,
     ) -> None:
+        if frame_cache_dir is not None and not preload_frames:
+            raise ValueError("frame_cache_dir keeps preloaded frames: give preload_frames=True with it")
         self.ds = dataset if isinstance(dataset, LeRobotDataset) else LeRobotDataset(dataset)
         self.dataset_key = dataset_key or self.ds.root.name
         self.intrinsics_key = intrinsics_key or self.dataset_key
@@ -527,8 +529,6 @@ class SpatialVLAFrameDataset(torch.utils.data.Dataset):
         self.actions_norm = normalize_actions(self.actions, self.statistics["action"])
         self.states = None if state_key is None else self._state_column(state_key)
         depth_features = [depth_key] if self.camera_keys is None else list(self.depth_keys or [])
-        if frame_cache_dir is not None and not preload_frames:
-            raise ValueError("frame_cache_dir keeps preloaded frames: give preload_frames=True with it")
         if preload_frames:  # before the columns are read, so a depth column is mapped, not copied
             self._preload(depth_features, frame_cache_dir)
         K_features = [intrinsic_feature] if self.camera_keys is None else list(self.intrinsic_features or [])
