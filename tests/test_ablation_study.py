@@ -45,6 +45,10 @@ def test_study_runs_resumes_and_reports(tmp_path):
     assert "no Ego3D" in text and "Ego3D position encoding helps: Gaussian grids (paper)" in text
     assert "beat linear 256-bin tokens: not measured yet" in text
     assert (tmp_path / "results.png").stat().st_size > 10_000
+    # four runs on two collections (the pre-training demos, the new setup's): each collection's frames and
+    # depth were decoded once into the shared frame cache, then mapped by the other runs
+    cached = sorted(p.name.rsplit("-", 1)[0] for p in (tmp_path / "frame-cache").glob("*.npy"))
+    assert cached == ["observation.depth"] * 2 + ["observation.images.image"] * 2, cached
     # re-running continues from the cache: nothing is trained or evaluated again, no row is duplicated
     stamp = (tmp_path / "runs/gaussian-s0/train_results.json").stat().st_mtime_ns
     assert main(argv, study=TOY) == 0

@@ -42,6 +42,13 @@ def train_timed(module: str, argv: list[str], out: Path, threads: int) -> None:
     write_json(timing, {"train_wall_s": round(spent + time.perf_counter() - t0, 1)}, indent=None)
 
 
+def frame_cache_argv(work: Path) -> list[str]:
+    """Every run of the study maps its decoded frames from one folder (``--frame_cache_dir``; named by
+    the source files, so the pre-training and the new setup's demos keep their own files there): each
+    collection is decoded once for all variants and seeds, not once per run."""
+    return ["--frame_cache_dir", str(work / "frame-cache")]
+
+
 def save_steps(steps: int) -> str:
     """Checkpoint every fifth of a run (what a resumed run loses at most)."""
     return str(max(steps // 5, 1))
@@ -63,7 +70,7 @@ def train_variant(
 ) -> Path:
     """One pre-training variant (``VARIANTS[name]`` added to the shipped recipe's command line)."""
     out = run_dir(work, name, seed)
-    argv = train_argv(data, out, steps, seed) + VARIANTS[name]
+    argv = train_argv(data, out, steps, seed) + VARIANTS[name] + frame_cache_argv(work)
     argv = with_options(argv, {"--save_steps": save_steps(steps)})
     train_timed("spatialvla.train.pretrain", argv, out, threads)
     write_camera(out, list(study.tasks), study.pretrain.camera, study.pretrain.crop, DATASET_KEY)
@@ -91,7 +98,7 @@ def train_adaptation(
         "--warmup_steps": str(max(steps // 20, 1)),
         "--save_steps": save_steps(steps),
     }
-    argv = with_options(train_argv(new_data, out, steps, seed), options)
+    argv = with_options(train_argv(new_data, out, steps, seed), options) + frame_cache_argv(work)
     module = "spatialvla.train.pretrain"
     if name != "scratch":
         at = argv.index("--preset")
