@@ -424,7 +424,9 @@ def pooled_counts(members: list[dict], tasks: tuple[str, ...]) -> tuple[dict, li
 
 
 def views_study_table(runs: list[dict]) -> str:
-    """One row per variant, counts summed over its seeds, then the comparison each variant makes."""
+    """One row per variant, counts summed over its seeds, then the comparison each variant makes; the seeds
+    column links each seed's record with its own mean over the tasks (the spread between training seeds,
+    which the episode intervals do not show)."""
     by_variant: dict[str, list[dict]] = {}
     for run in views_study(runs):
         by_variant.setdefault(run["views_study"]["variant"], []).append(run)
@@ -436,14 +438,17 @@ def views_study_table(runs: list[dict]) -> str:
             [
                 variant,
                 compares.get(variant, "reference"),
-                ", ".join(f"[{m['views_study']['seed']}](#{anchor(m['run_id'])})" for m in members),
+                ", ".join(
+                    f"[{m['views_study']['seed']}](#{anchor(m['run_id'])}): {mean_rate(m['candidates'][0]['tasks']):.2f}"
+                    for m in members
+                ),
                 *(rate_cell(*pooled[t], wilson95(*pooled[t])) for t in METAWORLD_TASKS),
                 rate_cell(*total, wilson95(*total)),
                 f"{members[0]['budget']['steps']:,}",
             ]
         )
     missing = [v for v in VIEWS_VARIANTS if v not in by_variant]
-    text = table(["variant", "comparison", "seeds", *METAWORLD_TASKS, "all tasks", "steps"], rows)
+    text = table(["variant", "comparison", "seeds: mean", *METAWORLD_TASKS, "all tasks", "steps"], rows)
     if missing:
         text += "\n\nNot yet measured: " + "; ".join(missing) + "."
     return text

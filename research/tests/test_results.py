@@ -172,7 +172,8 @@ def test_the_views_study_table_sums_each_variants_seeds(mr):
     rows = [line for line in mr.views_study_table(runs).splitlines() if line.startswith("| two views")]
     assert [r.split(" | ")[1] for r in rows] == ["reference", "state vs none"]
     no_state = rows[1].split(" | ")
-    assert no_state[2] == "[0](#nostate-s0), [1](#nostate-s1)"  # seeds in order
+    # seeds in order, each with its own mean over the five tasks
+    assert no_state[2] == f"[0](#nostate-s0): {162 / 250:.2f}, [1](#nostate-s1): {144 / 250:.2f}"
     assert no_state[3] == mr.rate_cell(50, 100, mr.wilson95(50, 100))  # reach: 30 + 20 of 100
     total = sum((20, 5, 25, 45, 49)) + sum((30, 7, 35, 40, 50))
     assert no_state[8] == mr.rate_cell(total, 500, mr.wilson95(total, 500))
