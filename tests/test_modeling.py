@@ -632,7 +632,10 @@ _SUBPROCESS_PREDICT = """
 import sys
 import os
 repo = sys.argv[2].rstrip(os.sep)
-sys.path = [p for p in sys.path if p not in ("", ".", repo) and not p.startswith(repo + os.sep)]
+# drop the repository's source folders, keep the interpreter's own (a virtual environment may live inside it)
+env = sys.prefix.rstrip(os.sep) + os.sep
+sys.path = [p for p in sys.path
+            if p not in ("", ".", repo) and not (p.startswith(repo + os.sep) and not p.startswith(env))]
 sys.modules["spatialvla"] = None  # the package must not be needed
 import torch
 from transformers import AutoModel
