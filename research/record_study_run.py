@@ -23,16 +23,20 @@ import shutil
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-STUDY_TASKS = ("reach", "push", "button-press-topdown", "drawer-close", "window-open")
 TRAIN_LOG_KEYS = ("step", "loss", "action_accuracy", "action_l1", "learning_rate", "grad_norm")
 
 
-def study_variants() -> tuple[str, ...]:
-    """The study's rows, as ``research/make_results.py`` renders them (the one list of them)."""
+def _make_results():
+    """``research/make_results.py`` (the renderer: the one list of the study's tasks and rows)."""
     spec = importlib.util.spec_from_file_location("make_results", Path(__file__).with_name("make_results.py"))
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    return module.VIEWS_VARIANTS
+    return module
+
+
+_RENDERER = _make_results()
+STUDY_TASKS = _RENDERER.METAWORLD_TASKS
+STUDY_VARIANTS = _RENDERER.VIEWS_VARIANTS
 
 
 def merged_tasks(reports: list[Path]) -> dict:
@@ -163,7 +167,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run-id", required=True, help="the record's id (also its raw folder's name)")
     p.add_argument("--workdir", required=True, help="the run folder, relative to the repository root")
     p.add_argument("--reports", nargs="+", required=True, help="spatialvla-eval report.json files")
-    p.add_argument("--variant", required=True, choices=study_variants(), help="the study row")
+    p.add_argument("--variant", required=True, choices=STUDY_VARIANTS, help="the study row")
     p.add_argument("--seed", type=int, required=True, help="the training seed")
     p.add_argument("--title", required=True)
     p.add_argument("--commit", required=True, help="the commit the run trained with")
