@@ -1,4 +1,5 @@
-"""The several-camera study as a picture: success per task and variant, Wilson 95% intervals.
+"""The several-camera study as a picture: success per task and variant, Wilson 95% intervals, each training
+seed's own rate as a dot on its variant's bar.
 
     python research/plot_views_study.py      # writes results/media/views_study.png
 
@@ -36,7 +37,19 @@ def pooled_rates(mr, runs: list[dict]) -> dict[str, dict[str, tuple[float, float
     return out
 
 
-def plot(rates: dict, out: Path) -> None:
+def seed_rates(mr, runs: list[dict]) -> dict[str, list[dict[str, float]]]:
+    """{variant: [{task or "all tasks": rate} for each seed, in seed order]}: the spread the pooled bars hide."""
+    out: dict[str, list[dict[str, float]]] = {}
+    for run in mr.views_study(runs):
+        tasks = run["candidates"][0]["tasks"]
+        cells = {t: (tasks[t]["successes"], tasks[t]["episodes"]) for t in mr.METAWORLD_TASKS}
+        cells["all tasks"] = tuple(sum(c[i] for c in cells.values()) for i in (0, 1))
+        out.setdefault(run["views_study"]["variant"], []).append({k: s / n for k, (s, n) in cells.items()})
+    return out
+
+
+def plot(rates: dict, out: Path, seeds: dict | None = None) -> None:
+    """Bars of ``rates`` (``pooled_rates``) with their intervals; ``seeds`` (``seed_rates``) adds a dot per seed."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -52,14 +65,17 @@ def plot(rates: dict, out: Path) -> None:
         # the closed-form interval ends can round a hair inside 0 / 1 success
         low = np.maximum(rate - np.array([cells[g][1] for g in groups]), 0.0)
         high = np.maximum(np.array([cells[g][2] for g in groups]) - rate, 0.0)
-        ax.bar(
-            x + (i - (len(rates) - 1) / 2) * width, rate, width, yerr=[low, high], capsize=2, label=variant
-        )
+        centre = x + (i - (len(rates) - 1) / 2) * width
+        ax.bar(centre, rate, width, yerr=[low, high], capsize=2, label=variant)
+        for seed in (seeds or {}).get(variant, []):
+            ax.plot(centre, [seed[g] for g in groups], "o", ms=3, color="black", zorder=3)
     ax.set_xticks(x, groups, fontsize=8)
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("held-out success")
     ax.set_title(
-        "Several cameras and the robot state: 4,000 steps, test seed 0, 50 episodes per task", fontsize=9
+        "Several cameras and the robot state: 4,000 steps, test seed 0, 50 episodes per task and training seed\n"
+        "bars: both seeds pooled (Wilson 95%); dots: each seed",
+        fontsize=9,
     )
     ax.legend(fontsize=7, loc="upper left")
     fig.tight_layout()
@@ -73,10 +89,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=OUT_PATH, help="the PNG to write")
     args = parser.parse_args(argv)
     mr = _make_results()
-    rates = pooled_rates(mr, mr.load_runs())
+    runs = mr.load_runs()
+    rates = pooled_rates(mr, runs)
     if not rates:
         raise SystemExit("results/runs.jsonl has no several-camera study record (a views_study field)")
-    plot(rates, args.out)
+    plot(rates, args.out, seeds=seed_rates(mr, runs))
     print(f"wrote {args.out}")
     return 0
 

@@ -6,6 +6,7 @@
 * the sentence on the vision check: the shipped run's raw record (``results/raw/<run-id>/results.json``);
 * the ablation line: the pooled Wilson intervals of the ablation study's raw rows
   (``results/raw/ablation/results.jsonl``);
+* the several-camera line: each training seed's mean of the study's records (``results/runs.jsonl``);
 * the serving latency: the table of ``docs/SERVING.md``;
 * the parity line: the largest logit difference it names bounds the model's logits against the authors'
   outputs in ``tests/fixtures/official_a`` (both attention masks, every call of the fixture).
@@ -25,6 +26,7 @@ README = ROOT / "README.md"
 SHIPPED_RESULTS = ROOT / "examples" / "metaworld_policy" / "results.json"
 SHIPPED_RUN = ROOT / "results" / "raw" / "depth-dropout-reach-push" / "results.json"
 ABLATION_ROWS = ROOT / "results" / "raw" / "ablation" / "results.jsonl"
+RUNS = ROOT / "results" / "runs.jsonl"
 SERVING = ROOT / "docs" / "SERVING.md"
 FIXTURE = ROOT / "tests" / "fixtures" / "official_a"
 Z95 = 1.959963984540054  # two-sided 95% normal quantile
@@ -122,6 +124,48 @@ def test_ablation_line_equals_the_pooled_raw_rows(words, run):
     found = re.search(rf"{words} (\d\.\d\d) \[(\d\.\d\d), (\d\.\d\d)\]", text)
     assert found, f"README's ablation line lost {words!r} with its interval"
     assert [float(v) for v in found.groups()] == pytest.approx(pooled(run), abs=0.005 + 1e-9)
+
+
+def study_seed_means(variant: str) -> list[float]:
+    """Each training seed's success rate over all tasks of one several-camera study variant, in seed order."""
+    runs = [json.loads(ln) for ln in RUNS.read_text().splitlines() if ln.strip()]
+    mine = sorted(
+        (r for r in runs if r.get("views_study", {}).get("variant") == variant),
+        key=lambda r: r["views_study"]["seed"],
+    )
+    assert mine, f"no several-camera study record of {variant!r}"
+    tasks = [r["candidates"][0]["tasks"].values() for r in mine]
+    return [sum(t["successes"] for t in ts) / sum(t["episodes"] for t in ts) for ts in tasks]
+
+
+def test_several_camera_line_equals_the_study_seeds():
+    text = " ".join(readme_text().split())
+    found = re.search(
+        r"Two cameras beat one at both training seeds \((\d\.\d\d)-(\d\.\d\d) against (\d\.\d\d)-(\d\.\d\d)\); "
+        r"with two, Ego3D is unresolved \((\d\.\d\d), (\d\.\d\d) without; (\d\.\d\d), (\d\.\d\d) with\)",
+        text,
+    )
+    assert found, "README lost the several-camera sentence"
+    values = [float(v) for v in found.groups()]
+    two_views = [
+        m
+        for v in ("two views + state", "two views, no state", "two views + state, no Ego3D")
+        for m in study_seed_means(v)
+    ]
+    one_view = study_seed_means("one view + state")
+    assert len(one_view) == 2 and len(two_views) == 6  # "both training seeds"
+    assert max(one_view) < min(
+        two_views
+    )  # "beat one at both seeds": every one-view seed below every two-view seed
+    expected = [
+        min(two_views),
+        max(two_views),
+        min(one_view),
+        max(one_view),
+        *study_seed_means("two views + state, no Ego3D"),
+        *study_seed_means("two views + state"),
+    ]
+    assert values == pytest.approx(expected, abs=0.005 + 1e-9)
 
 
 def test_serving_latency_equals_the_serving_table():
