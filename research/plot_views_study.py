@@ -24,27 +24,29 @@ def _make_results():
     return module
 
 
+def _cells(mr, members: list[dict]) -> dict[str, tuple[int, int]]:
+    """{task or "all tasks": (successes, episodes)} summed over ``members`` (``make_results.pooled_counts``)."""
+    pooled, total = mr.pooled_counts(members, mr.METAWORLD_TASKS)
+    return {**pooled, "all tasks": total}
+
+
 def pooled_rates(mr, runs: list[dict]) -> dict[str, dict[str, tuple[float, float, float]]]:
     """{variant: {task or "all tasks": (rate, Wilson low, Wilson high)}} over each variant's seeds."""
     by_variant: dict[str, list[dict]] = {}
     for run in mr.views_study(runs):
         by_variant.setdefault(run["views_study"]["variant"], []).append(run)
-    out = {}
-    for variant, members in by_variant.items():
-        pooled, total = mr.pooled_counts(members, mr.METAWORLD_TASKS)
-        cells = {**pooled, "all tasks": total}
-        out[variant] = {name: (s / n, *mr.wilson95(s, n)) for name, (s, n) in cells.items()}
-    return out
+    return {
+        variant: {name: (s / n, *mr.wilson95(s, n)) for name, (s, n) in _cells(mr, members).items()}
+        for variant, members in by_variant.items()
+    }
 
 
 def seed_rates(mr, runs: list[dict]) -> dict[str, list[dict[str, float]]]:
     """{variant: [{task or "all tasks": rate} for each seed, in seed order]}: the spread the pooled bars hide."""
     out: dict[str, list[dict[str, float]]] = {}
     for run in mr.views_study(runs):
-        tasks = run["candidates"][0]["tasks"]
-        cells = {t: (tasks[t]["successes"], tasks[t]["episodes"]) for t in mr.METAWORLD_TASKS}
-        cells["all tasks"] = tuple(sum(c[i] for c in cells.values()) for i in (0, 1))
-        out.setdefault(run["views_study"]["variant"], []).append({k: s / n for k, (s, n) in cells.items()})
+        rates = {name: s / n for name, (s, n) in _cells(mr, [run]).items()}
+        out.setdefault(run["views_study"]["variant"], []).append(rates)
     return out
 
 

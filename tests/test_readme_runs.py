@@ -154,9 +154,8 @@ def test_several_camera_line_equals_the_study_seeds():
     ]
     one_view = study_seed_means("one view + state")
     assert len(one_view) == 2 and len(two_views) == 6  # "both training seeds"
-    assert max(one_view) < min(
-        two_views
-    )  # "beat one at both seeds": every one-view seed below every two-view seed
+    # "beat one at both seeds": every one-view seed below every two-view seed
+    assert max(one_view) < min(two_views)
     expected = [
         min(two_views),
         max(two_views),

@@ -31,9 +31,8 @@ def test_pooled_rates_sum_the_seeds_and_the_plot_is_written(research_module, tmp
     assert [s["reach"] for s in seeds["one view + state"]] == [30 / 50, 20 / 50]  # seed order
     assert seeds["one view + state"][1]["all tasks"] == pytest.approx(sum((20, 5, 30, 45, 48)) / 250)
     pooled = rates["one view + state"]["all tasks"][0]
-    assert pooled == pytest.approx(
-        sum(s["all tasks"] for s in seeds["one view + state"]) / 2
-    )  # equal episodes
+    # at equal episodes the pooled bar is the seeds' mean
+    assert pooled == pytest.approx(sum(s["all tasks"] for s in seeds["one view + state"]) / 2)
     out = tmp_path / "study.png"
     pv.plot(rates, out, seeds=seeds)
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
