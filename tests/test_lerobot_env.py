@@ -9,7 +9,8 @@ LeRobot's MetaWorld env (metaworld 3.0.0 on mujoco 3.3.0), this package (``.[tra
 The environment is reused while its key holds: the requirement lines below, both ``pyproject.toml`` files,
 the interpreter's version and this checkout's path (the editable installs point at it). It lives outside
 the checkout (the suite's source scans walk the checkout): ``$SPATIALVLA_LEROBOT_VENV``, else
-``~/.cache/spatialvla/lerobot-venv-<key>``. Python 3.12 is ``$SPATIALVLA_PYTHON312``, else
+``~/.cache/spatialvla/lerobot-venv-<key>``; a build there first removes the environments no checkout can
+use (an earlier key of this checkout, or a checkout that is gone). Python 3.12 is ``$SPATIALVLA_PYTHON312``, else
 ``python3.12`` on the PATH, else a pyenv 3.12; without one the test fails saying so (it never skips).
 
 Run ``python tests/test_lerobot_env.py`` to build (or find) the environment and print its path.
@@ -95,11 +96,14 @@ def _stamp(venv: Path) -> dict:
 
 
 def _remove_stale(venv: Path) -> None:
-    """Other environments built for this checkout under the default folder (their key no longer holds)."""
+    """Other environments under the default folder that can never be reused: built for this checkout (their
+    key no longer holds) or for a checkout that is gone (their editable installs point at nothing; each fresh
+    clone leaves one of about 6 GB). One without a stamp may still be building and stays."""
     if os.environ.get("SPATIALVLA_LEROBOT_VENV"):
         return
     for other in venv.parent.glob("lerobot-venv-*"):
-        if other != venv and _stamp(other).get("checkout") == str(REPO):
+        checkout = _stamp(other).get("checkout")
+        if other != venv and checkout and (checkout == str(REPO) or not Path(checkout).is_dir()):
             shutil.rmtree(other, ignore_errors=True)
 
 
@@ -116,6 +120,7 @@ def ensure_env() -> tuple[Path, dict]:
         if stamp.get("key") == key and (venv / "bin" / "python").exists():
             return venv, stamp
         shutil.rmtree(venv, ignore_errors=True)
+        _remove_stale(venv)  # before the build, which needs their disk space
         start = time.perf_counter()
         steps = [
             [python, "-m", "venv", str(venv)],
@@ -136,7 +141,6 @@ def ensure_env() -> tuple[Path, dict]:
             "setup_s": round(time.perf_counter() - start, 1),
         }
         (venv / STAMP).write_text(json.dumps(stamp, indent=1))
-        _remove_stale(venv)
         return venv, stamp
 
 
@@ -149,6 +153,26 @@ def test_no_python312_is_a_failure_naming_what_was_tried(monkeypatch, tmp_path):
         pytest.skip("the main suite runs on Python 3.12 itself: its interpreter would be found")
     with pytest.raises(pytest.fail.Exception, match=r"needs a Python 3\.12 interpreter .* tried: \['"):
         find_python312()
+
+
+def test_stale_environments_are_the_ones_no_checkout_can_use(monkeypatch, tmp_path):
+    monkeypatch.delenv("SPATIALVLA_LEROBOT_VENV", raising=False)
+    other_checkout = tmp_path / "other-clone"
+    other_checkout.mkdir()
+    stamps = {
+        "lerobot-venv-current": {"checkout": str(REPO)},  # the one being built: never removed
+        "lerobot-venv-old-key": {"checkout": str(REPO)},  # this checkout, an earlier key
+        "lerobot-venv-gone": {"checkout": str(tmp_path / "deleted-clone")},
+        "lerobot-venv-other": {"checkout": str(other_checkout)},  # another live checkout's
+        "lerobot-venv-building": None,  # no stamp yet
+    }
+    for name, stamp in stamps.items():
+        (tmp_path / name / "bin").mkdir(parents=True)
+        if stamp is not None:
+            (tmp_path / name / STAMP).write_text(json.dumps(stamp))
+    _remove_stale(tmp_path / "lerobot-venv-current")
+    left = sorted(p.name for p in tmp_path.glob("lerobot-venv-*"))
+    assert left == ["lerobot-venv-building", "lerobot-venv-current", "lerobot-venv-other"]
 
 
 def test_the_lerobot_suite_passes_in_its_own_environment():
